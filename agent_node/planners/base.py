@@ -1,0 +1,78 @@
+"""The planner interface shared by the in-process engine and the agent processes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from agent_node.intent import Intent
+from belief_service.field import Roadmap
+from belief_service.gp import GP
+from belief_service.scenario import Scenario
+
+
+@dataclass
+class Observation:
+    """What an agent knows when it plans. The belief is read-only for planners."""
+
+    position: np.ndarray  # (2,)
+    remaining: float  # budget left
+    distance: float  # travelled so far
+    residual: float  # path length since the last measurement (spacing carry-over)
+    belief: GP
+    roadmap: Roadmap | None
+    peers: dict[int, Intent] = field(default_factory=dict)
+
+
+@dataclass
+class Plan:
+    """A planned absolute path (excluding the current position) and how much to execute."""
+
+    path: np.ndarray  # (P, 2)
+    execute: float  # path length to execute now
+    intent: Intent
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class Planner(Protocol):
+    name: str
+
+    def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None: ...
+
+    def plan(self, obs: Observation) -> Plan: ...
+
+
+def measurement_points(start: np.ndarray, path: np.ndarray, residual: float,
+                       spacing: float, limit: float = np.inf) -> np.ndarray:
+    """Where measurements fall along start->path, every `spacing`, with the carry-over.
+
+    residual is the length already travelled since the last measurement; limit caps the
+    path length walked. A tiny tolerance keeps 0.1-steps from missing their endpoint.
+    """
+    pts = np.vstack([np.asarray(start, float)[None], np.asarray(path, float).reshape(-1, 2)])
+    seg = np.diff(pts, axis=0)
+    seglen = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seglen)])
+    total = min(cum[-1], limit)
+    first = spacing - residual
+    if total + 1e-9 < first:
+        return np.zeros((0, 2))
+    at = np.arange(first, total + 1e-9, spacing)
+    at = np.minimum(at, total)
+    return points_at(pts, cum, at)
+
+
+def points_at(pts: np.ndarray, cum: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Points at arc lengths `at` along the polyline pts with cumulative lengths cum."""
+    i = np.clip(np.searchsorted(cum, at, side="right") - 1, 0, len(cum) - 2)
+    seglen = cum[i + 1] - cum[i]
+    frac = np.where(seglen > 0, (at - cum[i]) / np.where(seglen > 0, seglen, 1.0), 0.0)
+    return pts[i] + frac[:, None] * (pts[i + 1] - pts[i])
+
+
+def peer_virtual_points(peers: dict[int, Intent]) -> np.ndarray:
+    """The not-yet-executed planned waypoints of every peer, stacked."""
+    parts = [it.waypoints for it in peers.values() if len(it.waypoints)]
+    return np.vstack(parts) if parts else np.zeros((0, 2))

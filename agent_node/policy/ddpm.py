@@ -1,0 +1,237 @@
+"""DDPM over normalised action sequences, with what DPPO needs from the denoising chain.
+
+Conventions (the same as diffusers' DDPMScheduler with K train = K inference steps):
+- Step index k runs over 0..K-1. x_k is a sample at noise level alphas_cumprod[k]; the
+  model is called as model(x_k, k, cond) and predicts the noise eps.
+- Sampling starts from x_{K-1} ~ N(0, I) and denoising step k maps x_k to x_{k-1}; the
+  output of step k = 0 is the action. The chain therefore has K + 1 entries,
+  chain[:, :, i] for i = 0..K: chain[..., 0, :, :] is the initial noise, chain[..., i+1, :, :]
+  the output of step k = K-1-i, and chain[..., K, :, :] the action.
+- "The last ft_steps steps" (fine-tuned by DPPO) are those with k < ft_steps, i.e.
+  i >= K - ft_steps; the frozen model runs k >= ft_steps.
+- x0 predictions are clamped to [-clip_sample, clip_sample]; the posterior variance is
+  "fixed_small" (beta_tilde), clipped at 1e-20.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .config import PolicyConfig
+
+# model(x_k (B,T,A), k (B,) long, cond (B,C)) -> eps (B,T,A); ConditionalUnet1D is one.
+Denoiser = Callable[[Tensor, Tensor, Tensor], Tensor]
+
+
+def cosine_betas(n_steps: int, s: float = 0.008, max_beta: float = 0.999) -> Tensor:
+    """squaredcos_cap_v2 (Nichol & Dhariwal): alpha_bar(t) = cos((t + s)/(1 + s) * pi/2)^2."""
+
+    def alpha_bar(t: float) -> float:
+        return math.cos((t + s) / (1 + s) * math.pi / 2) ** 2
+
+    betas = [
+        min(1 - alpha_bar((i + 1) / n_steps) / alpha_bar(i / n_steps), max_beta)
+        for i in range(n_steps)
+    ]
+    return torch.tensor(betas, dtype=torch.float64)
+
+
+def log_prob(
+    x: Tensor, mean: Tensor, std: Tensor, clamp: tuple[float, float] | None = (-5.0, 2.0)
+) -> Tensor:
+    """Gaussian log density of each element, clamped per element (DPPO keeps the ratio of
+    near-deterministic steps from exploding this way). Same shape as x."""
+    var = std**2
+    lp = -((x - mean) ** 2) / (2 * var) - torch.log(std) - 0.5 * math.log(2 * math.pi)
+    return lp if clamp is None else lp.clamp(*clamp)
+
+
+@dataclass
+class SampleResult:
+    """Output of `DDPM.sample` for B conditions x n samples each.
+
+    x0     (B, n, T, A) the final (clamped) actions, normalised units.
+    chain  (B, n, K+1, T, A) x_{K-1}..x_{-1}=x0; None unless return_chain.
+    means  (B, n, K, T, A) the mean of each denoising step's Gaussian; None unless return_chain.
+    stds   (B, n, K, T, A) its std (floored by min_std); None unless return_chain.
+    ks     (K,) the step index k of each denoising step: K-1, ..., 0.
+    """
+
+    x0: Tensor
+    ks: Tensor
+    chain: Tensor | None = None
+    means: Tensor | None = None
+    stds: Tensor | None = None
+
+
+class DDPM:
+    """Noise schedule plus the training loss and the sampler; holds no parameters."""
+
+    def __init__(
+        self,
+        n_steps: int = 20,
+        clip_sample: float = 1.0,
+        ft_steps: int = 10,
+        device: torch.device | str = "cpu",
+    ):
+        if not 1 <= ft_steps <= n_steps:
+            raise ValueError(f"ft_steps must be in [1, {n_steps}], got {ft_steps}")
+        self.n_steps, self.clip_sample, self.ft_steps = n_steps, clip_sample, ft_steps
+        betas = cosine_betas(n_steps)
+        alphas = 1.0 - betas
+        ac = torch.cumprod(alphas, dim=0)
+        ac_prev = torch.cat([torch.ones(1, dtype=ac.dtype), ac[:-1]])  # alpha_bar_{k-1}, 1 at k=0
+        # Posterior q(x_{k-1} | x_k, x0) = N(c0 * x0 + ck * x_k, var), DDPM eq. (7).
+        var = betas * (1 - ac_prev) / (1 - ac)
+        sched = {
+            "betas": betas,
+            "alphas_cumprod": ac,
+            "sqrt_ac": ac.sqrt(),
+            "sqrt_1m_ac": (1 - ac).sqrt(),
+            "coef_x0": ac_prev.sqrt() * betas / (1 - ac),
+            "coef_xk": alphas.sqrt() * (1 - ac_prev) / (1 - ac),
+            "post_std": var.clamp(min=1e-20).sqrt(),
+        }
+        self._sched = {name: t.float().to(device) for name, t in sched.items()}
+
+    @classmethod
+    def from_config(cls, cfg: PolicyConfig, device: torch.device | str = "cpu") -> DDPM:
+        return cls(cfg.denoise_steps, cfg.clip_sample, cfg.ft_steps, device)
+
+    def to(self, device: torch.device | str) -> DDPM:
+        self._sched = {name: t.to(device) for name, t in self._sched.items()}
+        return self
+
+    def __getattr__(self, name: str) -> Tensor:  # ddpm.betas, ddpm.alphas_cumprod, ...
+        sched = self.__dict__.get("_sched", {})
+        if name in sched:
+            return sched[name]
+        raise AttributeError(name)
+
+    def _at(self, name: str, k: Tensor, like: Tensor) -> Tensor:
+        """Schedule entry for each row's k, shaped to broadcast against `like` (B, ...)."""
+        v = self._sched[name].to(like.device)[k]
+        return v.view(-1, *([1] * (like.dim() - 1)))
+
+    def _steps(self, k: Tensor | int, batch: int, device: torch.device) -> Tensor:
+        k = torch.as_tensor(k, device=device, dtype=torch.long)
+        return k.expand(batch) if k.dim() == 0 else k
+
+    # ------------------------------------------------------------------ training
+    def add_noise(self, x0: Tensor, noise: Tensor, k: Tensor | int) -> Tensor:
+        """Forward process q(x_k | x0) = N(sqrt(abar_k) x0, (1 - abar_k) I)."""
+        k = self._steps(k, x0.shape[0], x0.device)
+        return self._at("sqrt_ac", k, x0) * x0 + self._at("sqrt_1m_ac", k, x0) * noise
+
+    def training_loss(
+        self,
+        model: Denoiser,
+        x0: Tensor,
+        cond: Tensor,
+        n_noise: int = 1,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """MSE between true and predicted noise, k ~ U{0..K-1}.
+
+        x0 (B, T, A) normalised actions, cond (B, C). With n_noise > 1 every (x0, cond)
+        pair gets n_noise independent (k, eps) draws, so the encoder that made `cond`
+        runs once for all of them.
+        """
+        if n_noise > 1:
+            x0 = x0.repeat_interleave(n_noise, dim=0)
+            cond = cond.repeat_interleave(n_noise, dim=0)
+        B = x0.shape[0]
+        k = torch.randint(0, self.n_steps, (B,), device=x0.device, generator=generator)
+        noise = torch.randn(x0.shape, device=x0.device, dtype=x0.dtype, generator=generator)
+        return F.mse_loss(model(self.add_noise(x0, noise, k), k, cond), noise)
+
+    # ------------------------------------------------------------------ one reverse step
+    def step_mean_std(
+        self,
+        model: Denoiser,
+        x_k: Tensor,
+        k: Tensor | int,
+        cond: Tensor,
+        min_std: float | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Mean and std of p(x_{k-1} | x_k): mean from the clamped x0 prediction, std the
+        posterior std raised to at least `min_std` (DPPO's floor; give it in normalised
+        units, i.e. raw floor / action_scale). Both shaped like x_k; differentiable."""
+        k = self._steps(k, x_k.shape[0], x_k.device)
+        eps = model(x_k, k, cond)
+        x0 = (x_k - self._at("sqrt_1m_ac", k, x_k) * eps) / self._at("sqrt_ac", k, x_k)
+        x0 = x0.clamp(-self.clip_sample, self.clip_sample)
+        mean = self._at("coef_x0", k, x_k) * x0 + self._at("coef_xk", k, x_k) * x_k
+        std = self._at("post_std", k, x_k).expand_as(x_k)
+        if min_std is not None:
+            std = std.clamp(min=min_std)
+        return mean, std
+
+    # ------------------------------------------------------------------ sampling
+    @torch.no_grad()
+    def sample(
+        self,
+        model: Denoiser,
+        cond: Tensor,
+        n_samples: int = 1,
+        *,
+        shape: tuple[int, int] | None = None,
+        generator: torch.Generator | None = None,
+        return_chain: bool = False,
+        min_std: float | None = None,
+        deterministic: bool = False,
+        ft_model: Denoiser | None = None,
+        ft_cond: Tensor | None = None,
+    ) -> SampleResult:
+        """Draw n_samples action sequences for each of the B conditions cond (B, C).
+
+        shape: (T, A); taken from model.horizon / model.action_dim when omitted.
+        min_std None: plain DDPM (no noise added at the final step k = 0).
+        min_std float: every step, k = 0 included, samples N(mean, max(std, min_std)),
+            as DPPO does during fine-tuning, so every step has a finite log-probability.
+        deterministic: add no noise at all (x_{k-1} = mean); stds still report the floor.
+        ft_model: if given, runs the last ft_steps steps (k < ft_steps) while `model` (the
+            frozen copy) runs k >= ft_steps; ft_cond is its condition (defaults to cond).
+        generator: a torch.Generator on cond's device makes the draw reproducible.
+        """
+        if shape is None:
+            shape = (model.horizon, model.action_dim)  # type: ignore[attr-defined]
+        B, dev = cond.shape[0], cond.device
+        cond = cond.repeat_interleave(n_samples, dim=0)
+        if ft_model is not None:
+            ft_cond = cond if ft_cond is None else ft_cond.repeat_interleave(n_samples, dim=0)
+        Bn = B * n_samples
+
+        x = torch.randn((Bn, *shape), device=dev, generator=generator)
+        ks = torch.arange(self.n_steps - 1, -1, -1, device=dev)
+        chain, means, stds = [x], [], []
+        for k in ks.tolist():
+            use_ft = ft_model is not None and k < self.ft_steps
+            mean, std = self.step_mean_std(
+                ft_model if use_ft else model, x, k, ft_cond if use_ft else cond, min_std
+            )
+            if deterministic or (k == 0 and min_std is None):
+                x = mean
+            else:
+                x = mean + std * torch.randn(x.shape, device=dev, generator=generator)
+            if k == 0:  # the action itself stays in the clamp box
+                x = x.clamp(-self.clip_sample, self.clip_sample)
+            chain.append(x)
+            means.append(mean)
+            stds.append(std)
+
+        def per_sample(t: Tensor) -> Tensor:
+            return t.view(B, n_samples, *t.shape[1:])
+
+        result = SampleResult(x0=per_sample(x), ks=ks)
+        if return_chain:
+            result.chain = per_sample(torch.stack(chain, dim=1))
+            result.means = per_sample(torch.stack(means, dim=1))
+            result.stds = per_sample(torch.stack(stds, dim=1))
+        return result

@@ -1,0 +1,119 @@
+"""Incremental Gaussian-process belief with fixed hyperparameters.
+
+Zero prior mean, Matern nu=3/2 kernel. Measurements enter by a block extension of the
+Cholesky factor, so an update costs O(n^2 m + n m G) and the belief is never refit from
+scratch. The grid posterior is kept up to date alongside, because every planner and the
+metric read it after every move.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import solve_triangular
+
+SQRT3 = np.sqrt(3.0)
+
+
+def matern32(a: np.ndarray, b: np.ndarray, length_scale: float, prior_var: float = 1.0):
+    """Matern 3/2 covariance between point sets a (n,2) and b (m,2)."""
+    d = a[:, None, :] - b[None, :, :]
+    r = SQRT3 * np.sqrt(np.einsum("ijk,ijk->ij", d, d)) / length_scale
+    return prior_var * (1.0 + r) * np.exp(-r)
+
+
+class GP:
+    """GP posterior on a fixed evaluation grid plus arbitrary query points."""
+
+    def __init__(self, grid: np.ndarray, length_scale: float, noise_var: float,
+                 prior_var: float = 1.0):
+        self.grid = np.asarray(grid, dtype=float)
+        self.length_scale = float(length_scale)
+        self.noise_var = float(noise_var)
+        self.prior_var = float(prior_var)
+        g = len(self.grid)
+        self.X = np.zeros((0, 2))
+        self.y = np.zeros(0)
+        self.L = np.zeros((0, 0))  # chol(K(X,X) + noise I)
+        self.w = np.zeros(0)  # L^-1 y
+        self.Vg = np.zeros((0, g))  # L^-1 K(X, grid)
+        self.grid_mean = np.zeros(g)
+        self.grid_var = np.full(g, self.prior_var)
+
+    def kernel(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return matern32(a, b, self.length_scale, self.prior_var)
+
+    @property
+    def n(self) -> int:
+        return len(self.y)
+
+    def copy(self) -> GP:
+        new = GP.__new__(GP)
+        new.__dict__.update({k: (v.copy() if isinstance(v, np.ndarray) else v)
+                             for k, v in self.__dict__.items()})
+        new.grid = self.grid  # shared, never written
+        return new
+
+    def add(self, points: np.ndarray, values: np.ndarray) -> None:
+        """Condition on measurements (m,2) with values (m,), in place."""
+        Z = np.asarray(points, dtype=float).reshape(-1, 2)
+        yz = np.asarray(values, dtype=float).reshape(-1)
+        if len(Z) != len(yz):
+            raise ValueError(f"{len(Z)} points but {len(yz)} values")
+        if len(Z) == 0:
+            return
+        if not (np.isfinite(Z).all() and np.isfinite(yz).all()):
+            raise ValueError("measurement points and values must be finite")
+        Kzz = self.kernel(Z, Z) + self.noise_var * np.eye(len(Z))
+        if self.n:
+            A = solve_triangular(self.L, self.kernel(self.X, Z), lower=True)  # (n,m)
+            S = Kzz - A.T @ A
+            r = yz - A.T @ self.w
+            Kzg = self.kernel(Z, self.grid) - A.T @ self.Vg
+        else:
+            A = np.zeros((0, len(Z)))
+            S, r, Kzg = Kzz, yz, self.kernel(Z, self.grid)
+        L22 = np.linalg.cholesky(S)
+        w2 = solve_triangular(L22, r, lower=True)
+        V2 = solve_triangular(L22, Kzg, lower=True)
+        n, m = self.n, len(Z)
+        L = np.zeros((n + m, n + m))
+        L[:n, :n] = self.L
+        L[n:, :n] = A.T
+        L[n:, n:] = L22
+        self.L = L
+        self.X = np.vstack([self.X, Z])
+        self.y = np.concatenate([self.y, yz])
+        self.w = np.concatenate([self.w, w2])
+        self.Vg = np.vstack([self.Vg, V2])
+        self.grid_mean = self.grid_mean + V2.T @ w2
+        self.grid_var = self.grid_var - np.einsum("ij,ij->j", V2, V2)
+
+    def cross(self, points: np.ndarray) -> np.ndarray:
+        """L^-1 K(X, points): the building block of every posterior at points."""
+        if self.n == 0:
+            return np.zeros((0, len(points)))
+        return solve_triangular(self.L, self.kernel(self.X, points), lower=True)
+
+    def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and variance at points (m,2)."""
+        P = np.asarray(points, dtype=float).reshape(-1, 2)
+        V = self.cross(P)
+        mean = V.T @ self.w
+        var = self.prior_var - np.einsum("ij,ij->j", V, V)
+        return mean, np.maximum(var, 0.0)
+
+    def grid_std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(self.grid_var, 0.0))
+
+
+def dense_posterior(X, y, P, length_scale, noise_var, prior_var=1.0):
+    """Posterior mean and variance at P from a fresh dense solve (the naive way)."""
+    X = np.asarray(X, dtype=float).reshape(-1, 2)
+    if len(X) == 0:
+        return np.zeros(len(P)), np.full(len(P), prior_var)
+    K = matern32(X, X, length_scale, prior_var) + noise_var * np.eye(len(X))
+    Ks = matern32(X, P, length_scale, prior_var)
+    sol = np.linalg.solve(K, np.column_stack([np.asarray(y, float), Ks]))
+    mean = Ks.T @ sol[:, 0]
+    var = prior_var - np.einsum("ij,ij->j", Ks, sol[:, 1:])
+    return mean, np.maximum(var, 0.0)

@@ -1,0 +1,100 @@
+"""High-interest area, covariance trace, and the planners' hot path: the predicted trace
+after hypothetical (virtual) measurements along each of C candidate paths.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from belief_service.gp import GP, dense_posterior
+
+VirtualValue = Literal["zero", "mean"]
+_PAD_NOISE = 1e12  # padded candidate points get this noise: they carry no information
+
+
+def high_interest(mean: np.ndarray, var: np.ndarray, mu_th: float, beta: float) -> np.ndarray:
+    """Grid points with mu + beta * sigma >= mu_th (sigma: the standard deviation)."""
+    return mean + beta * np.sqrt(np.maximum(var, 0.0)) >= mu_th
+
+
+def covariance_trace(gp: GP, mu_th: float, beta: float) -> float:
+    """Sum of posterior variances over the current high-interest area."""
+    mask = high_interest(gp.grid_mean, gp.grid_var, mu_th, beta)
+    return float(gp.grid_var[mask].sum())
+
+
+def virtual_values(gp: GP, points: np.ndarray, mode: VirtualValue) -> np.ndarray:
+    """The values virtual measurements take: 0 (the paper's code) or the posterior mean."""
+    if mode == "zero":
+        return np.zeros(len(points))
+    if mode == "mean":
+        return gp.predict(points)[0]
+    raise ValueError(f"unknown virtual value mode {mode!r} (use 'zero' or 'mean')")
+
+
+def with_virtual(gp: GP, points: np.ndarray, mode: VirtualValue) -> GP:
+    """A copy of gp conditioned on virtual measurements at points (e.g. peers' plans)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if len(points) == 0:
+        return gp
+    out = gp.copy()
+    out.add(points, virtual_values(gp, points, mode))
+    return out
+
+
+def predicted_traces(gp: GP, candidates: np.ndarray, mu_th: float, beta: float,
+                     mode: VirtualValue, mask: np.ndarray | None = None) -> np.ndarray:
+    """Predicted covariance trace after measuring along each candidate, vectorised.
+
+    candidates: (C, m, 2) virtual measurement points; mask (C, m) marks real ones (padding
+    lets candidates of different lengths share one batch). The high-interest area is
+    re-predicted from the virtual values, as the reference does.
+    """
+    cand = np.asarray(candidates, dtype=float)
+    C, m, _ = cand.shape
+    if mask is None:
+        mask = np.ones((C, m), dtype=bool)
+    # Candidates share tree prefixes: work on the unique points once.
+    flat = cand.reshape(-1, 2)
+    uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+    inverse = inverse.reshape(C, m)
+    Vu = gp.cross(uniq)  # (n, U)
+    Kug = gp.kernel(uniq, gp.grid) - Vu.T @ gp.Vg  # posterior cross-covariance (U, G)
+    Kuu = gp.kernel(uniq, uniq) - Vu.T @ Vu
+    mu_u = Vu.T @ gp.w
+
+    S = Kuu[inverse[:, :, None], inverse[:, None, :]]  # (C, m, m)
+    noise = np.where(mask, gp.noise_var, _PAD_NOISE)
+    S = S + noise[:, :, None] * np.eye(m)[None]
+    Linv = np.linalg.inv(np.linalg.cholesky(S))  # (C, m, m), m is small
+    A = Linv @ Kug[inverse]  # (C, m, G)
+    var = gp.grid_var[None, :] - np.einsum("cmg,cmg->cg", A, A)
+    if mode == "zero":
+        resid = np.where(mask, -mu_u[inverse], 0.0)  # value 0 minus current mean
+        mean = gp.grid_mean[None, :] + np.einsum("cmg,cm->cg", A,
+                                                 np.einsum("cij,cj->ci", Linv, resid))
+    elif mode == "mean":
+        mean = np.broadcast_to(gp.grid_mean, var.shape)
+    else:
+        raise ValueError(f"unknown virtual value mode {mode!r}")
+    interest = high_interest(mean, var, mu_th, beta)
+    return np.where(interest, np.maximum(var, 0.0), 0.0).sum(axis=1)
+
+
+def predicted_trace_naive(X, y, candidate: np.ndarray, grid: np.ndarray, length_scale: float,
+                          noise_var: float, mu_th: float, beta: float,
+                          mode: VirtualValue) -> float:
+    """One candidate scored by a fresh GP fit on everything (the paper code's way)."""
+    X = np.asarray(X, dtype=float).reshape(-1, 2)
+    y = np.asarray(y, dtype=float).reshape(-1)
+    cand = np.asarray(candidate, dtype=float).reshape(-1, 2)
+    if mode == "zero":
+        yv = np.zeros(len(cand))
+    else:
+        yv = dense_posterior(X, y, cand, length_scale, noise_var)[0]
+    mean, var = dense_posterior(np.vstack([X, cand]), np.concatenate([y, yv]), grid,
+                                length_scale, noise_var)
+    mask = high_interest(mean, var, mu_th, beta)
+    return float(var[mask].sum())

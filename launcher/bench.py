@@ -1,0 +1,142 @@
+"""`aid bench`: planners x team sizes x seeds, in-process, on spawned workers.
+
+Each worker process sets torch and BLAS threads to 1 before numpy loads, so a bench
+episode measures one thread, as DESIGN.md asks; `bench.json` says so.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+
+
+def single_thread_env() -> None:
+    """Pin BLAS/OpenMP to one thread; must run before numpy is first imported."""
+    for v in THREAD_VARS:
+        os.environ[v] = "1"
+
+
+def _worker_init() -> None:
+    single_thread_env()
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        torch.set_num_interop_threads(1)
+    except Exception:  # torch absent or interop threads already fixed: nothing to pin
+        pass
+
+
+def run_one(spec: str, agents: int, seed: int, scenario: dict) -> dict:
+    """One bench episode (runs inside a worker)."""
+    from agent_node.planners import make_planner
+    from belief_service.episode import run_episode
+    from belief_service.scenario import Scenario
+
+    sc = Scenario(**{**scenario, "agents": agents})
+    planners = [make_planner(spec) for _ in range(agents)]
+    return run_episode(sc, seed, planners, planner_name=spec).record
+
+
+def git_revision() -> str:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root,
+                             capture_output=True, text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True, timeout=5).stdout
+        return (rev or "unknown") + ("-dirty" if dirty.strip() else "")
+    except Exception:
+        return "unknown"
+
+
+def machine() -> dict:
+    return {"platform": platform.platform(), "processor": platform.processor(),
+            "cpus": os.cpu_count(), "python": sys.version.split()[0]}
+
+
+def run_jobs(jobs: list[tuple[str, int, int]], scenario: dict, workers: int, progress=None):
+    """Run (spec, agents, seed) jobs on spawned single-thread workers; yields records."""
+    single_thread_env()
+    ctx = get_context("spawn")
+    # Longest first (more agents) so the pool ends together.
+    order = sorted(jobs, key=lambda j: -j[1])
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                             initializer=_worker_init) as pool:
+        futures = [pool.submit(run_one, s, a, seed, scenario) for s, a, seed in order]
+        for f in as_completed(futures):
+            rec = f.result()
+            if progress is not None:
+                progress()
+            yield rec
+
+
+def summarize(records: list[dict], baseline: str | None = None, n_boot: int = 10000) -> dict:
+    """Table-1 summary per (planner, agents), and paired differences against a baseline."""
+    import numpy as np
+
+    groups: dict[tuple[str, int], list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["planner"], r["agents"]), []).append(r)
+    rows = []
+    for (spec, n), recs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        tr = np.array([r["final_trace"] for r in recs])
+        wt = np.array([r["wall_time_s"] for r in recs])
+        dec = np.array([d["seconds"] for r in recs for d in r["decisions"]])
+        parts: dict[str, list[float]] = {}
+        for r in recs:
+            for d in r["decisions"]:
+                for k, v in d["timings"].items():
+                    parts.setdefault(k, []).append(v)
+        row = {"planner": spec, "agents": n, "episodes": len(recs),
+               "trace_mean": float(tr.mean()), "trace_std": float(tr.std()),
+               "time_mean_s": float(wt.mean()), "time_std_s": float(wt.std()),
+               "decision_ms_p50": float(np.percentile(dec, 50) * 1e3),
+               "decision_ms_p95": float(np.percentile(dec, 95) * 1e3),
+               "decision_ms_parts": {k: float(np.mean(v) * 1e3) for k, v in parts.items()}}
+        if baseline is not None and (baseline, n) in groups and spec != baseline:
+            row["vs_baseline"] = paired(groups[(baseline, n)], recs, n_boot)
+        rows.append(row)
+    return {"baseline": baseline, "rows": rows}
+
+
+def paired(base: list[dict], other: list[dict], n_boot: int) -> dict:
+    """Per-seed differences (other - base) with a bootstrap 95% CI of the mean."""
+    import numpy as np
+
+    b = {r["seed"]: r for r in base}
+    seeds = sorted(s for s in (r["seed"] for r in other) if s in b)
+    o = {r["seed"]: r for r in other}
+    dt = np.array([o[s]["final_trace"] - b[s]["final_trace"] for s in seeds])
+    ratio = np.array([o[s]["wall_time_s"] / b[s]["wall_time_s"] for s in seeds])
+    if len(seeds) == 0:
+        return {"seeds": 0}
+    rng = np.random.default_rng(0)
+    boots = dt[rng.integers(0, len(dt), size=(n_boot, len(dt)))].mean(axis=1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return {"seeds": len(seeds), "trace_diff_mean": float(dt.mean()),
+            "trace_diff_ci95": [float(lo), float(hi)],
+            "wins": int((dt < 0).sum()), "time_ratio_mean": float(ratio.mean())}
+
+
+def write_outputs(out: Path, records: list[dict], summary: dict, command: list[str],
+                  workers: int) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "records.jsonl", "w") as f:
+        for r in sorted(records, key=lambda r: (r["planner"], r["agents"], r["seed"])):
+            f.write(json.dumps(r) + "\n")
+    meta = {"command": command, "git_revision": git_revision(),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "threads": {"per_worker": 1, "vars": list(THREAD_VARS), "torch": 1},
+            "workers": workers, "machine": machine(), "summary": summary}
+    (out / "bench.json").write_text(json.dumps(meta, indent=2))

@@ -1,0 +1,92 @@
+"""CLI plumbing shared by every command: scenario flags, list parsing, clear errors."""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from typing import Optional
+
+import typer
+from pydantic import ValidationError
+
+from belief_service.scenario import Scenario, parse_seeds
+
+# Every Scenario field except `agents` (commands take their own team-size flag).
+SCENARIO_FLAGS = [f for f in Scenario.model_fields if f != "agents"]
+
+
+def flag(field: str) -> str:
+    return "--" + field.replace("_", "-")
+
+
+def bad(param: str, message: str) -> typer.BadParameter:
+    return typer.BadParameter(message, param_hint=f"'{param}'")
+
+
+def with_scenario_options(func):
+    """Add one --flag per Scenario field to a command (one place, every command)."""
+    sig = inspect.signature(func)
+    params = [p for p in sig.parameters.values() if p.name != "scenario_overrides"]
+    for name in SCENARIO_FLAGS:
+        info = Scenario.model_fields[name]
+        params.append(inspect.Parameter(
+            name, inspect.Parameter.KEYWORD_ONLY,
+            default=typer.Option(None, flag(name), help=f"{info.description} "
+                                 f"[default: {info.default}]", rich_help_panel="Scenario"),
+            annotation=Optional[type(info.default)],  # noqa: UP045 (typer needs Optional)
+        ))
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        overrides = {k: kwargs.pop(k) for k in SCENARIO_FLAGS if kwargs.get(k) is not None}
+        for k in SCENARIO_FLAGS:
+            kwargs.pop(k, None)
+        return func(*args, scenario_overrides=overrides, **kwargs)
+
+    wrapper.__signature__ = sig.replace(parameters=params)
+    return wrapper
+
+
+def make_scenario(overrides: dict, agents: int = 3) -> Scenario:
+    """Build the Scenario, turning a validation error into one naming the flag."""
+    try:
+        return Scenario(agents=agents, **overrides)
+    except ValidationError as e:
+        err = e.errors()[0]
+        field = str(err["loc"][0]) if err["loc"] else "agents"
+        name = "--agents" if field == "agents" else flag(field)
+        raise bad(name, err["msg"]) from None
+
+
+def seeds_option(text: str, param: str = "--seeds") -> list[int]:
+    try:
+        return parse_seeds(text)
+    except ValueError as e:
+        raise bad(param, str(e)) from None
+
+
+def int_list(text: str, param: str, minimum: int = 1) -> list[int]:
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise bad(param, f"{text!r} is not a comma-separated list of integers") from None
+    if not values:
+        raise bad(param, "empty list")
+    for v in values:
+        if v < minimum:
+            raise bad(param, f"{v} is below the minimum {minimum}")
+    return values
+
+
+def planner_list(text: str, param: str = "--planners") -> list[str]:
+    from agent_node.planners import parse_spec
+
+    specs = [s.strip() for s in text.split(",") if s.strip()]
+    if not specs:
+        raise bad(param, "empty planner list")
+    for s in specs:
+        try:
+            parse_spec(s)
+        except ValueError as e:
+            raise bad(param, str(e)) from None
+    return specs

@@ -1,0 +1,58 @@
+"""Printing bench summaries as Table-1-style tables."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.table import Table
+
+
+def print_summary(summary: dict, console: Console | None = None) -> None:
+    console = console or Console()
+    table = Table(title="final covariance trace (lower is better) and time per episode")
+    for col in ("planner", "agents", "episodes", "trace", "time (s)", "decision p50/p95 (ms)"):
+        table.add_column(col)
+    base = summary.get("baseline")
+    if base:
+        table.add_column(f"trace - {base} [95% CI]")
+        table.add_column("time ratio")
+    for r in summary["rows"]:
+        cells = [r["planner"], str(r["agents"]), str(r["episodes"]),
+                 f"{r['trace_mean']:.1f} +- {r['trace_std']:.1f}",
+                 f"{r['time_mean_s']:.3f} +- {r['time_std_s']:.3f}",
+                 f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f}"]
+        if base:
+            v = r.get("vs_baseline")
+            if v and v.get("seeds"):
+                lo, hi = v["trace_diff_ci95"]
+                cells += [f"{v['trace_diff_mean']:+.1f} [{lo:+.1f}, {hi:+.1f}]",
+                          f"{v['time_ratio_mean']:.2f}x"]
+            else:
+                cells += ["", ""]
+        table.add_row(*cells)
+    console.print(table)
+
+
+def markdown_table(summary: dict) -> str:
+    """The same table as Markdown, for docs/BENCHMARKS.md."""
+    base = summary.get("baseline")
+    head = "| planner | agents | episodes | trace | time (s) | decision p50 / p95 (ms) |"
+    sep = "|---|---|---|---|---|---|"
+    if base:
+        head += f" trace - {base} [95% CI] | time ratio |"
+        sep += "---|---|"
+    lines = [head, sep]
+    for r in summary["rows"]:
+        line = (f"| {r['planner']} | {r['agents']} | {r['episodes']} | "
+                f"{r['trace_mean']:.1f} +- {r['trace_std']:.1f} | "
+                f"{r['time_mean_s']:.3f} +- {r['time_std_s']:.3f} | "
+                f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f} |")
+        if base:
+            v = r.get("vs_baseline")
+            if v and v.get("seeds"):
+                lo, hi = v["trace_diff_ci95"]
+                line += (f" {v['trace_diff_mean']:+.1f} [{lo:+.1f}, {hi:+.1f}] |"
+                         f" {v['time_ratio_mean']:.2f}x |")
+            else:
+                line += " | |"
+        lines.append(line)
+    return "\n".join(lines)
