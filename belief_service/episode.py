@@ -17,7 +17,7 @@ import numpy as np
 
 from agent_node.intent import Intent
 from agent_node.planners.base import Observation, Plan, Planner, measurement_points, points_at
-from belief_service.field import Environment
+from belief_service.field import Environment, grid_points
 from belief_service.gp import GP
 from belief_service.metric import covariance_trace
 from belief_service.scenario import Scenario
@@ -49,9 +49,9 @@ def remaining_waypoints(pts: np.ndarray, cum: np.ndarray, walked: float) -> np.n
     return pts[1:][cum[1:] > walked + EPS]
 
 
-def new_belief(env: Environment) -> GP:
-    sc = env.scenario
-    return GP(env.grid, sc.length_scale, sc.noise_var)
+def new_belief(scenario: Scenario) -> GP:
+    """An empty belief on the scenario's evaluation grid."""
+    return GP(grid_points(scenario.grid), scenario.length_scale, scenario.noise_var)
 
 
 def execute_plan(scenario: Scenario, measure: Callable[[np.ndarray], np.ndarray],
@@ -93,7 +93,7 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
         raise ValueError(f"{n} planners for a scenario of {scenario.agents} agents")
     t_start = time.perf_counter()
     env = Environment.make(scenario, seed)
-    belief = new_belief(env)
+    belief = new_belief(scenario)
     agents = [AgentState(env.start.copy(), path=[env.start.tolist()]) for _ in range(n)]
     intents: dict[int, Intent] = {}
     for i, p in enumerate(planners):
