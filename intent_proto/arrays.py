@@ -56,6 +56,8 @@ def float_array(value: Any, shape: tuple[int | None, ...], unit_square: bool = F
     if a.dtype.kind not in "iuf":
         raise ValueError(f"expected a numeric array, got dtype {a.dtype.str!r}")
     a = np.array(a, dtype=np.float64)
+    if a.shape == (0,) and len(shape) == 2:  # [] is an empty list of points
+        a = a.reshape(0, shape[1])
     if a.ndim != len(shape) or any(n not in (None, m) for n, m in zip(shape, a.shape, strict=True)):
         wanted = "(" + ", ".join("k" if n is None else str(n) for n in shape) + ")"
         raise ValueError(f"expected shape {wanted}, got {a.shape}")
@@ -71,7 +73,8 @@ def covariance(value: Any) -> np.ndarray:
     c = float_array(value, (2, 2))
     if not np.allclose(c, c.T, rtol=0.0, atol=SYMMETRY_RTOL * np.abs(c).max()):
         raise ValueError("covariance is not symmetric")
-    if np.linalg.eigvalsh(c).min() <= 0.0:
+    # A symmetric 2x2 matrix is positive definite iff its leading minors are positive.
+    if not (c[0, 0] > 0.0 and c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0] > 0.0):
         raise ValueError("covariance is not positive definite")
     return c
 

@@ -33,7 +33,7 @@ def with_scenario_options(func):
             name, inspect.Parameter.KEYWORD_ONLY,
             default=typer.Option(None, flag(name), help=f"{info.description} "
                                  f"[default: {info.default}]", rich_help_panel="Scenario"),
-            annotation=Optional[type(info.default)],  # noqa: UP045 (typer needs Optional)
+            annotation=Optional[type(info.default)],
         ))
 
     @functools.wraps(func)

@@ -7,7 +7,7 @@ from rich.table import Table
 
 
 def print_summary(summary: dict, console: Console | None = None) -> None:
-    console = console or Console()
+    console = console or Console(width=160)
     table = Table(title="final covariance trace (lower is better) and time per episode")
     for col in ("planner", "agents", "episodes", "trace", "time (s)", "decision p50/p95 (ms)"):
         table.add_column(col)

@@ -195,7 +195,9 @@ def _check_tensors(found: dict[str, Tensor], expected: dict[str, Tensor]) -> Non
             )
 
 
-def load_checkpoint(directory: str | os.PathLike, device: str | torch.device = "cpu") -> LoadedPolicy:
+def load_checkpoint(
+    directory: str | os.PathLike, device: str | torch.device = "cpu"
+) -> LoadedPolicy:
     """Rebuild the modules from config.json and fill them from model.safetensors (eval mode).
 
     Raises CheckpointError for a missing directory or file, bad JSON, an unknown schema,
@@ -221,7 +223,7 @@ def load_checkpoint(directory: str | os.PathLike, device: str | torch.device = "
             )
     try:
         found = load_file(directory / WEIGHTS_FILE, device="cpu")
-    except (SafetensorError, OSError, ValueError) as e:
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"cannot read {directory / WEIGHTS_FILE}: {e}") from e
 
     modules: dict[str, nn.Module] = {

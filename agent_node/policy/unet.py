@@ -144,7 +144,9 @@ class ConditionalUnet1D(nn.Module):
             )
         B = x.shape[0]
         if cond.shape != (B, self.cond_dim):
-            raise ValueError(f"expected cond of shape ({B}, {self.cond_dim}), got {tuple(cond.shape)}")
+            raise ValueError(
+                f"expected cond of shape ({B}, {self.cond_dim}), got {tuple(cond.shape)}"
+            )
         k = torch.as_tensor(k, device=x.device)
         k = k.expand(B) if k.dim() == 0 else k
         if k.shape != (B,):

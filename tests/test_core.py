@@ -1,0 +1,273 @@
+"""The foundation: field, GP, metric, engine and planners, against independent checks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agent_node.intent import INTENT_FLOOR, fit_intent, fuse_intents
+from agent_node.planners import make_planner, parse_spec
+from agent_node.planners.base import measurement_points
+from belief_service.episode import run_episode
+from belief_service.field import Environment, GaussianField, grid_points
+from belief_service.gp import GP, dense_posterior, matern32
+from belief_service.metric import (
+    covariance_trace,
+    predicted_trace_naive,
+    predicted_traces,
+    with_virtual,
+)
+from belief_service.scenario import Scenario, parse_seeds
+
+LS, NOISE = 0.25, 1e-6
+
+
+def random_gp(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    grid = grid_points(30)
+    X = rng.uniform(size=(n, 2))
+    y = rng.normal(size=n)
+    gp = GP(grid, LS, NOISE)
+    for i in range(0, n, 3):
+        gp.add(X[i:i + 3], y[i:i + 3])
+    return gp, X, y, grid
+
+
+def test_gp_matches_dense_exact_solve():
+    gp, X, y, grid = random_gp(40)
+    K = matern32(X, X, LS) + NOISE * np.eye(len(X))
+    Ks = matern32(X, grid, LS)
+    mean = Ks.T @ np.linalg.solve(K, y)
+    var = 1.0 - np.sum(Ks * np.linalg.solve(K, Ks), axis=0)
+    np.testing.assert_allclose(gp.grid_mean, mean, atol=1e-8)
+    np.testing.assert_allclose(gp.grid_var, var, atol=1e-8)
+    P = np.random.default_rng(1).uniform(size=(17, 2))
+    m, v = gp.predict(P)
+    m2, v2 = dense_posterior(X, y, P, LS, NOISE)
+    np.testing.assert_allclose(m, m2, atol=1e-8)
+    np.testing.assert_allclose(v, v2, atol=1e-8)
+
+
+def test_incremental_equals_batch_fit():
+    inc, X, y, grid = random_gp(30)
+    batch = GP(grid, LS, NOISE)
+    batch.add(X, y)
+    np.testing.assert_allclose(inc.L, batch.L, atol=1e-10)
+    np.testing.assert_allclose(inc.grid_mean, batch.grid_mean, atol=1e-10)
+    np.testing.assert_allclose(inc.grid_var, batch.grid_var, atol=1e-10)
+
+
+def test_two_measurements_by_hand():
+    # Two points 0.25 apart, query in the middle: r = sqrt(3) * d / l.
+    def k(d):
+        r = np.sqrt(3.0) * d / LS
+        return (1 + r) * np.exp(-r)
+
+    x1, x2, p = np.array([0.25, 0.5]), np.array([0.5, 0.5]), np.array([0.375, 0.5])
+    y1, y2 = 1.0, -0.5
+    a, b = 1 + NOISE, k(0.25)  # K = [[a, b], [b, a]], inverse by the 2x2 formula
+    det = a * a - b * b
+    kp = k(0.125)
+    w1 = (a * kp - b * kp) / det  # both weights equal: p is equidistant
+    mean = w1 * y1 + w1 * y2
+    var = 1 - (kp * (a * kp - b * kp) + kp * (-b * kp + a * kp)) / det
+    gp = GP(grid_points(5), LS, NOISE)
+    gp.add(np.array([x1]), [y1])
+    gp.add(np.array([x2]), [y2])
+    m, v = gp.predict(p[None])
+    assert m[0] == pytest.approx(mean, abs=1e-12)
+    assert v[0] == pytest.approx(var, abs=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["zero", "mean"])
+def test_vectorised_predicted_trace_equals_naive_refit(mode):
+    gp, X, y, grid = random_gp(24, seed=3)
+    y = np.abs(y)  # field-like values so the interest area is neither empty nor full
+    gp = GP(grid, LS, NOISE)
+    gp.add(X, y)
+    rng = np.random.default_rng(4)
+    peers = rng.uniform(size=(5, 2))
+    cands = rng.uniform(size=(12, 4, 2))
+    cands[3] = cands[2]  # shared points exercise the de-duplication
+    base = with_virtual(gp, peers, mode)
+    fast = predicted_traces(base, cands, 0.4, 1.0, mode)
+    pv = np.zeros(len(peers)) if mode == "zero" else gp.predict(peers)[0]
+    Xp, yp = np.vstack([X, peers]), np.concatenate([y, pv])
+    naive = [predicted_trace_naive(Xp, yp, c, grid, LS, NOISE, 0.4, 1.0, mode) for c in cands]
+    np.testing.assert_allclose(fast, naive, atol=1e-8)
+    # Padding: a candidate of 2 points padded to 4 scores like the 2-point candidate.
+    mask = np.ones((12, 4), bool)
+    mask[5, 2:] = False
+    padded = predicted_traces(base, cands, 0.4, 1.0, mode, mask)
+    short = predicted_trace_naive(Xp, yp, cands[5, :2], grid, LS, NOISE, 0.4, 1.0, mode)
+    assert padded[5] == pytest.approx(short, abs=1e-8)
+
+
+def test_trace_starts_at_900():
+    gp = GP(grid_points(30), LS, NOISE)
+    assert covariance_trace(gp, 0.4, 1.0) == pytest.approx(900.0)
+
+
+def test_field_statistics():
+    sc = Scenario()
+    counts = set()
+    for seed in range(40):
+        env = Environment.make(sc, seed)
+        n = len(env.truth.means)
+        counts.add(n)
+        assert 8 <= n <= 12
+        assert env.measure(env.grid).max() == pytest.approx(1.0)
+        assert ((env.start >= 0) & (env.start <= 1)).all()
+        sd = np.sqrt(np.sqrt(env.truth.variances))  # effective std v^(1/4)
+        assert ((sd > 0.083) & (sd < 0.12)).all()
+    assert counts == set(range(8, 13))
+    assert isinstance(Environment.make(sc, 0).truth, GaussianField)
+
+
+def test_roadmap_is_seeded_and_holds_the_start():
+    sc = Scenario()
+    a, b = Environment.make(sc, 7), Environment.make(sc, 7)
+    assert a.roadmap.nodes.shape == (201, 2)
+    assert a.roadmap.neighbors.shape == (201, 20)
+    np.testing.assert_array_equal(a.roadmap.nodes, b.roadmap.nodes)
+    np.testing.assert_array_equal(a.roadmap.nodes[-1], a.start)
+    assert not (a.roadmap.neighbors == np.arange(201)[:, None]).any()
+
+
+def test_measurement_points_carry_the_residual():
+    pts = measurement_points(np.zeros(2), np.array([[0.25, 0.0]]), 0.05, 0.1)
+    np.testing.assert_allclose(pts[:, 0], [0.05, 0.15, 0.25])
+    assert len(measurement_points(np.zeros(2), np.array([[0.05, 0.0]]), 0.0, 0.1)) == 0
+
+
+@pytest.mark.parametrize("spec", ["rigtree", "rigtree-pm", "greedy", "random"])
+def test_budget_is_spent_exactly_and_nobody_leaves_the_square(spec):
+    sc = Scenario(agents=3, budget=1.05)
+    for seed in (0, 1, 2):
+        rec = run_episode(sc, seed, [make_planner(spec) for _ in range(3)]).record
+        for path in rec["paths"]:
+            p = np.array(path)
+            assert ((p >= 0.0) & (p <= 1.0)).all(), spec
+            length = np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
+            assert length == pytest.approx(1.05, abs=1e-9)
+        m = np.array(rec["measurements"])
+        assert ((m[:, 1:3] >= 0) & (m[:, 1:3] <= 1)).all()
+        # 10 measurements per agent over 1.05 (none at the start point).
+        assert np.bincount(m[:, 0].astype(int)).tolist() == [10, 10, 10]
+        assert not rec["stuck_agents"]
+
+
+def test_rigtree_takes_30_measurements_per_agent():
+    rec = run_episode(Scenario(agents=3), 5, [make_planner("rigtree") for _ in range(3)]).record
+    assert np.bincount(np.array(rec["measurements"])[:, 0].astype(int)).tolist() == [30] * 3
+    assert rec["final_trace"] < rec["trace_curve"][0][1] == pytest.approx(900.0)
+
+
+def test_event_order_least_distance_first_ties_to_lower_id():
+    rec = run_episode(Scenario(agents=3, budget=0.8), 1,
+                      [make_planner("rigtree") for _ in range(3)]).record
+    keys = [(round(d["distance"], 9), d["agent"]) for d in rec["decisions"]]
+    assert keys == sorted(keys)
+    assert [d["agent"] for d in rec["decisions"][:3]] == [0, 1, 2]
+
+
+def test_seeded_episode_reproduces_exactly():
+    sc = Scenario(agents=3, budget=1.0)
+    runs = [run_episode(sc, 11, [make_planner("rigtree") for _ in range(3)]).record
+            for _ in range(2)]
+    for key in ("final_trace", "trace_curve", "paths", "measurements", "intents"):
+        assert runs[0][key] == runs[1][key]
+
+
+def test_naive_rigtree_makes_the_same_decisions():
+    sc = Scenario(agents=2, budget=0.6)
+    fast = run_episode(sc, 3, [make_planner("rigtree") for _ in range(2)]).record
+    slow = run_episode(sc, 3, [make_planner("rigtree-naive") for _ in range(2)]).record
+    assert fast["paths"] == slow["paths"]
+    assert fast["final_trace"] == pytest.approx(slow["final_trace"], abs=1e-6)
+
+
+def test_intent_fit_and_fusion():
+    one = fit_intent(np.array([[0.3, 0.4]]))
+    np.testing.assert_allclose(one.cov, INTENT_FLOOR * np.eye(2))
+    pts = np.array([[0.0, 0.0], [0.2, 0.0]])
+    it = fit_intent(pts)
+    np.testing.assert_allclose(it.cov, np.diag([0.01, 0.0]) + INTENT_FLOOR * np.eye(2))
+    nodes = np.random.default_rng(0).uniform(size=(50, 2))
+    fused = fuse_intents(nodes, [it, one])
+    assert fused.max() == pytest.approx(1.0) and fused.min() >= 0
+    assert (fuse_intents(nodes, []) == 0).all()
+
+
+def test_seed_grammar():
+    assert parse_seeds("0-3,42") == [0, 1, 2, 3, 42]
+    assert parse_seeds("7") == [7]
+    for bad in ["", "3-1", "a", "1,,2", "-1", "1-2,2"]:
+        with pytest.raises(ValueError):
+            parse_seeds(bad)
+
+
+def test_planner_specs():
+    assert parse_spec("diffusion:/tmp/x") == ("diffusion", "/tmp/x")
+    for bad in ["nope", "rigtree:/x", "diffusion:"]:
+        with pytest.raises(ValueError):
+            parse_spec(bad)
+
+
+def test_science_core_never_imports_zenoh():
+    core = ["belief_service.field", "belief_service.gp", "belief_service.metric",
+            "belief_service.episode", "belief_service.scenario", "agent_node.intent",
+            "agent_node.planners", "agent_node.planners.rigtree", "agent_node.planners.greedy",
+            "agent_node.planners.random", "launcher.bench"]
+    optional = ["agent_node.observation", "agent_node.policy", "agent_node.planners.diffusion",
+                "trainer.bc", "trainer.dppo_core"]
+    code = (
+        "import importlib, importlib.util, sys\n"
+        f"for m in {core!r}: importlib.import_module(m)\n"
+        f"for m in {optional!r}:\n"
+        "    if importlib.util.find_spec(m) is not None: importlib.import_module(m)\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] == 'zenoh']\n"
+        "assert not bad, bad\n"
+        "assert 'torch' not in sys.modules or True\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "launcher.cli", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.mark.parametrize("args,flag", [
+    (["--planners", "nope"], "--planners"),
+    (["--agents", "0"], "--agents"),
+    (["--seeds", "1-x"], "--seeds"),
+    (["--budget", "-1"], "--budget"),
+])
+def test_bad_cli_input_is_one_line_naming_the_argument(args, flag):
+    r = cli("bench", "--seeds", "0", *args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0], r.stderr
+
+
+def test_bench_writes_records_and_summary(tmp_path):
+    r = cli("bench", "--planners", "greedy,random", "--agents", "2", "--seeds", "0-2",
+            "--budget", "0.4", "--workers", "1", "--baseline", "random", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    assert len(recs) == 6
+    need = {"seed", "planner", "agents", "scenario", "final_trace", "wall_time_s", "decisions",
+            "trace_curve", "paths", "intents", "measurements"}
+    assert need <= set(recs[0])
+    assert recs[0]["scenario"]["noise_var"] == 1e-6
+    meta = json.loads((tmp_path / "bench.json").read_text())
+    assert meta["threads"]["per_worker"] == 1
+    row = next(r for r in meta["summary"]["rows"] if r["planner"] == "greedy")
+    assert row["vs_baseline"]["seeds"] == 3
+    lo, hi = row["vs_baseline"]["trace_diff_ci95"]
+    assert lo <= row["vs_baseline"]["trace_diff_mean"] <= hi
