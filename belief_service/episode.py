@@ -123,7 +123,7 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
         if len(meas):
             belief.add(meas, values)
             measurements.extend([[i, float(x), float(y), float(v)]
-                                 for (x, y), v in zip(meas, values)])
+                                 for (x, y), v in zip(meas, values, strict=True)])
         if walked <= EPS:  # a planner that cannot move would loop forever
             stuck.append(i)
         a.done = is_done(scenario, a, walked)

@@ -271,8 +271,7 @@ def test_tiny_model_learns_toy_targets():
         opt.step()
         losses.append(loss.item())
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
-    print(first, last)
-    assert last < first / 3, (first, last)
+    assert last < first / 4, (first, last)  # seed 0: ~0.98 -> ~0.07
 
 
 # ---------------------------------------------------------------------------- checkpoints

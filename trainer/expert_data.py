@@ -1,0 +1,207 @@
+"""Expert demonstrations for behaviour cloning, stored compactly.
+
+Per episode the roadmap and its positional encoding are stored once; per decision only the
+per-node belief (GP mean, std, fused peer intent) in float16, the agent's state, the index
+of its previous frame, and the expert's next 8 executed deltas. Shards are plain .npz
+(never pickled) named by their seeds, so a collection resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agent_node.intent import fuse_intents
+from agent_node.observation import future_deltas, laplacian_encoding
+from belief_service.episode import run_episode
+from belief_service.field import make_roadmap
+from belief_service.scenario import Scenario
+
+HORIZON = 8
+STEP = 0.1  # arc length between target waypoints
+
+
+def collect_episode(scenario: Scenario, seed: int, expert: str) -> dict[str, np.ndarray]:
+    """Run one expert episode and return its samples as arrays."""
+    from agent_node.planners import make_planner
+
+    roadmap = make_roadmap(scenario, seed)
+    rows: list[dict] = []
+    last_row: dict[int, int] = {}
+
+    def on_decision(agent: int, obs, plan) -> None:
+        mean, var = obs.belief.predict(roadmap.nodes)
+        fused = fuse_intents(roadmap.nodes, obs.peers.values())
+        rows.append({"agent": agent, "position": obs.position, "remaining": obs.remaining,
+                     "distance": obs.distance,
+                     "belief": np.column_stack([mean, np.sqrt(var), fused]),
+                     "prev": last_row.get(agent, len(rows))})
+        last_row[agent] = len(rows) - 1
+
+    planners = [make_planner(expert) for _ in range(scenario.agents)]
+    rec = run_episode(scenario, seed, planners, expert, on_decision=on_decision).record
+    actions, real = [], []
+    for r in rows:
+        path = np.array(rec["paths"][r["agent"]])
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        start = int(np.argmin(np.abs(cum - r["distance"])))
+        d, n = future_deltas(path, start, HORIZON, STEP)
+        actions.append(d)
+        real.append(n)
+    return {
+        "seed": np.array(seed),
+        "final_trace": np.array(rec["final_trace"]),
+        "nodes": roadmap.nodes.astype(np.float32),
+        "neighbors": roadmap.neighbors.astype(np.int16),
+        "pos_enc": laplacian_encoding(roadmap),
+        "agent": np.array([r["agent"] for r in rows], dtype=np.int8),
+        "position": np.array([r["position"] for r in rows], dtype=np.float32),
+        "remaining": np.array([r["remaining"] for r in rows], dtype=np.float32),
+        "belief": np.array([r["belief"] for r in rows], dtype=np.float16),
+        "prev": np.array([r["prev"] for r in rows], dtype=np.int32),
+        "actions": np.array(actions, dtype=np.float32),
+        "real": np.array(real, dtype=np.int8),
+    }
+
+
+def save_shard(out: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
+    """Concatenate episodes into one shard; per-sample arrays get an episode index."""
+    seeds = [int(e["seed"]) for e in episodes]
+    name = out / f"shard_{min(seeds):05d}_{max(seeds):05d}_{len(seeds)}.npz"
+    per_ep = ["seed", "final_trace", "nodes", "neighbors", "pos_enc"]
+    per_sample = ["agent", "position", "remaining", "belief", "prev", "actions", "real"]
+    arrays = {k: np.stack([e[k] for e in episodes]) for k in per_ep}
+    offsets = np.cumsum([0] + [len(e["agent"]) for e in episodes])
+    for k in per_sample:
+        arrays[k] = np.concatenate([e[k] for e in episodes])
+    arrays["prev"] = np.concatenate([e["prev"] + o for e, o in zip(episodes, offsets,
+                                                                     strict=False)])
+    arrays["episode"] = np.concatenate([np.full(len(e["agent"]), i, dtype=np.int32)
+                                        for i, e in enumerate(episodes)])
+    tmp = name.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.rename(name)  # atomic: a crash never leaves a half shard that looks complete
+    return name
+
+
+def done_seeds(out: Path) -> set[int]:
+    seeds: set[int] = set()
+    for f in sorted(out.glob("shard_*.npz")):
+        if f.name.endswith(".tmp.npz"):
+            continue
+        with np.load(f, allow_pickle=False) as z:
+            seeds.update(int(s) for s in z["seed"])
+    return seeds
+
+
+def write_config(out: Path, config: dict) -> None:
+    path = out / "config.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        for key in ("expert", "scenario"):
+            if old.get(key) != config.get(key):
+                raise ValueError(f"{out} holds data of another {key} "
+                                 f"({old.get(key)!r}); use a new --out")
+        config = {**old, "seeds": sorted(set(old.get("seeds", [])) | set(config["seeds"]))}
+    path.write_text(json.dumps(config, indent=2))
+
+
+@dataclass
+class ExpertData:
+    """All shards of a data directory, concatenated (episode arrays re-indexed)."""
+
+    nodes: np.ndarray  # (E, N, 2)
+    neighbors: np.ndarray  # (E, N, k)
+    pos_enc: np.ndarray  # (E, N, 32)
+    seeds: np.ndarray  # (E,)
+    episode: np.ndarray  # (S,)
+    agent: np.ndarray
+    position: np.ndarray
+    remaining: np.ndarray
+    belief: np.ndarray  # (S, N, 3) float16
+    prev: np.ndarray
+    actions: np.ndarray  # (S, 8, 2)
+    real: np.ndarray
+    config: dict
+
+    def __len__(self) -> int:
+        return len(self.agent)
+
+    @classmethod
+    def load(cls, path: Path) -> ExpertData:
+        path = Path(path)
+        files = sorted(f for f in path.glob("shard_*.npz") if not f.name.endswith(".tmp.npz"))
+        if not files:
+            raise FileNotFoundError(f"no expert data shards in {path}")
+        parts: dict[str, list] = {}
+        ep_off = s_off = 0
+        for f in files:
+            with np.load(f, allow_pickle=False) as z:
+                d = {k: z[k] for k in z.files}
+            d["episode"] = d["episode"] + ep_off
+            d["prev"] = d["prev"] + s_off
+            ep_off += len(d["seed"])
+            s_off += len(d["agent"])
+            for k, v in d.items():
+                parts.setdefault(k, []).append(v)
+        cat = {k: np.concatenate(v) for k, v in parts.items()}
+        config = json.loads((path / "config.json").read_text()) if (
+            path / "config.json").exists() else {}
+        return cls(cat["nodes"], cat["neighbors"], cat["pos_enc"], cat["seed"], cat["episode"],
+                   cat["agent"], cat["position"], cat["remaining"], cat["belief"], cat["prev"],
+                   cat["actions"], cat["real"], config)
+
+    def frames(self, idx: np.ndarray, mu_th: float) -> tuple[np.ndarray, np.ndarray]:
+        """Model inputs for samples idx: node feats (B, 2, N, 5), agent feats (B, 2, 4)."""
+        out_nodes, out_agent = [], []
+        for j in (idx, self.prev[idx]):
+            ep = self.episode[j]
+            rel = self.nodes[ep] - self.position[j][:, None, :]
+            node = np.concatenate([rel, self.belief[j].astype(np.float32)], axis=-1)
+            agent = np.column_stack([self.position[j], self.remaining[j],
+                                     np.full(len(j), mu_th, dtype=np.float32)])
+            out_nodes.append(node)
+            out_agent.append(agent)
+        return (np.stack(out_nodes, axis=1).astype(np.float32),
+                np.stack(out_agent, axis=1).astype(np.float32))
+
+
+def _collect_worker(args):
+    scenario_dict, seed, expert = args
+    return collect_episode(Scenario(**scenario_dict), seed, expert)
+
+
+def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], workers: int,
+            max_minutes: float | None = None, shard_size: int = 50, progress=None) -> dict:
+    """Collect expert episodes into shards, skipping seeds already collected."""
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from launcher.bench import _worker_init, single_thread_env
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(out, {"expert": expert, "scenario": scenario.model_dump(), "seeds": seeds,
+                       "horizon": HORIZON, "step": STEP})
+    have = done_seeds(out)
+    todo = [s for s in seeds if s not in have]
+    deadline = time.monotonic() + 60 * max_minutes if max_minutes else None
+    single_thread_env()
+    written, buffer = 0, []
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
+                             initializer=_worker_init) as pool:
+        sc = scenario.model_dump()
+        for i in range(0, len(todo), shard_size):
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            chunk = todo[i:i + shard_size]
+            buffer = list(pool.map(_collect_worker, [(sc, s, expert) for s in chunk]))
+            save_shard(out, buffer)
+            written += len(buffer)
+            if progress is not None:
+                progress(len(buffer))
+    return {"collected": written, "skipped": len(seeds) - len(todo),
+            "remaining": len(todo) - written}
