@@ -1,5 +1,5 @@
 """What the diffusion policy sees: roadmap node features, the Laplacian positional
-encoding, agent features, over two frames (t and t-1).
+encoding, agent features, over two frames (t-1 and t, oldest first as the encoder expects).
 
 Node features (5): position relative to the agent (2), GP mean, GP standard deviation,
 fused intent of the other agents. Agent features (4): position (2), remaining budget,
@@ -64,12 +64,12 @@ class ObservationBuilder:
         self.previous: Frame | None = None
 
     def __call__(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
-        """(node_feats (2, N, 5), agent_feats (2, 4)), frame t first, then t-1."""
+        """(node_feats (2, N, 5), agent_feats (2, 4)), oldest first: t-1, then t."""
         now = build_frame(obs, self.roadmap, self.mu_th)
         before = self.previous or now
         self.previous = now
-        return (np.stack([now.node_feats, before.node_feats]),
-                np.stack([now.agent_feats, before.agent_feats]))
+        return (np.stack([before.node_feats, now.node_feats]),
+                np.stack([before.agent_feats, now.agent_feats]))
 
 
 def future_deltas(path: np.ndarray, start_index: int, horizon: int = 8,

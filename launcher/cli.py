@@ -54,10 +54,12 @@ def bench(
         make_scenario(scenario_overrides, n)
     jobs = [(s, n, seed) for s in specs for n in sizes for seed in seed_list]
     records = []
-    with Progress(transient=False) as prog:
+    with Progress(disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("bench", total=len(jobs))
         for rec in run_jobs(jobs, base_sc, workers, lambda: prog.advance(task)):
             records.append(rec)
+            if not sys.stdout.isatty() and len(records) % max(1, len(jobs) // 20) == 0:
+                typer.echo(f"bench: {len(records)}/{len(jobs)} episodes", err=True)
     summary = summarize(records, baseline)
     print_summary(summary)
     if out is not None:
@@ -99,6 +101,55 @@ def collect(
                f"already present, {result['remaining']} left -> {out}")
 
 
+train_app = typer.Typer(help="Train the diffusion policy: behaviour cloning, then DPPO.",
+                        no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("bc")
+def train_bc_cmd(
+    data: Path = typer.Option(..., help="expert data directory from `aid collect`"),
+    out: Path = typer.Option(..., help="output directory (best/, last/, train_log.csv)"),
+    preset: str = typer.Option("cpu", help="model size: cpu, reference or tiny"),
+    steps: int = typer.Option(20000, min=1, help="optimizer steps"),
+    batch: int = typer.Option(256, min=1, help="observations per step"),
+    n_noise: int = typer.Option(4, min=1, help="noise draws per observation"),
+    lr: float = typer.Option(3e-4, help="peak AdamW learning rate"),
+    eval_every: int = typer.Option(1000, min=1, help="steps between evaluations"),
+    eval_seeds: str = typer.Option("100-115", help="validation seeds (100-199)"),
+    device: str = typer.Option("cpu", help="cpu or cuda"),
+    threads: int = typer.Option(2, min=1, help="torch threads"),
+    resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),
+    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+):
+    """Behaviour cloning on expert demonstrations; keeps the best validation checkpoint."""
+    import torch
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from trainer.bc import PRESETS, BCConfig, train_bc
+
+    if preset not in PRESETS:
+        raise bad("--preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise bad("--device", "CUDA is not available on this machine")
+    if not (data / "config.json").exists():
+        raise bad("--data", f"{data} holds no expert data (run `aid collect` first)")
+    seed_list = seeds_option(eval_seeds, "--eval-seeds")
+    warn_seed_range(seed_list, range(100, 200), "validation")
+    torch.set_num_threads(threads)
+    cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
+                   eval_every=eval_every, eval_seeds=seed_list, device=device,
+                   max_minutes=max_minutes)
+    cols = [TextColumn("bc"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+            TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]
+    with Progress(*cols, disable=not sys.stdout.isatty()) as prog:
+        task = prog.add_task("bc", total=steps, loss=float("nan"))
+        summary = train_bc(data, out, cfg, resume,
+                           lambda s, loss: prog.update(task, completed=s, loss=loss))
+    typer.echo(f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; best "
+               f"validation trace {summary['best_eval_trace']:.2f} -> {out}/best")
+
+
 def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:
     """Seeds outside their DESIGN.md range are allowed but said out loud."""
     outside = [s for s in seeds if s not in allowed]
@@ -107,6 +158,121 @@ def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:
                    f"{allowed.start}-{allowed.stop - 1} (e.g. {outside[0]})", err=True)
     if any(s >= 10000 for s in seeds):
         raise bad("--seeds", "seeds from 10000 up are reserved: never train or tune on them")
+
+
+@app.command()
+@with_scenario_options
+def run(
+    agents: int = typer.Option(3, min=1, help="team size"),
+    planner: str = typer.Option("rigtree", help="planner spec NAME[:CHECKPOINT_DIR]"),
+    planner_for: Optional[list[str]] = typer.Option(
+        None, "--planner-for", help="ID=SPEC: another planner for one agent (repeatable)"),
+    seed: int = typer.Option(0, min=0, help="episode seed"),
+    lockstep: bool = typer.Option(False, help="reproduce the in-process event order exactly"),
+    out: Optional[Path] = typer.Option(None, help="run directory [default: runs/run-...]"),
+    port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
+    connect: Optional[str] = typer.Option(None, help="join this router (tcp/HOST:PORT) "
+                                          "instead of starting one"),
+    team: str = typer.Option("aid", help="team name (keys aid/<team>/...)"),
+    timeout: float = typer.Option(600.0, min=1.0, help="give up after this many seconds"),
+    spawn_agents: Optional[str] = typer.Option(
+        None, help="agent ids to spawn here, e.g. 0-4 or none [default: all]; the others "
+        "are started by hand (python -m agent_node), e.g. on other machines"),
+    scenario_overrides: dict = None,
+):
+    """One episode with every agent a separate process on the zenoh bus."""
+    from launcher.run import parse_run_options, run_command
+
+    cfg = parse_run_options(scenario_overrides, agents, planner, planner_for, seed, lockstep,
+                            out, port, connect, team, timeout, spawn_agents)
+    code = run_command(cfg)
+    if code:  # sys.exit, not typer.Exit: main() drops the code typer returns for an Exit
+        sys.exit(code)
+
+
+@app.command()
+def plot(
+    record: Optional[Path] = typer.Argument(
+        None, help="run directory, bench output, or a records.jsonl/record.jsonl file"),
+    episode: Optional[int] = typer.Option(None, help="the seed of the episode to draw"),
+    at: Optional[float] = typer.Option(None, help="team distance to draw [default: the end]"),
+    out: Optional[Path] = typer.Option(None, help="output file [default: beside the record]"),
+    animate: bool = typer.Option(False, help="write a GIF of the episode over distance"),
+    planner: Optional[str] = typer.Option(None, help="pick the record of this planner"),
+    agents: Optional[int] = typer.Option(None, help="pick the record of this team size"),
+    agent: int = typer.Option(0, help="the agent whose own intent is drawn"),
+    bench_dir: Optional[Path] = typer.Option(None, "--bench",
+                                             help="draw a bench: Table 1 and trace curves"),
+):
+    """Draw an episode (the paper's Fig. 1) or a bench (Table 1 and trace curves)."""
+    from launcher.plot import PlotError, plot_bench, plot_record
+
+    if (record is None) == (bench_dir is None):
+        raise bad("RECORD", "give a RECORD to draw an episode, or --bench DIR (not both)")
+    try:
+        if bench_dir is not None:
+            path = plot_bench(bench_dir, out)
+        else:
+            path = plot_record(record, episode, at, out, animate, planner, agents, agent)
+    except PlotError as e:
+        raise bad(e.param, str(e)) from None
+    typer.echo(f"wrote {path}")
+
+
+@app.command()
+def spy(
+    keyexpr: Optional[str] = typer.Argument(
+        None, help="key expression to watch [default: aid/** or aid/<team>/**]"),
+    connect: str = typer.Option("tcp/127.0.0.1:7447", help="router endpoint"),
+    team: Optional[str] = typer.Option(None, help="only this team (--stats: default aid)"),
+    echo: bool = typer.Option(False, help="print every message"),
+    json_out: bool = typer.Option(False, "--json", help="JSON lines: a summary every "
+                                  "--interval (with --echo: every message)"),
+    duration: Optional[float] = typer.Option(None, help="stop after this many seconds"),
+    interval: float = typer.Option(1.0, help="seconds between summaries and refreshes"),
+    stats: bool = typer.Option(False, "--stats", help="read every agent's stats queryable"),
+):
+    """Watch the bus: per key the type, rate, bandwidth and latest message, and who is alive."""
+    import json
+
+    from rich.console import Console
+
+    import intent_proto as ip
+    from belief_service.bus import BusError
+    from launcher import spy as spy_mod
+
+    if team is not None:
+        try:
+            ip.keys.check_team(team)
+        except ValueError as e:
+            raise bad("--team", str(e)) from None
+    if duration is not None and duration <= 0:
+        raise bad("--duration", f"{duration} is not a positive number of seconds")
+    if interval <= 0:
+        raise bad("--interval", f"{interval} is not a positive number of seconds")
+    if not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
+        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
+    try:
+        if stats:
+            rows = spy_mod.stats(connect, team or "aid")
+            if json_out:
+                for r in rows:
+                    typer.echo(json.dumps(r))
+            else:
+                Console().print(spy_mod.stats_table(rows, team or "aid"))
+            if not any("counters" in r for r in rows):
+                typer.echo(f"aid: no agent answered on aid/{team or 'aid'}/agent/*/stats",
+                           err=True)
+                sys.exit(1)
+            return
+        keyexpr = keyexpr or (f"aid/{team}/**" if team else "aid/**")
+        try:
+            spy_mod.check_keyexpr(keyexpr)
+        except ValueError as e:
+            raise bad("KEYEXPR", str(e)) from None
+        spy_mod.watch(connect, keyexpr, team, duration, echo, json_out, interval)
+    except BusError as e:
+        raise bad("--connect", str(e)) from None
 
 
 def main() -> None:

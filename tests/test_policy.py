@@ -251,6 +251,10 @@ def test_log_prob_and_step_floor():
     m2, s2 = d.step_mean_std(net, out.chain[:, 0, i], k, cond, min_std=0.2)
     torch.testing.assert_close(m2, out.means[:, 0, i])
     torch.testing.assert_close(s2, out.stds[:, 0, i])
+    ks, x_in, x_out = out.last(2)
+    assert ks.tolist() == [1, 0] and x_in.shape == x_out.shape == (3, 1, 2, 8, 2)
+    torch.testing.assert_close(x_out[:, :, -1], out.x0)
+    torch.testing.assert_close(x_in[:, :, 1], x_out[:, :, 0])
 
 
 def test_tiny_model_learns_toy_targets():
@@ -307,6 +311,10 @@ def test_checkpoint_roundtrip(tmp_path: Path):
     deltas = loaded.sample_deltas(obs, 5, generator=torch.Generator().manual_seed(0))
     assert deltas.shape == (3, 5, 8, 2)
     assert deltas.abs().max() <= cfg.action_scale * cfg.clip_sample + 1e-6
+    # evaluation must run the fine-tuned steps, not only the frozen copy
+    frozen_only = loaded.ddpm.sample(loaded.denoiser, cond, 5,
+                                     generator=torch.Generator().manual_seed(0))
+    assert not torch.allclose(deltas, frozen_only.x0 * cfg.action_scale)
 
     # a behaviour-cloned checkpoint has no ft_denoiser
     enc, den, _ = build(cfg, with_ft=False)

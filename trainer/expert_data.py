@@ -155,9 +155,10 @@ class ExpertData:
                    cat["actions"], cat["real"], config)
 
     def frames(self, idx: np.ndarray, mu_th: float) -> tuple[np.ndarray, np.ndarray]:
-        """Model inputs for samples idx: node feats (B, 2, N, 5), agent feats (B, 2, 4)."""
+        """Model inputs for samples idx: node feats (B, 2, N, 5), agent feats (B, 2, 4),
+        frames oldest first (t-1, t)."""
         out_nodes, out_agent = [], []
-        for j in (idx, self.prev[idx]):
+        for j in (self.prev[idx], idx):
             ep = self.episode[j]
             rel = self.nodes[ep] - self.position[j][:, None, :]
             node = np.concatenate([rel, self.belief[j].astype(np.float32)], axis=-1)

@@ -30,6 +30,7 @@ def random_obs(cfg: PolicyConfig, batch: int, n: int, k: int, per_sample_graph: 
 
 
 def timed(fn, repeats: int) -> float:
+    """Median wall time; the median, not the mean, because a shared machine adds outliers."""
     fn()  # warm-up
     times = []
     for _ in range(repeats):
@@ -39,7 +40,8 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench(cfg: PolicyConfig, n_nodes=201, k=20, candidates=5, batch=512, repeats=5):
+def bench(cfg: PolicyConfig, n_nodes=201, k=20, candidates=5, batch=512, repeats=5,
+          train=True):
     enc, unet = ObservationEncoder(cfg), ConditionalUnet1D.from_config(cfg)
     ddpm = DDPM.from_config(cfg)
     obs = random_obs(cfg, 1, n_nodes, k, per_sample_graph=False)
@@ -49,6 +51,10 @@ def bench(cfg: PolicyConfig, n_nodes=201, k=20, candidates=5, batch=512, repeats
         t_den = timed(lambda: ddpm.sample(unet, cond, candidates), repeats)
 
     params = list(enc.parameters()) + list(unet.parameters())
+    n_par = sum(p.numel() for p in params)
+    if not train:
+        return {"params": n_par, "encoder_s": t_enc, "denoise_s": t_den,
+                "decision_s": t_enc + t_den, "train_step_s": float("nan")}
     opt = torch.optim.AdamW(params, lr=1e-4, weight_decay=1e-6)
     big = random_obs(cfg, batch, n_nodes, k, per_sample_graph=True)
     x0 = torch.randn(batch, cfg.horizon, cfg.action_dim).clamp(-1, 1)
@@ -60,7 +66,6 @@ def bench(cfg: PolicyConfig, n_nodes=201, k=20, candidates=5, batch=512, repeats
         opt.step()
 
     t_train = timed(train_step, max(1, repeats // 2))
-    n_par = sum(p.numel() for p in params)
     return {"params": n_par, "encoder_s": t_enc, "denoise_s": t_den,
             "decision_s": t_enc + t_den, "train_step_s": t_train}
 
@@ -70,12 +75,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--batch", type=int, default=512)
+    ap.add_argument("--no-train", action="store_true", help="inference latency only")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     for name in ("reference", "cpu"):
         cfg = getattr(PolicyConfig, name)()
-        r = bench(cfg, batch=args.batch, repeats=args.repeats)
+        r = bench(cfg, batch=args.batch, repeats=args.repeats, train=not args.no_train)
         print(f"{name:9s} params {r['params']:>9,d}  encoder {1e3 * r['encoder_s']:7.1f} ms  "
               f"{cfg.denoise_steps} steps x5 {1e3 * r['denoise_s']:7.1f} ms  "
               f"decision {1e3 * r['decision_s']:7.1f} ms  "

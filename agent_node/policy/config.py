@@ -120,16 +120,20 @@ class PolicyConfig:
         """CPU-sized variant used for training and running on a 2-core machine.
 
         Why these numbers: per decision the encoder runs on 2 frames x 201 nodes and the
-        U-Net runs 20 times on 5 candidates; with one thread the reference encoder's
-        feed-forward (N x 64 x 512 twice, 3 layers) and the 20 U-Net passes dominate.
+        U-Net 20 times on 5 candidates; per training step the encoder runs on 2 x 512
+        graphs, where the reference's feed-forward (201 x 64 x 512, twice a layer, 3
+        layers) and its dense attention dominate.
         - embed 64 is kept: the condition stays 128-d as in the paper.
-        - 2 layers x 4 heads, FF 128 cut the encoder's cost ~4x; neighbour attention
-          (each node sees its k=20 roadmap neighbours and itself) puts the graph structure
-          into the attention itself, which a smaller stack needs more than the reference.
-        - U-Net (32, 64) is ~4x fewer multiply-adds a denoising step than (64, 128); the
-          target (8 deltas, 2-D) is small, so capacity is not the limit.
+        - 2 layers x 4 heads, FF 128 cut the encoder's work ~4x; neighbour attention
+          (each node sees its k=20 roadmap neighbours and itself) puts the graph's edges
+          into the attention itself, which a shallower stack needs more than the reference.
+        - U-Net (32, 64) has ~4x fewer multiply-adds a step than (64, 128); the target
+          (8 two-dimensional deltas) is small, so capacity is not the limit. At batch 5 the
+          convolutions are dispatch-bound, so the gain in latency is smaller (~1.5x).
         - step embedding 32 matches the narrower U-Net.
-        Timings for both presets are measured by `python -m agent_node.policy.bench`.
+        Measured with one thread on the shared 2-core dev box (`python -m
+        agent_node.policy.bench`): a decision ~52-85 ms vs ~83-135 ms for the reference,
+        a 512-sample BC step ~5-8 s vs ~18-20 s.
         """
         return cls(
             n_heads=4,

@@ -69,6 +69,18 @@ class SampleResult:
     means: Tensor | None = None
     stds: Tensor | None = None
 
+    def last(self, n_steps: int) -> tuple[Tensor, Tensor, Tensor]:
+        """The last n_steps denoising steps (the part DPPO fine-tunes) as transitions.
+
+        Returns ks (n,), x_in and x_out, both (B, n_samples, n, T, A): step i maps
+        x_in[..., i, :, :] (the sample x_k, k = ks[i]) to x_out[..., i, :, :]. Its
+        log-probability under a model is log_prob(x_out, *step_mean_std(model, x_in, k, ...)).
+        """
+        if self.chain is None:
+            raise ValueError("sample(..., return_chain=True) is needed for the chain")
+        sub = self.chain[:, :, -(n_steps + 1):]
+        return self.ks[-n_steps:], sub[:, :, :-1], sub[:, :, 1:]
+
 
 class DDPM:
     """Noise schedule plus the training loss and the sampler; holds no parameters."""

@@ -1,0 +1,426 @@
+"""One agent as a process on the bus (`python -m agent_node`).
+
+The node is thin: it decodes what arrives, keeps the agent's own belief and its peers'
+latest intents, and calls the same engine functions as the in-process simulation
+(belief_service.episode: AgentState, execute_plan, is_done, new_belief) with any planner
+from make_planner. The truth stays in the world process: measurements are queries.
+
+Per decision the agent publishes exactly one MeasurementBatch (possibly empty; `seq` is the
+decision index, `distance` the distance travelled *after* the move) and then one Intent
+(same `seq`; `distance` is the decision distance, as in the engine). So a peer that holds
+batches 0..k-1 of agent j knows j's state after k decisions exactly, and the decision
+distance of batch k is the `distance` of batch k-1 (0 for the first). Odometry is only a
+heartbeat and a progress display; it may be dropped.
+
+Event order (DESIGN.md): peer batches enter the local GP sorted by (decision distance,
+agent id). With `lockstep` in the control message an agent acts only when it is the
+unfinished agent with the least (distance, id) and holds every live peer's batches and
+intents up to its turn: this reproduces run_episode exactly. Free-running (the default) an
+agent only waits while it is ahead of a live peer in distance. A peer whose token is gone
+(dead) or whose odometry stopped for HANG_S (hung) leaves the wait set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import intent_proto as ip
+from agent_node.intent import Intent
+from agent_node.planners import make_planner
+from agent_node.planners.base import Observation
+from belief_service import bus
+from belief_service.episode import EPS, AgentState, execute_plan, is_done, new_belief
+from belief_service.field import make_roadmap, start_point
+from belief_service.scenario import Scenario
+
+log = logging.getLogger("agent")
+
+INTENT_TTL_S = 10.0  # free-running: a peer's intent older than this is no longer used
+MEASURE_TIMEOUT_S = 10.0  # give up on a world that does not answer
+EARLY_LIMIT = 10_000  # messages kept from before our control message arrived
+SEND_KINDS = ("odom", "measurements", "intent")
+
+
+@dataclass
+class Peer:
+    """What this agent knows about one peer."""
+
+    batches: int = 0  # contiguous measurement batches held (the next expected seq)
+    distance: float = 0.0  # distance after the latest held batch
+    done: bool = False  # from the latest held batch, by the engine's own test
+    intent: Intent | None = None
+    intent_seq: int = -1
+    intent_stamp: float = 0.0
+    odom_distance: float = 0.0
+    odom_done: bool = False
+    last_odom: float = field(default_factory=time.monotonic)
+
+
+class AgentNode:
+    def __init__(self, session, team: str, agent_id: int, planner: str,
+                 out: Path | None = None, stop: threading.Event | None = None):
+        self.session, self.team, self.id, self.spec = session, team, agent_id, planner
+        self.out = out
+        self.counters = ip.RejectCounter()
+        self.cv = threading.Condition()
+        self.stop = stop or threading.Event()
+        self.control: ip.Control | None = None
+        self.scenario: Scenario | None = None
+        self.early: list[tuple[str, ip.Message]] = []
+        self.peers: dict[int, Peer] = {}
+        self.pending: list[tuple[tuple[float, int], np.ndarray, np.ndarray]] = []
+        self.latencies: list[float] = []  # intent publish -> fused here, seconds
+        self.odom_state = None  # (position, distance, remaining, done), swapped whole
+        self.heartbeats = 0
+        self.track: dict = {}
+        # Built before the token is declared, so a slow load (torch, a checkpoint) is paid
+        # before the episode starts; a control message naming another spec rebuilds it.
+        self.planner = make_planner(planner)
+
+        self.pub = {k: bus.publisher(session, ip.keys.agent_key(team, agent_id, k), k)
+                    for k in SEND_KINDS}
+        self.entities = [
+            session.declare_subscriber(ip.keys.control(team), self._on_control),
+            session.declare_subscriber(ip.keys.agent_wildcard(team, "measurements"),
+                                       lambda s: self._on_peer(s, ip.MeasurementBatch)),
+            session.declare_subscriber(ip.keys.agent_wildcard(team, "intent"),
+                                       lambda s: self._on_peer(s, ip.Intent)),
+            session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
+                                       lambda s: self._on_peer(s, ip.Odom)),
+            session.declare_queryable(ip.keys.stats(team, agent_id), self._on_stats),
+        ]
+        self.alive = bus.Liveliness(session, team, on_change=self._notify)
+        # Declared last: a present token means every subscriber above is in place.
+        self.token = session.liveliness().declare_token(ip.keys.alive(team, "agent", agent_id))
+        self.heart = threading.Thread(target=self._heartbeat, daemon=True, name="heartbeat")
+        self.heart.start()
+
+    # --- callbacks (zenoh threads) -----------------------------------------------------------
+
+    def _notify(self) -> None:
+        with self.cv:
+            self.cv.notify_all()
+
+    def _on_control(self, sample) -> None:
+        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Control, self.counters)
+        if msg is None:
+            return
+        if msg.action == "stop":
+            self.stop.set()
+            self._notify()
+            return
+        try:
+            scenario = Scenario(**msg.scenario)
+        except ValueError as e:
+            self.counters.reject("bad_scenario")
+            log.error("cannot start episode %s: %s", msg.episode, e)
+            return
+        with self.cv:
+            if self.control is not None:
+                self.counters.count("ignored.second_start")
+                return
+            self.control, self.scenario = msg, scenario
+            self.odom_state = (start_point(msg.seed), 0.0, scenario.budget, False)
+            now = time.monotonic()
+            self.peers = {j: Peer(last_odom=now) for j in range(msg.agents) if j != self.id}
+            early, self.early = self.early, []
+            for kind, m in early:
+                self._apply(kind, m)
+            self.cv.notify_all()
+
+    def _on_peer(self, sample, expect) -> None:
+        try:
+            _, sender, _ = ip.keys.parse_agent_key(str(sample.key_expr))
+        except ValueError:
+            self.counters.reject("bad_key")
+            return
+        if sender == self.id:
+            return  # our own publication echoed back by the wildcard: not a peer message
+        msg = ip.safe_decode(bus.payload_bytes(sample), expect, self.counters)
+        if msg is None:
+            return
+        if msg.agent != sender:
+            self.counters.reject("wrong_agent")
+            return
+        with self.cv:
+            if self.control is None:
+                if len(self.early) < EARLY_LIMIT:
+                    self.early.append((expect.__name__, msg))
+                else:
+                    self.counters.count("dropped.early")
+                return
+            self._apply(expect.__name__, msg)
+            self.cv.notify_all()
+
+    def _apply(self, kind: str, msg) -> None:
+        """Take one decoded peer message into the state (holding the lock)."""
+        if msg.episode != self.control.episode:
+            self.counters.count("ignored.other_episode")
+            return
+        peer = self.peers.get(msg.agent)
+        if peer is None:
+            self.counters.reject("unknown_agent")
+            return
+        if kind == "Odom":
+            peer.odom_distance, peer.odom_done = msg.distance, msg.done
+            peer.last_odom = time.monotonic()
+        elif kind == "MeasurementBatch":
+            self._take_batch(peer, msg)
+        else:
+            self._take_intent(peer, msg)
+
+    def _take_batch(self, peer: Peer, msg: ip.MeasurementBatch) -> None:
+        if msg.seq < peer.batches:
+            self.counters.count("duplicates")
+            return
+        if msg.seq > peer.batches:  # lost batches: counted, never silent
+            self.counters.count("gaps", msg.seq - peer.batches)
+            log.warning("gap: agent %d batch %d, expected %d", msg.agent, msg.seq, peer.batches)
+        decided_at = peer.distance  # the distance after its previous move
+        self.pending.append(((decided_at, msg.agent), np.array(msg.points),
+                             np.array(msg.values)))
+        sc = self.scenario
+        walked = msg.distance - decided_at
+        peer.done = sc.budget - msg.distance <= EPS or walked <= EPS  # the engine's is_done
+        peer.distance, peer.batches = msg.distance, msg.seq + 1
+
+    def _take_intent(self, peer: Peer, msg: ip.Intent) -> None:
+        if msg.seq <= peer.intent_seq:
+            self.counters.count("duplicates")
+            return
+        if msg.seq > peer.intent_seq + 1:
+            self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
+        peer.intent = Intent(np.array(msg.mean), np.array(msg.cov), np.array(msg.waypoints),
+                             msg.distance)
+        peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
+        self.counters.count("fused")
+        self.latencies.append(max(time.time() - msg.stamp, 0.0))
+
+    def _on_stats(self, query) -> None:
+        reply = ip.Stats(agent=self.id, counters=self.counters.snapshot())
+        query.reply(query.key_expr, ip.encode(reply))
+
+    def _heartbeat(self) -> None:
+        while not self.stop.wait(bus.HEARTBEAT_S):
+            self._send_odom()
+
+    def _send_odom(self) -> None:
+        st, ctl = self.odom_state, self.control
+        if st is None or ctl is None:
+            return
+        position, distance, remaining, done = st
+        self.heartbeats += 1
+        self._put("odom", ip.Odom(agent=self.id, position=position, distance=distance,
+                                  remaining=remaining, done=done, heartbeat=self.heartbeats,
+                                  stamp=time.time(), episode=ctl.episode))
+
+    def _put(self, kind: str, msg) -> None:
+        data = ip.encode(msg)
+        self.pub[kind].put(data)
+        self.counters.count(f"sent.{kind}")
+        self.counters.count(f"sent_bytes.{kind}", len(data))
+
+    # --- the wait set ------------------------------------------------------------------------
+
+    def _gone(self, j: int, peer: Peer, now: float) -> bool:
+        """Dead (token gone) or hung (no odometry for HANG_S): no longer waited for."""
+        return self.alive.died("agent", j) or now - peer.last_odom > bus.HANG_S
+
+    def _my_turn(self, distance: float) -> bool:
+        now = time.monotonic()
+        me = (distance, self.id)
+        for j, p in self.peers.items():
+            if self._gone(j, p, now):
+                continue
+            if self.control.lockstep:
+                if p.intent_seq < p.batches - 1:  # its latest intent is still on the way
+                    return False
+                if not p.done and (p.distance, j) < me:
+                    return False
+            elif not (p.done or p.odom_done) and distance > max(p.distance,
+                                                               p.odom_distance) + EPS:
+                return False
+        return True
+
+    def _peer_intents(self) -> dict[int, Intent]:
+        """Peers' latest intents in id order (the engine's dict order: first decisions
+        happen in id order at distance 0). Free-running, stale ones expire, but a done
+        peer's last intent (empty waypoints) is kept, as the engine keeps it."""
+        now = time.time()
+        out = {}
+        for j in sorted(self.peers):
+            p = self.peers[j]
+            if p.intent is None:
+                continue
+            if (not self.control.lockstep and not (p.done or p.odom_done)
+                    and now - p.intent_stamp > INTENT_TTL_S):
+                continue
+            out[j] = p.intent
+        return out
+
+    # --- the episode -------------------------------------------------------------------------
+
+    def measure(self, points: np.ndarray) -> np.ndarray:
+        """Ask the world for the field at points; retries until MEASURE_TIMEOUT_S."""
+        req = ip.encode(ip.MeasureRequest(agent=self.id, points=points))
+        deadline = time.monotonic() + MEASURE_TIMEOUT_S
+        while not self.stop.is_set():
+            for reply in self.session.get(ip.keys.world_measure(self.team), payload=req,
+                                          timeout=2.0):
+                if reply.ok is None:
+                    continue  # e.g. the world has not seen the control message yet
+                msg = ip.safe_decode(reply.ok.payload.to_bytes(), ip.MeasureReply,
+                                     self.counters)
+                if msg is not None and len(msg.values) == len(points):
+                    return np.array(msg.values)
+            if time.monotonic() > deadline:
+                raise RuntimeError("the world did not answer a measurement request")
+            time.sleep(0.05)
+        raise InterruptedError("stopped while measuring")
+
+    def run(self) -> int:
+        """Wait for the start, play the episode, then linger (serving stats) until stop."""
+        with self.cv:
+            while self.control is None and not self.stop.is_set():
+                self.cv.wait(0.2)
+        if self.stop.is_set():
+            return 0
+        try:
+            self._episode()
+        except InterruptedError:
+            return 0
+        while not self.stop.wait(0.2):  # a timeout keeps signal handlers responsive
+            pass
+        return 0
+
+    def _episode(self) -> None:
+        ctl, sc = self.control, self.scenario
+        spec = ctl.planners.get(self.id, self.spec)
+        planner = self.planner if spec == self.spec else make_planner(spec)
+        planner.reset(sc, ctl.seed, self.id)
+        start = start_point(ctl.seed)
+        state = AgentState(start.copy(), path=[start.tolist()])
+        roadmap = make_roadmap(sc, ctl.seed) if getattr(planner, "needs_roadmap", False) else None
+        belief = new_belief(sc)
+        self.track = {"agent": self.id, "planner": spec, "episode": ctl.episode,
+                      "seed": ctl.seed, "decisions": [], "intents": [], "path": state.path,
+                      "done": False}
+        log.info("episode %s seed %d planner %s lockstep %s", ctl.episode, ctl.seed, spec,
+                 ctl.lockstep)
+        seq = 0
+        while not self.stop.is_set():
+            with self.cv:
+                while not (self.stop.is_set() or self._my_turn(state.distance)):
+                    self.cv.wait(0.05)
+                if self.stop.is_set():
+                    break
+                batches, self.pending = sorted(self.pending, key=lambda b: b[0]), []
+                peers = self._peer_intents()
+            for _, points, values in batches:  # global event order (distance, id)
+                belief.add(points, values)
+            obs = Observation(position=state.position.copy(), remaining=sc.budget - state.distance,
+                              distance=state.distance, residual=state.residual, belief=belief,
+                              roadmap=roadmap, peers=peers)
+            t0 = time.perf_counter()
+            plan = planner.plan(obs)
+            seconds = time.perf_counter() - t0
+            meas, values, walked, rest = execute_plan(sc, self.measure, state, plan)
+            done = is_done(sc, state, walked)
+            it = plan.intent
+            # The track file first, so that whoever sees our batch can read it.
+            self.track["decisions"].append({"agent": self.id, "distance": obs.distance,
+                                            "seconds": seconds,
+                                            "timings": plan.info.get("timings", {})})
+            self.track["intents"].append({"agent": self.id, "distance": obs.distance,
+                                          "mean": it.mean.tolist(), "cov": it.cov.tolist(),
+                                          "waypoints": plan.path.tolist()})
+            self.track["done"] = done
+            self._write_track()
+            self._put("measurements", ip.MeasurementBatch(
+                agent=self.id, seq=seq, episode=ctl.episode, points=meas, values=values,
+                distance=state.distance))
+            with self.cv:  # our own batch joins the queue: it is applied in order too
+                self.pending.append(((obs.distance, self.id), meas, values))
+            self._put("intent", ip.Intent(
+                agent=self.id, episode=ctl.episode, mean=it.mean, cov=it.cov,
+                waypoints=np.zeros((0, 2)) if done else rest, distance=it.distance,
+                stamp=time.time(), seq=seq))
+            self.odom_state = (state.position.copy(), state.distance,
+                               max(sc.budget - state.distance, 0.0), done)
+            self._send_odom()
+            self.counters.count("decisions")
+            seq += 1
+            if done:
+                log.info("done at distance %.3f after %d decisions", state.distance, seq)
+                break
+
+    def _write_track(self) -> None:
+        """This agent's part of the record (planning times, planned and executed paths),
+        which the bus does not carry; the monitor merges it when it can read it."""
+        if self.out is None:
+            return
+        self.track["fusion_latency_s"] = list(self.latencies)
+        self.track["counters"] = self.counters.snapshot()
+        path = self.out / f"agent-{self.id}.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.track, default=float))
+        os.replace(tmp, path)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.heart.join(timeout=1.0)
+        self._write_track()
+        self.token.undeclare()
+        self.alive.undeclare()
+        for e in self.entities:
+            e.undeclare()
+        for p in self.pub.values():
+            p.undeclare()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agent_node",
+                                     description="One AID agent on the bus.")
+    parser.add_argument("--id", type=int, required=True, help="agent id (0-based)")
+    parser.add_argument("--planner", default="rigtree", help="planner spec NAME[:CHECKPOINT]")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="directory for this agent's track file (agent-<id>.json)")
+    bus.common_args(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO,
+                        format=f"%(asctime)s agent {args.id} %(levelname)s %(message)s")
+    try:
+        ip.keys.check_team(args.team)
+        ip.keys.check_id(args.id)
+        from agent_node.planners import parse_spec
+
+        parse_spec(args.planner)
+    except ValueError as e:
+        parser.error(str(e))
+    stop = bus.stop_event(args.parent)
+    try:
+        session = bus.open_client(args.connect)
+    except bus.BusError as e:
+        log.error("%s", e)
+        return 1
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+    node = AgentNode(session, args.team, args.id, args.planner, args.out, stop)
+    try:
+        return node.run()
+    except Exception:
+        log.exception("agent failed")
+        return 1
+    finally:
+        log.info("stopping; counters %s", node.counters.snapshot())
+        node.close()
+        session.close()

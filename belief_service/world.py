@@ -1,0 +1,92 @@
+"""The world process: holds the ground truth of the episode's seed and answers measurement
+requests on the queryable `aid/<team>/world/measure`, so agents never see the truth.
+
+    python -m belief_service.world --team T --connect tcp/127.0.0.1:7447
+
+The seed and scenario arrive with the launcher's control message; a request before it is
+answered with an error (the agent retries).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+
+import intent_proto as ip
+from belief_service import bus
+from belief_service.field import Environment
+from belief_service.scenario import Scenario
+
+log = logging.getLogger("world")
+
+
+class World:
+    def __init__(self, session, team: str):
+        self.team = team
+        self.counters = ip.RejectCounter()
+        self.env: Environment | None = None
+        self.episode: str | None = None
+        self.stopped = threading.Event()
+        self._subs = [
+            session.declare_subscriber(ip.keys.control(team), self._on_control),
+            session.declare_queryable(ip.keys.world_measure(team), self._on_measure),
+        ]
+        # Declared last: a present token means the queryable is ready.
+        self._token = session.liveliness().declare_token(ip.keys.alive(team, "world", 0))
+
+    def _on_control(self, sample) -> None:
+        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Control, self.counters)
+        if msg is None:
+            return
+        if msg.action == "stop":
+            self.stopped.set()
+            return
+        try:
+            env = Environment.make(Scenario(**msg.scenario), msg.seed)
+        except ValueError as e:  # a scenario this version cannot build: say so, keep running
+            self.counters.reject("bad_scenario")
+            log.error("cannot start episode %s: %s", msg.episode, e)
+            return
+        self.env, self.episode = env, msg.episode
+        log.info("episode %s: seed %d", msg.episode, msg.seed)
+
+    def _on_measure(self, query) -> None:
+        req = ip.safe_decode(bus.payload_bytes(query), ip.MeasureRequest, self.counters)
+        env = self.env
+        if req is None:
+            query.reply_err(b"malformed MeasureRequest")
+        elif env is None:
+            query.reply_err(b"no episode started")
+        else:
+            self.counters.count("measured", len(req.points))
+            reply = ip.MeasureReply(values=env.measure(req.points))
+            query.reply(query.key_expr, ip.encode(reply))
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for s in self._subs:
+            s.undeclare()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m belief_service.world", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    bus.common_args(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(message)s")
+    stop = bus.stop_event(args.parent)
+    session = bus.open_client(args.connect)
+    world = World(session, args.team)
+    try:
+        while not (stop.wait(0.2) or world.stopped.is_set()):
+            pass
+    finally:
+        log.info("stopping; counters %s", world.counters.snapshot())
+        world.close()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

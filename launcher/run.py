@@ -1,0 +1,444 @@
+"""`aid run`: one episode with every agent a separate process on the bus.
+
+The launcher starts a zenoh router inside itself (or joins one with --connect), spawns the
+world, the monitor and N agents as subprocesses (never fork with a session open: a
+forked child's zenoh session is broken), starts the episode with the control message once
+every liveliness token is present, shows live progress, and writes a run directory:
+
+    scenario.json   what was run (scenario, seed, planners, lockstep, command)
+    logs/           one log per process
+    agents/         each agent's track file (planning times, planned and executed paths)
+    record.jsonl    the episode record, written by the monitor (DESIGN.md format)
+    stats.json      each agent's counters, from its stats queryable, before it is stopped
+    summary.json    the summary printed at the end
+
+Every child runs in its own process group; a finally block stops them all (control stop,
+then SIGTERM, then SIGKILL), whatever ends the run: the end, an error, Ctrl-C or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import intent_proto as ip
+from belief_service import bus
+from belief_service.scenario import Scenario
+
+STARTUP_S = 60.0  # every token must appear within this
+STOP_GRACE_S = 3.0  # children get this long to exit after the stop message
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+
+
+@dataclass
+class RunConfig:
+    scenario: Scenario
+    planners: dict[int, str]  # spec per agent id
+    seed: int = 0
+    lockstep: bool = False
+    out: Path | None = None
+    port: int = bus.DEFAULT_PORT  # 0: a free one
+    connect: str | None = None  # join this router instead of starting one
+    team: str = "aid"
+    timeout: float = 600.0
+    spawn: list[int] | None = None  # agent ids to spawn here (None: all); others join by hand
+    live: bool = True  # rich live progress
+    command: list[str] = field(default_factory=lambda: list(sys.argv))
+
+
+class RunError(RuntimeError):
+    pass
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+
+
+class Team:
+    """The launcher's side of one bus run."""
+
+    def __init__(self, cfg: RunConfig):
+        self.cfg = cfg
+        n = cfg.scenario.agents
+        self.n = n
+        self.run_dir = cfg.out or Path("runs") / time.strftime(f"run-%Y%m%d-%H%M%S-s{cfg.seed}")
+        self.children: list[Child] = []
+        self.session = None
+        self.counters = ip.RejectCounter()
+        self.lock = threading.Lock()
+        self.trace: float | None = None
+        self.odom: dict[int, ip.Odom] = {}
+        self.episode = f"{cfg.team}-s{cfg.seed}-{int(time.time() * 1000)}"
+        self.entities = []
+        self.alive = self.control = None
+
+    # --- bus ---------------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Start the router (or join --connect) before anything else: a busy port fails
+        here, with nothing spawned yet."""
+        cfg = self.cfg
+        if cfg.connect:
+            self.session = bus.open_client(cfg.connect)
+            self.endpoint = cfg.connect
+        else:
+            port = cfg.port or bus.free_port()
+            self.session = bus.open_router(port)
+            self.endpoint = bus.endpoint(port)
+        self.alive = bus.Liveliness(self.session, cfg.team)
+        self.entities = [
+            self.session.declare_subscriber(ip.keys.score(cfg.team), self._on_score),
+            self.session.declare_subscriber(ip.keys.agent_wildcard(cfg.team, "odom"),
+                                            self._on_odom),
+        ]
+        self.control = bus.publisher(self.session, ip.keys.control(cfg.team), "control")
+
+    def _on_score(self, sample) -> None:
+        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Score, self.counters)
+        if msg is not None:
+            self.trace = msg.trace
+
+    def _on_odom(self, sample) -> None:
+        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Odom, self.counters)
+        if msg is not None and msg.episode == self.episode:
+            with self.lock:
+                self.odom[msg.agent] = msg
+
+    # --- processes ---------------------------------------------------------------------------
+
+    def spawn(self) -> None:
+        cfg, d = self.cfg, self.run_dir
+        for sub in ("logs", "agents"):
+            (d / sub).mkdir(parents=True, exist_ok=True)
+        (d / "scenario.json").write_text(json.dumps({
+            "scenario": cfg.scenario.model_dump(), "seed": cfg.seed, "lockstep": cfg.lockstep,
+            "planners": cfg.planners, "team": cfg.team, "endpoint": self.endpoint,
+            "episode": self.episode, "command": cfg.command}, indent=2))
+        self._spawn("world", "belief_service.world", [])
+        self._spawn("monitor", "belief_service.monitor", ["--out", str(d)])
+        for i in range(self.n) if cfg.spawn is None else cfg.spawn:
+            self._spawn(f"agent-{i}", "agent_node", ["--id", str(i), "--planner",
+                                                     cfg.planners[i], "--out", str(d / "agents")])
+
+    def _spawn(self, name: str, module: str, args: list[str]) -> None:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **{v: "1" for v in THREAD_VARS}}
+        log = self.run_dir / "logs" / f"{name}.log"
+        cmd = [sys.executable, "-m", module, "--team", self.cfg.team, "--connect",
+               self.endpoint, "--parent", str(os.getpid()), *args]
+        with open(log, "w") as f:
+            # A new session each: its own process group, killed as one; Ctrl-C on the
+            # terminal reaches only the launcher, which stops them in order.
+            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        self.children.append(Child(name, proc, log))
+
+    def child(self, name: str) -> Child:
+        return next(c for c in self.children if c.name == name)
+
+    def check_children(self, allowed: set[str] = frozenset()) -> None:
+        """RunError naming a child that exited (unless its name is allowed to)."""
+        for c in self.children:
+            if c.name not in allowed and c.proc.poll() is not None:
+                tail = c.log.read_text().strip().splitlines()[-3:] if c.log.exists() else []
+                raise RunError(f"{c.name} exited with {c.proc.returncode} (log {c.log}): "
+                               + " | ".join(tail))
+
+    def expected(self) -> set[tuple[str, int]]:
+        return {("world", 0), ("monitor", 0)} | {("agent", i) for i in range(self.n)}
+
+    def wait_ready(self) -> None:
+        # Agents started by hand on other machines may take longer than spawned ones.
+        timeout = STARTUP_S if self.cfg.spawn is None else self.cfg.timeout
+        missing = self.alive.wait_for(self.expected(), timeout, self.check_children)
+        if missing:
+            names = ", ".join(f"{r} {i}" for r, i in sorted(missing))
+            raise RunError(f"no liveliness token from {names} within {timeout:.0f} s")
+
+    def start(self) -> None:
+        cfg = self.cfg
+        self.t_start = time.monotonic()
+        self.control.put(ip.encode(ip.Control(
+            action="start", episode=self.episode, seed=cfg.seed,
+            scenario=cfg.scenario.model_dump(), agents=self.n, lockstep=cfg.lockstep,
+            planners=cfg.planners)))
+
+    def wait_done(self, on_tick=None) -> dict:
+        """Until the monitor has written the record and exited; returns the record."""
+        monitor = self.child("monitor")
+        deadline = self.t_start + self.cfg.timeout
+        while monitor.proc.poll() is None:
+            if time.monotonic() > deadline:
+                raise RunError(f"the episode did not finish within --timeout "
+                               f"{self.cfg.timeout:g} s")
+            self.check_children(allowed={c.name for c in self.children
+                                         if c.name.startswith("agent-")} | {"monitor"})
+            if on_tick is not None:
+                on_tick()
+            time.sleep(0.1)
+        path = self.run_dir / "record.jsonl"
+        if not path.exists():
+            raise RunError(f"the monitor exited with {monitor.proc.returncode} and wrote no "
+                           f"record (log {monitor.log})")
+        return json.loads(path.read_text().splitlines()[0])
+
+    def query_stats(self) -> dict[int, dict]:
+        """Every live agent's counters, from its stats queryable."""
+        return query_stats(self.session, self.cfg.team, range(self.n))
+
+    def collect_stats(self) -> dict[int, dict]:
+        """query_stats into stats.json (agents linger after the episode for this)."""
+        stats = self.query_stats()
+        (self.run_dir / "stats.json").write_text(json.dumps(stats, indent=2, sort_keys=True))
+        return stats
+
+    def stop(self) -> None:
+        """Stop every child, politely first; no process is left behind."""
+        if self.control is not None and not self.session.is_closed():
+            try:
+                self.control.put(ip.encode(ip.Control(
+                    action="stop", episode=self.episode, seed=self.cfg.seed,
+                    scenario=self.cfg.scenario.model_dump(), agents=self.n)))
+            except Exception:
+                pass  # the children still get SIGTERM below
+        deadline = time.monotonic() + STOP_GRACE_S
+        for c in self.children:
+            _wait(c.proc, deadline - time.monotonic())
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            left = [c for c in self.children if c.proc.poll() is None]
+            for c in left:
+                _killpg(c.proc, signal.SIGCONT)  # a stopped process cannot handle SIGTERM
+                _killpg(c.proc, sig)
+            deadline = time.monotonic() + 2.0
+            for c in left:
+                _wait(c.proc, deadline - time.monotonic())
+        # Kill the groups too, in case a child left grandchildren behind.
+        for c in self.children:
+            _killpg(c.proc, signal.SIGKILL)
+
+    def close(self) -> None:
+        for e in [*self.entities, self.alive, self.control]:
+            if e is not None:
+                e.undeclare()
+        if self.session is not None:
+            self.session.close()
+
+    # --- display -----------------------------------------------------------------------------
+
+    def progress(self):
+        from rich.table import Table
+
+        elapsed = time.monotonic() - getattr(self, "t_start", time.monotonic())
+        trace = "-" if self.trace is None else f"{self.trace:.3f}"
+        table = Table(title=f"aid run  seed {self.cfg.seed}  team trace {trace}  "
+                            f"{elapsed:.1f} s", title_justify="left")
+        for col in ("agent", "planner", "distance", "remaining", "status"):
+            table.add_column(col)
+        with self.lock:
+            odom = dict(self.odom)
+        for i in range(self.n):
+            o = odom.get(i)
+            status = ("dead" if self.alive.died("agent", i) else
+                      "done" if o is not None and o.done else "running")
+            table.add_row(str(i), self.cfg.planners[i],
+                          "-" if o is None else f"{o.distance:.2f}",
+                          "-" if o is None else f"{o.remaining:.2f}", status)
+        return table
+
+
+def query_stats(session, team: str, agents) -> dict[int, dict]:
+    counters = ip.RejectCounter()
+    stats = {}
+    for i in agents:
+        for reply in session.get(ip.keys.stats(team, i), timeout=2.0):
+            if reply.ok is not None:
+                msg = ip.safe_decode(reply.ok.payload.to_bytes(), ip.Stats, counters)
+                if msg is not None:
+                    stats[i] = msg.counters
+    return stats
+
+
+def _wait(proc: subprocess.Popen, timeout: float) -> None:
+    try:
+        proc.wait(timeout=max(timeout, 0.01))
+    except subprocess.TimeoutExpired:
+        pass
+
+
+def _killpg(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def summarize(team: Team, record: dict, stats: dict[int, dict]) -> dict:
+    agents = []
+    for i in range(team.n):
+        c = stats.get(i, {})
+        agents.append({"agent": i, "planner": team.cfg.planners[i],
+                       "distance": record["distances"][i],
+                       "decisions": sum(1 for d in record["decisions"] if d["agent"] == i),
+                       "fused": c.get("fused"), "rejected": c.get("rejected", 0 if c else None),
+                       "gaps": c.get("gaps", 0 if c else None),
+                       "status": ("dead" if i in record["dead_agents"] else
+                                  "hung" if i in record["hung_agents"] else "done")})
+    summary = {"run_dir": str(team.run_dir), "seed": record["seed"],
+               "planner": record["planner"], "lockstep": record["lockstep"],
+               "final_trace": record["final_trace"], "wall_time_s": record["wall_time_s"],
+               "complete": record["complete"], "dead_agents": record["dead_agents"],
+               "hung_agents": record["hung_agents"], "agents": agents}
+    (team.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def print_summary(summary: dict, console) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"final trace {summary['final_trace']:.6f}  "
+                        f"({summary['wall_time_s']:.2f} s, seed {summary['seed']}, "
+                        f"{'lockstep' if summary['lockstep'] else 'free-running'})",
+                  title_justify="left")
+    for col in ("agent", "planner", "distance", "decisions", "fused", "rejected", "gaps",
+                "status"):
+        table.add_column(col)
+    for a in summary["agents"]:
+        table.add_row(*[str(a[k]) if a[k] is not None else "-" for k in
+                        ("agent", "planner", "distance", "decisions", "fused", "rejected",
+                         "gaps", "status")])
+    console.print(table)
+    console.print(f"run directory: {summary['run_dir']}")
+
+
+def _raise_interrupt(*_):
+    raise KeyboardInterrupt
+
+
+def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> dict:
+    """One bus episode; returns the summary. SIGTERM is handled like Ctrl-C: every child
+    is stopped before this returns or raises. Hooks for tests and tools: `before_start(team)`
+    runs once every token is present, `before_stop(team)` after the record is written,
+    while the agents still linger."""
+    from rich.console import Console
+    from rich.live import Live
+
+    console = console or Console()
+    team = Team(cfg)
+    # Installed explicitly: a shell starts background jobs with SIGINT ignored.
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        team.open()
+        team.spawn()
+        team.wait_ready()
+        if before_start is not None:
+            before_start(team)
+        team.start()
+        if cfg.live:
+            with Live(team.progress(), console=console, refresh_per_second=4,
+                      transient=True) as live:
+                record = team.wait_done(lambda: live.update(team.progress()))
+        else:
+            record = team.wait_done()
+        if before_stop is not None:
+            before_stop(team)
+        stats = team.collect_stats()
+        summary = summarize(team, record, stats)
+    finally:
+        # No second Ctrl-C may cut the cleanup short.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        try:
+            team.stop()
+            team.close()
+        finally:
+            signal.signal(signal.SIGINT, old_int)
+            signal.signal(signal.SIGTERM, old_term)
+    print_summary(summary, console)
+    return summary
+
+
+# --- the `aid run` command ---------------------------------------------------------------------
+
+
+def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, seed: int,
+                      lockstep: bool, out, port: str, connect, team: str, timeout: float,
+                      spawn_agents: str | None = None) -> RunConfig:
+    """CLI values -> RunConfig; a bad value is a BadParameter naming its flag."""
+    from launcher.options import bad, make_scenario, planner_list
+
+    scenario = make_scenario(overrides, agents)
+    default = planner_list(planner, "--planner")
+    if len(default) != 1:
+        raise bad("--planner", "give one planner spec (use --planner-for for others)")
+    planners = {i: default[0] for i in range(agents)}
+    for item in planner_for or []:
+        ident, sep, spec = item.partition("=")
+        try:
+            i = int(ident)
+        except ValueError:
+            i = -1
+        if not sep or not 0 <= i < agents:
+            raise bad("--planner-for", f"{item!r} is not ID=SPEC with 0 <= ID < {agents}")
+        planners[i] = planner_list(spec, "--planner-for")[0]
+    if port.strip().lower() == "auto":
+        port_n = 0
+    else:
+        try:
+            port_n = int(port)
+        except ValueError:
+            raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
+        if not 0 <= port_n <= 65535:
+            raise bad("--port", f"{port_n} is not in 0-65535")
+    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
+        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
+    try:
+        ip.keys.check_team(team)
+    except ValueError as e:
+        raise bad("--team", str(e)) from None
+    spawn = None
+    if spawn_agents is not None:
+        from belief_service.scenario import parse_seeds
+
+        try:  # the seed grammar, for agent ids: 0-3,7
+            spawn = parse_seeds(spawn_agents) if spawn_agents.strip() != "none" else []
+        except ValueError as e:
+            raise bad("--spawn-agents", str(e)) from None
+        if any(i >= agents for i in spawn):
+            raise bad("--spawn-agents", f"ids must be below --agents {agents}")
+    return RunConfig(scenario=scenario, planners=planners, seed=seed, lockstep=lockstep,
+                     out=out, port=port_n, connect=connect, team=team, timeout=timeout,
+                     spawn=spawn)
+
+
+def run_command(cfg: RunConfig) -> int:
+    """`aid run`: 0 when the episode completed, 1 when it did not; a busy port or an
+    unreachable router is a usage error naming the flag (exit 2)."""
+    import typer
+
+    from launcher.options import bad
+
+    try:
+        summary = run(cfg)
+    except bus.BusError as e:
+        if cfg.connect:
+            raise bad("--connect", str(e)) from None
+        raise bad("--port", f"cannot listen on {bus.endpoint(cfg.port)} ({e}); the port is "
+                  "busy? choose another with --port, or --port auto") from None
+    except RunError as e:
+        typer.echo(f"aid: run failed: {e}", err=True)
+        return 1
+    except KeyboardInterrupt:
+        typer.echo("aid: interrupted; every process was stopped", err=True)
+        return 130
+    return 0 if summary["complete"] else 1

@@ -1,0 +1,332 @@
+"""The bus processes end to end: real processes over loopback zenoh on free ports.
+
+Each episode is short (budget 0.6-3.0, 2-3 agents) so the file runs in about a minute.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+import intent_proto as ip
+from belief_service import bus
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+
+def aid_run(tmp_path: Path, *args: str, name: str = "run"):
+    """Start `aid run` on a free port; returns (process, port, run dir)."""
+    port = bus.free_port()
+    out = tmp_path / name
+    cmd = [sys.executable, "-m", "launcher.cli", "run", "--port", str(port), "--out", str(out),
+           "--team", f"t{port}", *args]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    return proc, port, out
+
+
+def finish(proc, timeout=120):
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def record_of(out: Path) -> dict:
+    return json.loads((out / "record.jsonl").read_text().splitlines()[0])
+
+
+def children_of(pid: int) -> dict[int, str]:
+    """Processes started with `--parent <pid>` (every child of that launcher)."""
+    found = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+            state = (d / "stat").read_text().split(") ")[-1].split()[0]
+        except OSError:
+            continue
+        if b"--parent" in argv and argv[argv.index(b"--parent") + 1:][:1] == [str(pid).encode()]:
+            if state != "Z":  # a zombie is already dead, its parent just has not reaped it
+                found[int(d.name)] = b" ".join(argv).decode()
+    return found
+
+
+def agent_pid(launcher: int, agent: int, timeout=30.0) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for pid, cmd in children_of(launcher).items():
+            if "agent_node" in cmd and f"--id {agent} " in cmd + " ":
+                return pid
+        time.sleep(0.05)
+    raise AssertionError(f"agent {agent} never started")
+
+
+def when_moved(port: int, team: str, agent: int, action, timeout=60.0) -> threading.Thread:
+    """Run `action()` as soon as `agent` reports a first move on its odometry."""
+    def watch():
+        deadline = time.monotonic() + timeout
+        session = None
+        while session is None and time.monotonic() < deadline:
+            try:
+                session = bus.open_client(bus.endpoint(port))
+            except bus.BusError:
+                time.sleep(0.1)  # the launcher's router is not up yet
+        moved = threading.Event()
+
+        def on_odom(sample):
+            msg = ip.safe_decode(bus.payload_bytes(sample), ip.Odom, ip.RejectCounter())
+            if msg is not None and msg.distance > 0:
+                moved.set()
+
+        sub = session.declare_subscriber(ip.keys.odom(team, agent), on_odom)
+        if moved.wait(timeout):
+            action()
+        sub.undeclare()
+        session.close()
+
+    t = threading.Thread(target=watch, daemon=True)
+    t.start()
+    return t
+
+
+# --- (a) lockstep equals the in-process engine ---------------------------------------------------
+
+
+def test_lockstep_equals_in_process_engine(tmp_path):
+    from agent_node.planners import make_planner
+    from belief_service.episode import run_episode
+    from belief_service.scenario import Scenario
+
+    seed = 7
+    proc, _, out = aid_run(tmp_path, "--agents", "3", "--planner", "rigtree", "--seed", str(seed),
+                           "--lockstep", "--budget", "0.6")
+    rc, stdout, err = finish(proc)
+    assert rc == 0, err
+    bus_rec = record_of(out)
+    engine = run_episode(Scenario(agents=3, budget=0.6), seed,
+                         [make_planner("rigtree") for _ in range(3)]).record
+    assert bus_rec["final_trace"] == engine["final_trace"]  # exactly: same float order
+    assert bus_rec["trace_curve"] == engine["trace_curve"]
+    assert bus_rec["measurements"] == engine["measurements"]
+    assert bus_rec["paths"] == engine["paths"]
+    assert bus_rec["intents"] == engine["intents"]
+    assert [(d["agent"], d["distance"]) for d in bus_rec["decisions"]] == \
+        [(d["agent"], d["distance"]) for d in engine["decisions"]]
+    assert set(engine) <= set(bus_rec)  # the same keys, plus the bus's own
+    assert bus_rec["dead_agents"] == [] and bus_rec["hung_agents"] == []
+    for f in ("scenario.json", "stats.json", "summary.json", "logs/world.log",
+              "logs/monitor.log", "logs/agent-0.log", "agents/agent-2.json"):
+        assert (out / f).exists(), f
+    assert "final trace" in stdout
+
+
+def test_agent_started_by_hand_joins_the_team(tmp_path):
+    """--spawn-agents leaves agent 2 to us, as on another machine: it has no track file,
+    so its part of the record comes from the bus alone; lockstep stays exact."""
+    from agent_node.planners import make_planner
+    from belief_service.episode import run_episode
+    from belief_service.scenario import Scenario
+
+    proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "2", "--lockstep",
+                              "--budget", "0.6", "--spawn-agents", "0-1")
+    deadline = time.monotonic() + 30
+    while not (out / "scenario.json").exists():  # written once the router listens
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    hand = subprocess.Popen([sys.executable, "-m", "agent_node", "--id", "2", "--team",
+                             f"t{port}", "--connect", bus.endpoint(port)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        rc, _, err = finish(proc, timeout=60)
+        assert rc == 0, err
+        assert hand.wait(timeout=10) == 0  # it left on the launcher's stop message
+    finally:
+        hand.kill()
+    rec = record_of(out)
+    engine = run_episode(Scenario(agents=3, budget=0.6), 2,
+                         [make_planner("rigtree") for _ in range(3)]).record
+    assert rec["final_trace"] == engine["final_trace"]
+    assert [d["seconds"] is None for d in rec["decisions"]] == \
+        [d["agent"] == 2 for d in rec["decisions"]]
+    assert rec["paths"][2][0] == engine["paths"][2][0] and rec["paths"][2][-1] == \
+        pytest.approx(engine["paths"][2][-1])
+
+
+# --- (b) free-running: every agent fuses its peers' intents ------------------------------------
+
+
+def test_free_running_agents_fuse_peer_intents(tmp_path):
+    proc, _, out = aid_run(tmp_path, "--agents", "3", "--seed", "3", "--budget", "0.6")
+    rc, _, err = finish(proc)
+    assert rc == 0, err
+    stats = json.loads((out / "stats.json").read_text())
+    assert sorted(stats) == ["0", "1", "2"]
+    for agent, counters in stats.items():
+        assert counters["fused"] >= 1, (agent, counters)
+        assert counters.get("rejected", 0) == 0 and counters.get("gaps", 0) == 0
+        assert counters["decisions"] == 3
+    rec = record_of(out)
+    assert rec["complete"] and rec["distances"] == pytest.approx([0.6] * 3)
+    assert rec["final_trace"] == rec["trace_curve"][-1][1]
+
+
+# --- (c) a SIGKILLed agent ------------------------------------------------------------------------
+
+
+def test_killed_agent_leaves_the_team_finishing(tmp_path):
+    proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "4", "--budget", "3.0")
+    victim = agent_pid(proc.pid, 1)
+    when_moved(port, f"t{port}", 1, lambda: os.kill(victim, signal.SIGKILL))
+    rc, _, err = finish(proc)
+    assert rc == 0, err
+    rec = record_of(out)
+    assert rec["dead_agents"] == [1]
+    assert rec["complete"]
+    assert rec["distances"][0] == pytest.approx(3.0) and rec["distances"][2] == pytest.approx(3.0)
+    assert 0 < rec["distances"][1] < 3.0
+    assert children_of(proc.pid) == {}
+
+
+# --- (d) a SIGSTOPped agent -----------------------------------------------------------------------
+
+
+def test_stopped_agent_is_left_behind_within_seconds(tmp_path):
+    proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "5", "--budget", "3.0")
+    victim = agent_pid(proc.pid, 2)
+    stopped_at = []
+
+    def freeze():
+        os.kill(victim, signal.SIGSTOP)
+        stopped_at.append(time.monotonic())
+
+    when_moved(port, f"t{port}", 2, freeze)
+    rc, _, err = finish(proc)
+    assert rc == 0, err
+    rec = record_of(out)
+    assert 2 in rec["dead_agents"] + rec["hung_agents"]  # lease (2 s) or heartbeat (3 s)
+    assert rec["distances"][0] == pytest.approx(3.0) and rec["distances"][1] == pytest.approx(3.0)
+    assert stopped_at and rec["wall_time_s"] < 15.0
+    assert children_of(proc.pid) == {}  # the launcher killed the stopped one too
+
+
+# --- (e) malformed messages are counted and dropped -----------------------------------------------
+
+
+TYPE_OF = {"measurements": "MeasurementBatch", "intent": "Intent", "odom": "Odom"}
+
+
+def malformed(i: int, sender: int) -> tuple[str, bytes]:
+    """The i-th malformed payload and the kind of key it goes on."""
+    kind = ("measurements", "intent", "odom")[i % 3]
+    good_odom = {"agent": 1 - sender, "position": np.array([0.5, 0.5]), "distance": 0.0,
+                 "remaining": 1.0, "done": False, "heartbeat": 1, "stamp": 1.0, "episode": "x"}
+    variants = [
+        os.urandom(1 + i % 50),  # not msgpack (or not a map)
+        b"",
+        msgpack.packb([1, "Odom", {}]),  # bad envelope
+        msgpack.packb({"v": 2, "type": "Odom", "body": {}}),  # bad version
+        msgpack.packb({"v": 1, "type": "Nope", "body": {}}),  # unknown type
+        ip.encode(ip.Score(distance=1.0, trace=1.0, measurements=0, stamp=1.0)),  # unexpected
+        msgpack.packb({"v": 1, "type": TYPE_OF[kind], "body": {"agent": sender}}),  # invalid
+        b"\x00" * (ip.SMALL_CAP + 10),  # oversize
+        ip.encode(ip.Odom(**good_odom)),  # well formed, but another agent's message on our key
+    ]
+    payload = variants[i % len(variants)]
+    if i % len(variants) == 8:
+        kind = "odom"
+    return kind, payload
+
+
+def test_malformed_messages_are_counted_not_fatal(tmp_path):
+    from belief_service.scenario import Scenario
+    from launcher.run import RunConfig, run
+
+    # Two agents: a message on agent k's key is heard by exactly one agent, the other one,
+    # so the rejections of the team sum to the number of messages sent.
+    n_bad = 1000
+    cfg = RunConfig(scenario=Scenario(agents=2, budget=3.0), planners={0: "rigtree",
+                    1: "rigtree"}, seed=6, out=tmp_path / "run", port=0,
+                    team="malformed", timeout=120, live=False)
+    injector = {}
+
+    def inject(team):
+        def send():
+            pubs = {}
+            for i in range(n_bad):
+                sender = i % 2
+                kind, payload = malformed(i, sender)
+                key = ip.keys.agent_key(team.cfg.team, sender, kind)
+                if key not in pubs:
+                    pubs[key] = team.session.declare_publisher(
+                        key, congestion_control=bus.BLOCK)
+                pubs[key].put(payload)
+            for p in pubs.values():
+                p.undeclare()
+        injector["thread"] = threading.Thread(target=send)
+        injector["thread"].start()  # while the episode runs
+
+    def check(team):
+        injector["thread"].join()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            stats = team.query_stats()
+            if sum(c.get("rejected", 0) for c in stats.values()) >= n_bad:
+                break
+            time.sleep(0.1)
+        # The monitor exits once it has written the record; everyone else is still up.
+        assert team.child("monitor").proc.returncode == 0
+        assert all(c.proc.poll() is None for c in team.children if c.name != "monitor")
+
+    summary = run(cfg, before_start=inject, before_stop=check)
+    stats = json.loads((tmp_path / "run" / "stats.json").read_text())
+    assert sorted(stats) == ["0", "1"]
+    assert sum(c.get("rejected", 0) for c in stats.values()) == n_bad
+    assert all(c.get("rejected", 0) > 0 for c in stats.values())
+    reasons = {k for c in stats.values() for k in c if k.startswith("rejected.")}
+    assert {"rejected.not_msgpack", "rejected.oversize", "rejected.invalid",
+            "rejected.wrong_agent"} <= reasons
+    assert summary["complete"] and summary["dead_agents"] == []
+    assert [a["distance"] for a in summary["agents"]] == pytest.approx([3.0, 3.0])
+
+
+# --- (f) a busy port, and Ctrl-C ------------------------------------------------------------------
+
+
+def test_busy_port_is_a_clear_error():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "launcher.cli", "run", "--port", str(port),
+                            "--budget", "0.6"], cwd=ROOT, capture_output=True, text=True,
+                           timeout=60)
+    assert r.returncode == 2
+    assert "--port" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_ctrl_c_leaves_no_process_behind(tmp_path):
+    proc, _, out = aid_run(tmp_path, "--agents", "3", "--budget", "60")
+    deadline = time.monotonic() + 60
+    while not list((out / "agents").glob("agent-*.json")):  # the episode has started
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    assert len(children_of(proc.pid)) == 5
+    proc.send_signal(signal.SIGINT)
+    rc, _, err = finish(proc, timeout=30)
+    assert rc == 130, err
+    assert children_of(proc.pid) == {}

@@ -1,0 +1,212 @@
+"""Behaviour cloning of the diffusion policy on expert demonstrations.
+
+AdamW with warm-up and cosine decay, an EMA of the weights (what gets evaluated and
+saved), several noise draws per encoded observation (the encoder is the expensive part),
+random sign flips of the Laplacian eigenvectors, periodic evaluation through the bench
+engine on validation seeds keeping the best, a CSV log, --resume and --max-minutes.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.policy.config import PolicyConfig
+from agent_node.policy.ddpm import DDPM
+from agent_node.policy.encoder import EncoderInput, ObservationEncoder
+from agent_node.policy.unet import ConditionalUnet1D
+from trainer.expert_data import ExpertData
+
+PRESETS = {"cpu": PolicyConfig.cpu, "reference": PolicyConfig.reference,
+           "tiny": PolicyConfig.tiny}
+
+
+@dataclass
+class BCConfig:
+    preset: str = "cpu"
+    steps: int = 20000
+    batch: int = 256
+    n_noise: int = 4  # noise draws per encoded observation
+    lr: float = 3e-4
+    weight_decay: float = 1e-6
+    warmup: int = 500
+    ema_decay: float = 0.995
+    eval_every: int = 1000
+    eval_seeds: list[int] = field(default_factory=lambda: list(range(100, 116)))
+    eval_agents: int = 3
+    val_fraction: float = 0.05
+    seed: int = 0
+    device: str = "cpu"
+    max_minutes: float | None = None
+
+
+def lr_at(step: int, cfg: BCConfig) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+class Batches:
+    """Model inputs for sample indices: frames, per-episode roadmap tensors, actions."""
+
+    def __init__(self, data: ExpertData, policy: PolicyConfig, mu_th: float, device: str):
+        self.data, self.policy, self.mu_th, self.device = data, policy, mu_th, device
+
+    def __call__(self, idx: np.ndarray, rng: np.random.Generator | None = None):
+        d = self.data
+        nodes, agent = d.frames(idx, self.mu_th)
+        ep = d.episode[idx]
+        pos = d.pos_enc[ep].astype(np.float32)
+        if rng is not None:  # eigenvector signs are arbitrary: teach the model so
+            pos = pos * rng.choice([-1.0, 1.0], size=(len(idx), 1, pos.shape[-1])).astype(
+                np.float32)
+        inp = EncoderInput(torch.from_numpy(nodes), torch.from_numpy(pos),
+                           torch.from_numpy(agent),
+                           torch.from_numpy(d.neighbors[ep].astype(np.int64))).to(self.device)
+        x0 = torch.from_numpy(d.actions[idx] / self.policy.action_scale).to(self.device)
+        return inp, x0.clamp(-self.policy.clip_sample, self.policy.clip_sample)
+
+
+def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:
+    """Mean final trace of the checkpoint's team on validation seeds (the bench engine)."""
+    from agent_node.planners.diffusion import DiffusionPlanner
+    from belief_service.episode import run_episode
+    from belief_service.scenario import Scenario
+
+    policy = load_checkpoint(ckpt_dir)
+    sc = Scenario(agents=agents)
+    traces, times = [], []
+    for s in seeds:
+        planners = [DiffusionPlanner(policy, "diffusion") for _ in range(agents)]
+        rec = run_episode(sc, s, planners, "diffusion").record
+        traces.append(rec["final_trace"])
+        times.append(rec["wall_time_s"])
+    return {"seeds": f"{seeds[0]}-{seeds[-1]}", "agents": agents,
+            "trace_mean": float(np.mean(traces)), "trace_std": float(np.std(traces)),
+            "time_mean_s": float(np.mean(times))}
+
+
+def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
+             progress=None) -> dict:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    data = ExpertData.load(data_dir)
+    mu_th = float(data.config.get("scenario", {}).get("mu_th", 0.4))
+    policy_cfg = PRESETS[cfg.preset]()
+    out.mkdir(parents=True, exist_ok=True)
+
+    # Hold out whole episodes for the validation loss.
+    n_ep = len(data.seeds)
+    val_eps = set(rng.choice(n_ep, size=max(1, int(n_ep * cfg.val_fraction)), replace=False))
+    is_val = np.isin(data.episode, list(val_eps))
+    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)[:1024]
+
+    encoder = ObservationEncoder(policy_cfg).to(cfg.device)
+    denoiser = ConditionalUnet1D.from_config(policy_cfg).to(cfg.device)
+    ddpm = DDPM.from_config(policy_cfg, cfg.device)
+    params = list(encoder.parameters()) + list(denoiser.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema_enc, ema_den = copy.deepcopy(encoder), copy.deepcopy(denoiser)
+    step, best, started = 0, math.inf, time.time()
+    state_file = out / "train_state.pt"
+    if resume and state_file.exists():
+        st = torch.load(state_file, map_location=cfg.device, weights_only=True)
+        encoder.load_state_dict(st["encoder"])
+        denoiser.load_state_dict(st["denoiser"])
+        ema_enc.load_state_dict(st["ema_encoder"])
+        ema_den.load_state_dict(st["ema_denoiser"])
+        opt.load_state_dict(st["optimizer"])
+        step, best = int(st["step"]), float(st["best"])
+        rng = np.random.default_rng(cfg.seed + step)
+    batches = Batches(data, policy_cfg, mu_th, cfg.device)
+    log_path = out / "train_log.csv"
+    new_log = not (resume and log_path.exists())
+    log = open(log_path, "w" if new_log else "a", newline="")
+    writer = csv.writer(log)
+    if new_log:
+        writer.writerow(["step", "wall_s", "lr", "loss", "val_loss", "eval_trace", "best"])
+    deadline = started + 60 * cfg.max_minutes if cfg.max_minutes else None
+    summary = {"samples": len(data), "episodes": n_ep, "expert": data.config.get("expert"),
+               "preset": cfg.preset, "config": cfg.__dict__ | {"eval_seeds": cfg.eval_seeds}}
+    losses: list[float] = []
+    try:
+        while step < cfg.steps:
+            if deadline is not None and time.time() > deadline:
+                break
+            encoder.train()
+            denoiser.train()
+            idx = rng.choice(train_idx, size=cfg.batch)
+            inp, x0 = batches(idx, rng)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            loss = ddpm.training_loss(denoiser, x0, encoder(inp), n_noise=cfg.n_noise)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            with torch.no_grad():  # EMA: what gets evaluated and saved
+                decay = min(cfg.ema_decay, (1 + step) / (10 + step))
+                for m, e in ((encoder, ema_enc), (denoiser, ema_den)):
+                    for p, q in zip(m.parameters(), e.parameters(), strict=True):
+                        q.mul_(decay).add_(p.detach(), alpha=1 - decay)
+            step += 1
+            losses.append(loss.item())
+            if progress is not None:
+                progress(step, losses[-1])
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                best = _checkpoint(out, step, started, best, losses, cfg, policy_cfg, summary,
+                                   ema_enc, ema_den, ddpm, batches, val_idx, writer, log)
+                losses = []
+                torch.save({"encoder": encoder.state_dict(), "denoiser": denoiser.state_dict(),
+                            "ema_encoder": ema_enc.state_dict(),
+                            "ema_denoiser": ema_den.state_dict(),
+                            "optimizer": opt.state_dict(), "step": step, "best": best},
+                           state_file)
+    finally:
+        log.close()
+    summary.update({"steps": step, "best_eval_trace": best,
+                    "wall_time_s": time.time() - started})
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+@torch.no_grad()
+def val_loss(ddpm, encoder, denoiser, batches, idx) -> float:
+    encoder.eval()
+    denoiser.eval()
+    g = torch.Generator(device=ddpm.betas.device).manual_seed(0)
+    total = 0.0
+    for i in range(0, len(idx), 256):
+        inp, x0 = batches(idx[i:i + 256])
+        total += float(ddpm.training_loss(denoiser, x0, encoder(inp), n_noise=4,
+                                          generator=g)) * len(x0)
+    return total / max(1, len(idx))
+
+
+def _checkpoint(out, step, started, best, losses, cfg, policy_cfg, summary, ema_enc, ema_den,
+                ddpm, batches, val_idx, writer, log) -> float:
+    vl = val_loss(ddpm, ema_enc, ema_den, batches, val_idx)
+    training = {**summary, "steps": step, "wall_time_s": time.time() - started,
+                "train_loss": float(np.mean(losses)) if losses else None, "val_loss": vl}
+    save_checkpoint(out / "last", encoder=ema_enc, denoiser=ema_den, config=policy_cfg,
+                    training=training)
+    ev = evaluate(out / "last", cfg.eval_seeds, cfg.eval_agents) if cfg.eval_seeds else None
+    score = ev["trace_mean"] if ev else vl
+    if score < best:
+        best = score
+        save_checkpoint(out / "best", encoder=ema_enc, denoiser=ema_den, config=policy_cfg,
+                        training=training, evaluation={"validation": ev} if ev else {})
+    writer.writerow([step, round(time.time() - started, 1), lr_at(step, cfg),
+                     training["train_loss"], vl, ev["trace_mean"] if ev else "", best])
+    log.flush()
+    return best
