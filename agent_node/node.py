@@ -97,6 +97,7 @@ class AgentNode:
             session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
                                        lambda s: self._on_peer(s, ip.Odom)),
             session.declare_queryable(ip.keys.stats(team, agent_id), self._on_stats),
+            session.declare_queryable(ip.keys.swap(team, agent_id), self._on_swap),
         ]
         self.alive = bus.Liveliness(session, team, on_change=self._notify)
         # Declared last: a present token means every subscriber above is in place.
@@ -207,7 +208,41 @@ class AgentNode:
 
     def _on_stats(self, query) -> None:
         reply = ip.Stats(agent=self.id, counters=self.counters.snapshot())
-        query.reply(query.key_expr, ip.encode(reply))
+        # Our own key, not the query's: a wildcard query must see one reply per agent.
+        query.reply(ip.keys.stats(self.team, self.id), ip.encode(reply))
+
+    def _on_swap(self, query) -> None:
+        """Validate a checkpoint and take it for the next decision, or refuse and keep the
+        old one. Never raises: a bad request is an answer, not a crash."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        req = ip.safe_decode(payload, ip.SwapRequest, self.counters)
+        if req is None:
+            reply = ip.SwapReply(ok=False, version=self.version(), reason="malformed request")
+        else:
+            reply = self._swap(req.checkpoint)
+        self.counters.count("swaps.ok" if reply.ok else "swaps.refused")
+        log.info("swap to %s: %s", req.checkpoint if req else "?", reply.reason or reply.version)
+        query.reply(ip.keys.swap(self.team, self.id), ip.encode(reply))
+
+    def version(self) -> str:
+        return getattr(self.planner, "version", self.spec)
+
+    def _swap(self, checkpoint: str) -> ip.SwapReply:
+        if not hasattr(self.planner, "swap"):
+            return ip.SwapReply(ok=False, version=self.version(),
+                                reason=f"planner {self.spec!r} takes no checkpoint")
+        from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
+
+        try:
+            policy = load_checkpoint(checkpoint)
+        except CheckpointError as e:
+            return ip.SwapReply(ok=False, version=self.version(), reason=str(e)[:1000])
+        except Exception as e:  # anything else a broken file can raise: refuse, keep going
+            return ip.SwapReply(ok=False, version=self.version(),
+                                reason=f"{type(e).__name__}: {e}"[:1000])
+        with self.cv:  # the planner reads its policy once per decision
+            self.planner.swap(policy)
+        return ip.SwapReply(ok=True, version=policy.version)
 
     def _heartbeat(self) -> None:
         while not self.stop.wait(bus.HEARTBEAT_S):
@@ -305,7 +340,9 @@ class AgentNode:
     def _episode(self) -> None:
         ctl, sc = self.control, self.scenario
         spec = ctl.planners.get(self.id, self.spec)
-        planner = self.planner if spec == self.spec else make_planner(spec)
+        if spec != self.spec:
+            self.planner, self.spec = make_planner(spec), spec
+        planner = self.planner
         planner.reset(sc, ctl.seed, self.id)
         start = start_point(ctl.seed)
         state = AgentState(start.copy(), path=[start.tolist()])
@@ -325,8 +362,10 @@ class AgentNode:
                     break
                 batches, self.pending = sorted(self.pending, key=lambda b: b[0]), []
                 peers = self._peer_intents()
+            t0 = time.perf_counter()
             for _, points, values in batches:  # global event order (distance, id)
                 belief.add(points, values)
+            gp_update = time.perf_counter() - t0
             obs = Observation(position=state.position.copy(), remaining=sc.budget - state.distance,
                               distance=state.distance, residual=state.residual, belief=belief,
                               roadmap=roadmap, peers=peers)
@@ -339,7 +378,9 @@ class AgentNode:
             # The track file first, so that whoever sees our batch can read it.
             self.track["decisions"].append({"agent": self.id, "distance": obs.distance,
                                             "seconds": seconds,
-                                            "timings": plan.info.get("timings", {})})
+                                            "version": plan.info.get("version"),
+                                            "timings": {**plan.info.get("timings", {}),
+                                                        "gp_update": gp_update}})
             self.track["intents"].append({"agent": self.id, "distance": obs.distance,
                                           "mean": it.mean.tolist(), "cov": it.cov.tolist(),
                                           "waypoints": plan.path.tolist()})
@@ -414,7 +455,12 @@ def main(argv=None) -> int:
         return 1
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-    node = AgentNode(session, args.team, args.id, args.planner, args.out, stop)
+    try:
+        node = AgentNode(session, args.team, args.id, args.planner, args.out, stop)
+    except Exception as e:  # e.g. a checkpoint that is not there: one line, not a traceback
+        log.error("cannot start: %s: %s", type(e).__name__, e)
+        session.close()
+        return 1
     try:
         return node.run()
     except Exception:

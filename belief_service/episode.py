@@ -120,8 +120,11 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
         if on_decision is not None:
             on_decision(i, obs, plan)
         meas, values, walked, rest = execute_plan(scenario, env.measure, a, plan)
+        t1 = time.perf_counter()
         if len(meas):
             belief.add(meas, values)
+        update = time.perf_counter() - t1
+        if len(meas):
             measurements.extend([[i, float(x), float(y), float(v)]
                                  for (x, y), v in zip(meas, values, strict=True)])
         if walked <= EPS:  # a planner that cannot move would loop forever
@@ -130,7 +133,7 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
         it = plan.intent
         intents[i] = Intent(it.mean, it.cov, np.zeros((0, 2)) if a.done else rest, it.distance)
         decisions.append({"agent": i, "distance": obs.distance, "seconds": seconds,
-                          "timings": plan.info.get("timings", {})})
+                          "timings": {**plan.info.get("timings", {}), "gp_update": update}})
         intent_log.append({"agent": i, "distance": obs.distance, "mean": it.mean.tolist(),
                            "cov": it.cov.tolist(), "waypoints": plan.path.tolist()})
         team = sum(ag.distance for ag in agents)

@@ -191,16 +191,47 @@ def run(
 
 
 @app.command()
+def swap(
+    agent: int = typer.Option(..., min=0, help="agent id"),
+    checkpoint: Path = typer.Option(..., help="checkpoint directory to load"),
+    team: str = typer.Option("aid", help="team name"),
+    connect: str = typer.Option("tcp/127.0.0.1:7447", help="router to connect to"),
+    timeout: float = typer.Option(30.0, min=0.1, help="seconds to wait for the agent"),
+):
+    """Swap one running agent's checkpoint; it validates it or refuses and keeps the old."""
+    from intent_proto import keys
+
+    from launcher.swap import request_swap
+
+    try:
+        keys.check_team(team)
+    except ValueError as e:
+        raise bad("--team", str(e)) from None
+    try:
+        reply = request_swap(connect, team, agent, str(checkpoint.resolve()), timeout)
+    except Exception as e:  # zenoh cannot connect: say where
+        raise bad("--connect", f"cannot reach {connect}: {e}") from None
+    if reply is None:
+        typer.echo(f"aid: error: agent {agent} of team {team!r} did not answer", err=True)
+        sys.exit(1)
+    if not reply.ok:
+        typer.echo(f"refused: {reply.reason} (agent {agent} keeps version {reply.version})")
+        sys.exit(1)
+    typer.echo(f"agent {agent} now runs version {reply.version}")
+
+
+@app.command()
 def plot(
     record: Optional[Path] = typer.Argument(
         None, help="run directory, bench output, or a records.jsonl/record.jsonl file"),
     episode: Optional[int] = typer.Option(None, help="the seed of the episode to draw"),
-    at: Optional[float] = typer.Option(None, help="team distance to draw [default: the end]"),
-    out: Optional[Path] = typer.Option(None, help="output file [default: beside the record]"),
+    at: Optional[float] = typer.Option(None, help="team distance to draw (default: the end)"),
+    out: Optional[Path] = typer.Option(None, help="output file (default: beside the record)"),
     animate: bool = typer.Option(False, help="write a GIF of the episode over distance"),
     planner: Optional[str] = typer.Option(None, help="pick the record of this planner"),
     agents: Optional[int] = typer.Option(None, help="pick the record of this team size"),
     agent: int = typer.Option(0, help="the agent whose own intent is drawn"),
+    dpi: int = typer.Option(80, min=20, max=600, help="pixels per inch of the picture"),
     bench_dir: Optional[Path] = typer.Option(None, "--bench",
                                              help="draw a bench: Table 1 and trace curves"),
 ):
@@ -211,9 +242,9 @@ def plot(
         raise bad("RECORD", "give a RECORD to draw an episode, or --bench DIR (not both)")
     try:
         if bench_dir is not None:
-            path = plot_bench(bench_dir, out)
+            path = plot_bench(bench_dir, out, dpi)
         else:
-            path = plot_record(record, episode, at, out, animate, planner, agents, agent)
+            path = plot_record(record, episode, at, out, animate, planner, agents, agent, dpi)
     except PlotError as e:
         raise bad(e.param, str(e)) from None
     typer.echo(f"wrote {path}")
@@ -222,7 +253,7 @@ def plot(
 @app.command()
 def spy(
     keyexpr: Optional[str] = typer.Argument(
-        None, help="key expression to watch [default: aid/** or aid/<team>/**]"),
+        None, help="key expression to watch (default: aid/**, or aid/<team>/** with --team)"),
     connect: str = typer.Option("tcp/127.0.0.1:7447", help="router endpoint"),
     team: Optional[str] = typer.Option(None, help="only this team (--stats: default aid)"),
     echo: bool = typer.Option(False, help="print every message"),
@@ -282,7 +313,7 @@ def main() -> None:
 
         single_thread_env()
     try:
-        app(standalone_mode=False)
+        sys.exit(app(standalone_mode=False) or 0)
     except typer.Exit as e:
         sys.exit(e.exit_code)
     except typer.Abort:

@@ -32,7 +32,7 @@ def with_scenario_options(func):
         params.append(inspect.Parameter(
             name, inspect.Parameter.KEYWORD_ONLY,
             default=typer.Option(None, flag(name), help=f"{info.description} "
-                                 f"[default: {info.default}]", rich_help_panel="Scenario"),
+                                 f"(default: {info.default})", rich_help_panel="Scenario"),
             annotation=Optional[type(info.default)],
         ))
 
@@ -79,14 +79,27 @@ def int_list(text: str, param: str, minimum: int = 1) -> list[int]:
 
 
 def planner_list(text: str, param: str = "--planners") -> list[str]:
-    from agent_node.planners import parse_spec
+    from agent_node.planners import LEARNED, parse_spec
 
     specs = [s.strip() for s in text.split(",") if s.strip()]
     if not specs:
         raise bad(param, "empty planner list")
     for s in specs:
         try:
-            parse_spec(s)
+            name, ckpt = parse_spec(s)
         except ValueError as e:
             raise bad(param, str(e)) from None
+        if name in LEARNED:
+            check_checkpoint(name, ckpt, param)
     return specs
+
+
+def check_checkpoint(name: str, ckpt: str | None, param: str) -> None:
+    """Refuse a learned planner whose checkpoint cannot be loaded, saying why."""
+    from agent_node.planners.diffusion import resolve_checkpoint
+    from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
+
+    try:
+        load_checkpoint(resolve_checkpoint(name, ckpt))
+    except CheckpointError as e:
+        raise bad(param, str(e)) from None

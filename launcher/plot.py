@@ -13,19 +13,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Ellipse
+
+from agent_node.intent import Intent, fuse_intents
+from agent_node.planners.base import points_at
+from belief_service.episode import new_belief
+from belief_service.field import Environment, grid_points
+from belief_service.gp import GP
+from belief_service.metric import covariance_trace, high_interest
+from belief_service.scenario import Scenario
 
 matplotlib.use("Agg")  # files only, never a window
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Ellipse  # noqa: E402
-
-from agent_node.intent import fuse_intents  # noqa: E402
-from agent_node.planners.base import points_at  # noqa: E402
-from belief_service.episode import new_belief  # noqa: E402
-from belief_service.field import Environment, grid_points  # noqa: E402
-from belief_service.metric import covariance_trace, high_interest  # noqa: E402
-from belief_service.scenario import Scenario  # noqa: E402
 
 EPS = 1e-6
 FINE = 100  # points per axis for the truth and the intent density (the GP lives on its grid)
@@ -98,7 +98,7 @@ class Snapshot:
     distances: np.ndarray  # per agent
     paths: list[np.ndarray]  # executed waypoints up to the moment
     plans: dict[int, dict]  # latest intent record per agent (mean, cov, waypoints, distance)
-    belief: object  # the GP
+    belief: GP
     trace: float
 
 
@@ -211,10 +211,10 @@ def draw_episode(fig, record: dict, snap: Snapshot, agent: int = 0) -> list:
 
     ax = axes[0]  # trajectories over the belief, as the team sees the world
     ax.imshow(grid_image(gp.grid_mean), origin="lower", extent=EXTENT, cmap="Greys",
-              interpolation="bilinear", alpha=0.45)
+              interpolation="nearest", alpha=0.45)
     draw_paths(ax, snap)
     ax.set_title("trajectories and planned paths")
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    ax.legend(loc="best", fontsize=7, framealpha=0.6)
 
     field_panel(axes[1], gp.grid_mean, "GP mean", "viridis", fig, vmin=0.0, vmax=1.0)
     if gp.n:
@@ -263,9 +263,7 @@ def draw_episode(fig, record: dict, snap: Snapshot, agent: int = 0) -> list:
     return list(axes)
 
 
-def _intent(p: dict):
-    from agent_node.intent import Intent
-
+def _intent(p: dict) -> Intent:
     return Intent(np.asarray(p["mean"], float), np.asarray(p["cov"], float))
 
 
@@ -315,7 +313,7 @@ def plot_record(path: Path, seed=None, at=None, out=None, animate=False, planner
     if animate:
         if not 0 <= agent < record["agents"]:
             raise PlotError("--agent", f"agent {agent} is not in this episode")
-        animate_episode(record, out, agent)
+        animate_episode(record, out, agent, dpi=max(20, dpi * 3 // 4))
     else:
         fig, _ = episode_figure(record, at, agent, dpi)
         fig.savefig(out, dpi=dpi)
@@ -361,7 +359,7 @@ def bars(ax, planners, sizes, groups, key: str, ylabel: str) -> None:
     ax.set_ylabel(ylabel)
 
 
-def bench_figure(records: list[dict], dpi: int = 90):
+def bench_figure(records: list[dict], dpi: int = 80):
     planners, sizes, groups = bench_groups(records)
     ncols = 2 + len(sizes)
     fig, axes = plt.subplots(1, ncols, figsize=(4.2 * ncols, 3.8), dpi=dpi,
@@ -392,7 +390,7 @@ def bench_figure(records: list[dict], dpi: int = 90):
     return fig, list(axes)
 
 
-def plot_bench(path: Path, out: Path | None = None, dpi: int = 90) -> Path:
+def plot_bench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
     """`aid plot --bench DIR`: Table 1 and the trace curves as one PNG; returns its path."""
     try:
         records = load_records(path)

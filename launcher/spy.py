@@ -41,18 +41,16 @@ def _xy(p) -> str:
 
 def describe(msg: ip.Message) -> str:
     """One short line for a message: what `ros2 topic echo` would make you scroll for."""
-    if isinstance(msg, ip.Odom):
-        return (f"agent {msg.agent} at {_xy(msg.position)} distance {msg.distance:.2f} "
-                f"remaining {msg.remaining:.2f}{' done' if msg.done else ''} "
-                f"hb {msg.heartbeat}")
+    if isinstance(msg, ip.Odom):  # d: travelled distance, left: remaining budget
+        return (f"agent {msg.agent} at {_xy(msg.position)} d={msg.distance:.2f} "
+                f"left={msg.remaining:.2f}{' done' if msg.done else ''} hb={msg.heartbeat}")
     if isinstance(msg, ip.Intent):
-        return (f"agent {msg.agent} seq {msg.seq} mean {_xy(msg.mean)} "
-                f"{len(msg.waypoints)} waypoints at distance {msg.distance:.2f}")
+        return (f"agent {msg.agent} seq={msg.seq} mean {_xy(msg.mean)} "
+                f"{len(msg.waypoints)} waypoints d={msg.distance:.2f}")
     if isinstance(msg, ip.MeasurementBatch):
-        return (f"agent {msg.agent} seq {msg.seq} {len(msg.values)} measurements "
-                f"at distance {msg.distance:.2f}")
+        return f"agent {msg.agent} seq={msg.seq} {len(msg.values)} points d={msg.distance:.2f}"
     if isinstance(msg, ip.Score):
-        return (f"trace {msg.trace:.2f} at team distance {msg.distance:.2f} "
+        return (f"trace {msg.trace:.2f} at team d={msg.distance:.2f} "
                 f"({msg.measurements} measurements)")
     if isinstance(msg, ip.Control):
         return f"{msg.action} {msg.episode} seed {msg.seed} agents {msg.agents}"
@@ -307,10 +305,15 @@ def echo_line(ev: dict) -> str:
 
 def stats(connect: str, team: str, timeout: float = 2.0) -> list[dict]:
     """Every agent's stats queryable: [{agent, key, counters}] or [{key, malformed...}]."""
+    import zenoh
+
     session = open_session(connect)
     rows = []
+    # Every reply, not the latest per key: a replier may answer on the query's wildcard key.
+    every = zenoh.ConsolidationMode.NONE
     try:
-        for reply in session.get(ip.keys.agent_wildcard(team, "stats"), timeout=timeout):
+        for reply in session.get(ip.keys.agent_wildcard(team, "stats"), timeout=timeout,
+                                 target=zenoh.QueryTarget.ALL, consolidation=every):
             if reply.ok is None:
                 rows.append({"key": "?", "error": str(reply.err.payload.to_bytes()[:200])})
                 continue
@@ -328,7 +331,9 @@ def stats(connect: str, team: str, timeout: float = 2.0) -> list[dict]:
 
 def stats_table(rows: list[dict], team: str):
     """One table: a row per counter, a column per agent (counters outnumber agents)."""
+    from rich.console import Group
     from rich.table import Table
+    from rich.text import Text
 
     agents = [r for r in rows if "counters" in r]
     table = Table(title=f"aid spy --stats  team {team}  ({len(agents)} agents)",
@@ -339,8 +344,6 @@ def stats_table(rows: list[dict], team: str):
     names = sorted({n for r in agents for n in r["counters"]})
     for n in names:
         table.add_row(n, *[str(r["counters"].get(n, 0)) for r in agents])
-    for r in rows:
-        if "counters" not in r:
-            table.caption = (table.caption or "") + (
-                f"{r['key']}: {r.get('malformed', 'error')} {r.get('detail', r.get('error'))}\n")
-    return table
+    problems = [f"{r['key']}: {r.get('malformed', 'error')} {r.get('detail', r.get('error'))}"
+                for r in rows if "counters" not in r]
+    return Group(table, Text("\n".join(problems), style="red")) if problems else table

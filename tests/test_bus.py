@@ -49,6 +49,19 @@ def record_of(out: Path) -> dict:
     return json.loads((out / "record.jsonl").read_text().splitlines()[0])
 
 
+def engine_record(seed: int, agents: int, budget: float, planner: str = "rigtree") -> dict:
+    """The in-process engine's record, on one thread as `aid bench` runs it (and as the
+    agents run: several BLAS/torch threads may sum in another order)."""
+    code = ("import json, sys; from launcher.bench import run_one; "
+            f"r = run_one({planner!r}, {agents}, {seed}, {{'budget': {budget}}}); "
+            "sys.stdout.write(json.dumps(r))")
+    env = {**os.environ, **{v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                              "MKL_NUM_THREADS")}}
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120, check=True)
+    return json.loads(r.stdout)
+
+
 def children_of(pid: int) -> dict[int, str]:
     """Processes started with `--parent <pid>` (every child of that launcher)."""
     found = {}
@@ -108,18 +121,13 @@ def when_moved(port: int, team: str, agent: int, action, timeout=60.0) -> thread
 
 
 def test_lockstep_equals_in_process_engine(tmp_path):
-    from agent_node.planners import make_planner
-    from belief_service.episode import run_episode
-    from belief_service.scenario import Scenario
-
     seed = 7
     proc, _, out = aid_run(tmp_path, "--agents", "3", "--planner", "rigtree", "--seed", str(seed),
                            "--lockstep", "--budget", "0.6")
     rc, stdout, err = finish(proc)
     assert rc == 0, err
     bus_rec = record_of(out)
-    engine = run_episode(Scenario(agents=3, budget=0.6), seed,
-                         [make_planner("rigtree") for _ in range(3)]).record
+    engine = engine_record(seed, 3, 0.6)
     assert bus_rec["final_trace"] == engine["final_trace"]  # exactly: same float order
     assert bus_rec["trace_curve"] == engine["trace_curve"]
     assert bus_rec["measurements"] == engine["measurements"]
@@ -138,10 +146,6 @@ def test_lockstep_equals_in_process_engine(tmp_path):
 def test_agent_started_by_hand_joins_the_team(tmp_path):
     """--spawn-agents leaves agent 2 to us, as on another machine: it has no track file,
     so its part of the record comes from the bus alone; lockstep stays exact."""
-    from agent_node.planners import make_planner
-    from belief_service.episode import run_episode
-    from belief_service.scenario import Scenario
-
     proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "2", "--lockstep",
                               "--budget", "0.6", "--spawn-agents", "0-1")
     deadline = time.monotonic() + 30
@@ -150,6 +154,8 @@ def test_agent_started_by_hand_joins_the_team(tmp_path):
         time.sleep(0.05)
     hand = subprocess.Popen([sys.executable, "-m", "agent_node", "--id", "2", "--team",
                              f"t{port}", "--connect", bus.endpoint(port)], cwd=ROOT,
+                            env={**os.environ, "OMP_NUM_THREADS": "1",
+                                 "OPENBLAS_NUM_THREADS": "1"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         rc, _, err = finish(proc, timeout=60)
@@ -158,8 +164,7 @@ def test_agent_started_by_hand_joins_the_team(tmp_path):
     finally:
         hand.kill()
     rec = record_of(out)
-    engine = run_episode(Scenario(agents=3, budget=0.6), 2,
-                         [make_planner("rigtree") for _ in range(3)]).record
+    engine = engine_record(2, 3, 0.6)
     assert rec["final_trace"] == engine["final_trace"]
     assert [d["seconds"] is None for d in rec["decisions"]] == \
         [d["agent"] == 2 for d in rec["decisions"]]

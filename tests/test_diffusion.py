@@ -43,7 +43,8 @@ def test_tiny_model_learns_an_observation_dependent_expert():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     cfg = PolicyConfig.tiny().replace(attention="full", denoise_steps=10, ft_steps=5)
-    enc, den, ddpm = ObservationEncoder(cfg), ConditionalUnet1D.from_config(cfg), DDPM.from_config(cfg)
+    enc, den = ObservationEncoder(cfg), ConditionalUnet1D.from_config(cfg)
+    ddpm = DDPM.from_config(cfg)
     opt = torch.optim.AdamW(list(enc.parameters()) + list(den.parameters()), lr=3e-3)
     pos = torch.zeros(12, 32)
     for _ in range(400):
