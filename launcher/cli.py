@@ -200,7 +200,6 @@ def swap(
 ):
     """Swap one running agent's checkpoint; it validates it or refuses and keeps the old."""
     from intent_proto import keys
-
     from launcher.swap import request_swap
 
     try:
