@@ -12,18 +12,22 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from agent_node.intent import fit_intent
-from agent_node.observation import ObservationBuilder
+from agent_node.observation import build_frame, laplacian_encoding
 from agent_node.planners.base import Observation, Plan, peer_virtual_points
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
-from agent_node.policy.encoder import EncoderInput
+from agent_node.policy.encoder import neighbor_mask
 from belief_service.metric import VirtualValue, predicted_traces, with_virtual
 from belief_service.scenario import Scenario
+
+# torch warns about Intel-GPU TF32 whenever the oneDNN flag is toggled; it does not apply.
+warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
 BUNDLED = {"diffusion": "diffusion", "diffusion-ft": "diffusion-ft"}
 
@@ -57,6 +61,7 @@ class DiffusionPlanner:
         self.candidates, self.execute_waypoints = candidates, execute_waypoints
         self.virtual, self.score_with_peers = virtual, score_with_peers
         self.device = next(policy.denoiser.parameters()).device
+        self.traced: dict[int, torch.nn.Module] = {}
 
     @classmethod
     def from_spec(cls, name: str, ckpt: str | None, device: str = "cpu") -> DiffusionPlanner:
@@ -67,38 +72,77 @@ class DiffusionPlanner:
         return self.policy.version
 
     def swap(self, policy: LoadedPolicy) -> None:
-        """Take a new (already validated) checkpoint; frames restart with the next episode."""
+        """Take a new (already validated) checkpoint from the next decision on. The kept
+        frame-(t-1) embedding belongs to the old encoder, so it is dropped."""
         self.policy = policy
-        self.device = next(policy.denoiser.parameters()).device
+        self.previous = {}
+        self.traced = {}
+        self.roadmap = None  # the attention mask depends on the new config: rebuild
+
+    def _fast(self, unet):
+        """The U-Net traced and frozen for this batch size: at 5 candidates x 8 steps a
+        denoising call is all call overhead, and tracing (with oneDNN off for convolutions
+        this small) measured 2-2.5x faster here. Falls back to the module if tracing fails."""
+        if self.device.type != "cpu":
+            return unet
+        key = id(unet)
+        if key not in self.traced:
+            x = torch.zeros(self.candidates, unet.horizon, unet.action_dim)
+            k = torch.zeros(self.candidates, dtype=torch.long)
+            c = torch.zeros(self.candidates, self.policy.config.cond_dim)
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    self.traced[key] = torch.jit.freeze(torch.jit.trace(unet.eval(), (x, k, c)))
+            except Exception:  # an exotic module tracing cannot follow: run it as it is
+                self.traced[key] = unet
+        return self.traced[key]
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.scenario = scenario
-        self.builder: ObservationBuilder | None = None
+        self.roadmap = None
+        self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(1_000_003 * seed + agent_id)
 
     def _static(self, obs: Observation) -> None:
-        """Per-episode tensors: the roadmap's encoding and neighbours, built once."""
-        self.builder = ObservationBuilder(obs.roadmap, self.scenario.mu_th)
-        self.pos_enc = torch.from_numpy(self.builder.pos_enc).to(self.device)
-        self.neighbors = torch.from_numpy(obs.roadmap.neighbors).to(self.device)
+        """Per-episode tensors: the roadmap's encoding and attention mask, built once."""
+        self.roadmap = obs.roadmap
+        self.pos_enc = torch.from_numpy(laplacian_encoding(obs.roadmap)).to(self.device)
+        nb = torch.from_numpy(obs.roadmap.neighbors).to(self.device)
+        self.allowed = (None if self.policy.config.attention == "full"
+                        else neighbor_mask(nb, len(obs.roadmap.nodes)))
+
+    def _condition(self, encoder, key: str, node: torch.Tensor, agent: torch.Tensor):
+        """Condition (1, 2d) from frames t-1 and t. A frame's embedding depends on that frame
+        alone, so frame t's is kept and reused as frame t-1 next time: one encoder pass a
+        decision, not two."""
+        z = encoder.graph(node, self.pos_enc, agent, self.allowed)
+        before = self.previous.get(key, z)
+        self.previous[key] = z
+        return torch.cat([before, z], dim=-1)
 
     @torch.inference_mode()
     def sample_paths(self, obs: Observation) -> tuple[np.ndarray, dict]:
         """(C, T, 2) absolute waypoints, clipped to the map, and timings."""
         t0 = time.perf_counter()
-        if self.builder is None or self.builder.roadmap is not obs.roadmap:
+        if self.roadmap is not obs.roadmap:
             self._static(obs)
-        nodes, agent = self.builder(obs)
-        inp = EncoderInput(torch.from_numpy(nodes)[None].to(self.device), self.pos_enc,
-                           torch.from_numpy(agent)[None].to(self.device), self.neighbors)
+        frame = build_frame(obs, obs.roadmap, self.scenario.mu_th)
+        node = torch.from_numpy(frame.node_feats)[None].to(self.device)
+        agent = torch.from_numpy(frame.agent_feats)[None].to(self.device)
         t1 = time.perf_counter()
-        p = self.policy
-        cond = p.encoder(inp)
-        ft_cond = p.ft_encoder(inp) if p.ft_encoder is not None else None
+        p = self.policy  # read once: a swap between decisions takes effect at the next one
+        cond = self._condition(p.encoder, "encoder", node, agent)
+        ft_cond = (self._condition(p.ft_encoder, "ft_encoder", node, agent)
+                   if p.ft_encoder is not None else None)
         t2 = time.perf_counter()
-        out = p.ddpm.sample(p.denoiser, cond, self.candidates, generator=self.generator,
-                            ft_model=p.ft_denoiser, ft_cond=ft_cond)
+        with torch.backends.mkldnn.flags(enabled=self.device.type != "cpu"):
+            out = p.ddpm.sample(self._fast(p.denoiser), cond, self.candidates,
+                                shape=(p.denoiser.horizon, p.denoiser.action_dim),
+                                generator=self.generator, ft_cond=ft_cond,
+                                ft_model=None if p.ft_denoiser is None else self._fast(
+                                    p.ft_denoiser))
         deltas = (out.x0[0] * p.config.action_scale).double().cpu().numpy()
         t3 = time.perf_counter()
         way = np.clip(obs.position + np.cumsum(deltas, axis=1), 0.0, 1.0)
