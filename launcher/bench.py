@@ -103,7 +103,10 @@ def summarize(records: list[dict], baseline: str | None = None, n_boot: int = 10
                "time_mean_s": float(wt.mean()), "time_std_s": float(wt.std()),
                "decision_ms_p50": float(np.percentile(dec, 50) * 1e3),
                "decision_ms_p95": float(np.percentile(dec, 95) * 1e3),
-               "decision_ms_parts": {k: float(np.mean(v) * 1e3) for k, v in parts.items()}}
+               "decision_ms_parts": {k: {"mean": float(np.mean(v) * 1e3),
+                                         "p50": float(np.percentile(v, 50) * 1e3),
+                                         "p95": float(np.percentile(v, 95) * 1e3)}
+                                     for k, v in parts.items()}}
         if baseline is not None and (baseline, n) in groups and spec != baseline:
             row["vs_baseline"] = paired(groups[(baseline, n)], recs, n_boot)
         rows.append(row)

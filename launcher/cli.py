@@ -150,6 +150,93 @@ def train_bc_cmd(
                f"validation trace {summary['best_eval_trace']:.2f} -> {out}/best")
 
 
+@train_app.command("dppo")
+@with_scenario_options
+def train_dppo_cmd(
+    init: Path = typer.Option(..., help="behaviour-cloned checkpoint to fine-tune"),
+    out: Path = typer.Option(..., help="run directory (last/, best/, train_log.csv, "
+                             "curves.png, train_state.pt)"),
+    workers: int = typer.Option(2, min=0, help="rollout worker processes spawned here "
+                                "(0: only workers started by hand with --connect)"),
+    resume: bool = typer.Option(False, help="continue the run in OUT after a stop or crash"),
+    connect: Optional[str] = typer.Option(None, help="join this router (tcp/HOST:PORT) "
+                                          "instead of starting one"),
+    port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
+    run_name: Optional[str] = typer.Option(None, "--run", help="run name in the keys "
+                                           "aid/train/<run>/ [default: OUT's name]"),
+    scale: str = typer.Option("cpu", help="batching preset: cpu (6 episodes, 4 epochs, 50 "
+                              "iterations) or reference (50, 10, 500)"),
+    iterations: Optional[int] = typer.Option(None, min=1, help="total iterations [scale]"),
+    episodes_per_iter: Optional[int] = typer.Option(None, min=1, help="team episodes an "
+                                                    "iteration [scale]"),
+    epochs: Optional[int] = typer.Option(None, min=1, help="PPO epochs an iteration [scale]"),
+    minibatch: Optional[int] = typer.Option(None, min=1, help="decisions a minibatch [scale]"),
+    agents: int = typer.Option(3, min=1, help="team size"),
+    eval_every: int = typer.Option(5, min=0, help="iterations between evaluations"),
+    eval_seeds: str = typer.Option("100-109", help="validation seeds (100-199); 'none': skip"),
+    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+    actor_lr: float = typer.Option(1e-5, help="learning rate of the fine-tuned denoiser"),
+    critic_lr: float = typer.Option(1e-4, help="learning rate of the critic"),
+    critic_warmup: int = typer.Option(2, min=0, help="iterations with the actor frozen"),
+    std_floor: float = typer.Option(0.1, help="sampling and log-prob std floor"),
+    floor_units: str = typer.Option("model", help="model: the floor in normalised action "
+                                    "units (DPPO's; 0.1 = 0.01 raw); raw: in world units "
+                                    "(0.1 = the reference's, 1.0 in model units)"),
+    logprob_elements: str = typer.Option("executed", help="executed (the T_a=2 executed "
+                                         "waypoints) or all (8)"),
+    train_encoder: bool = typer.Option(False, help="also fine-tune a copy of the encoder"),
+    threads: int = typer.Option(2, min=1, help="torch threads of the trainer"),
+    plot_only: bool = typer.Option(False, help="only redraw OUT/curves.png from the log"),
+    scenario_overrides: dict = None,
+):
+    """DPPO fine-tuning of the last denoising steps: a trainer and rollout workers on zenoh."""
+    from trainer.dppo import SCALES, TrainConfig, TrainError, plot_curves, train_dppo
+    from trainer.dppo_core import DPPOConfig
+
+    if plot_only:
+        if not (out / "train_log.csv").exists():
+            raise bad("--out", f"{out} has no train_log.csv")
+        typer.echo(f"wrote {plot_curves(out)}")
+        return
+    if scale not in SCALES:
+        raise bad("--scale", f"unknown scale {scale!r} (choose from {', '.join(SCALES)})")
+    preset = SCALES[scale]
+    planner_list(f"diffusion:{init}", "--init")  # a loadable checkpoint, or say why not
+    seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
+    warn_seed_range(seed_list, range(100, 200), "validation")
+    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
+        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
+    try:
+        port_n = 0 if port.strip().lower() == "auto" else int(port)
+    except ValueError:
+        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
+    try:
+        dppo = DPPOConfig(actor_lr=actor_lr, critic_lr=critic_lr, critic_warmup=critic_warmup,
+                          std_floor=std_floor, floor_units=floor_units,
+                          logprob_elements=logprob_elements, train_encoder=train_encoder,
+                          epochs=epochs or preset["epochs"],
+                          minibatch=minibatch or preset["minibatch"])
+    except ValueError as e:
+        raise bad("--floor-units" if "floor" in str(e) else "--logprob-elements", str(e)) from None
+    cfg = TrainConfig(init=init, out=out, scenario=make_scenario(scenario_overrides, agents),
+                      dppo=dppo, scale=scale, iterations=iterations or preset["iterations"],
+                      episodes_per_iter=episodes_per_iter or preset["episodes_per_iter"],
+                      workers=workers, run=run_name, port=port_n, connect=connect,
+                      eval_every=eval_every, eval_seeds=seed_list, max_minutes=max_minutes,
+                      resume=resume, threads=threads)
+    from belief_service.bus import BusError
+
+    try:
+        summary = train_dppo(cfg, typer.echo)
+    except TrainError as e:
+        raise bad("--resume" if "--resume" in str(e) else "--init", str(e)) from None
+    except BusError as e:
+        raise bad("--connect" if connect else "--port", str(e)) from None
+    typer.echo(f"dppo: {summary['iterations']} iterations in {summary['wall_time_s']:.0f} s; "
+               f"best validation trace {summary['best_eval_trace']:.2f} -> {out}/best, "
+               f"curves {summary['curves']}")
+
+
 def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:
     """Seeds outside their DESIGN.md range are allowed but said out loud."""
     outside = [s for s in seeds if s not in allowed]

@@ -56,3 +56,14 @@ def markdown_table(summary: dict) -> str:
                 line += " | |"
         lines.append(line)
     return "\n".join(lines)
+
+
+def parts_table(summary: dict) -> str:
+    """Per-decision timing parts (mean, p50, p95 in ms) as Markdown."""
+    lines = ["| planner | agents | part | mean (ms) | p50 (ms) | p95 (ms) |",
+             "|---|---|---|---|---|---|"]
+    for r in summary["rows"]:
+        for part, v in r["decision_ms_parts"].items():
+            lines.append(f"| {r['planner']} | {r['agents']} | {part} | {v['mean']:.2f} | "
+                         f"{v['p50']:.2f} | {v['p95']:.2f} |")
+    return "\n".join(lines)

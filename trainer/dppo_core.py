@@ -301,9 +301,9 @@ class Learner:
                     first_dev = float((st["ratio"] - 1).abs().max())
                     first_kl = float(st["approx_kl"])
                 if epoch == 0:
-                    v_first.append(float(v_loss))
-                log["pg_loss"].append(float(pg))
-                log["v_loss"].append(float(v_loss))
+                    v_first.append(v_loss.item())
+                log["pg_loss"].append(pg.item())
+                log["v_loss"].append(v_loss.item())
                 log["approx_kl"].append(float(st["approx_kl"]))
                 log["clipfrac"].append(float(st["clipfrac"]))
                 ratios.append(st["ratio"].flatten())

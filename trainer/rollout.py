@@ -16,10 +16,10 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from agent_node.observation import ObservationBuilder
 from agent_node.planners.base import Observation, Plan
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import LoadedPolicy
-from agent_node.observation import ObservationBuilder
 from agent_node.policy.encoder import EncoderInput
 from belief_service.episode import run_episode
 from belief_service.scenario import Scenario
@@ -159,6 +159,7 @@ def evaluate(policy: LoadedPolicy, scenario: Scenario, seeds: Sequence[int]) -> 
     traces = []
     for s in seeds:
         planners = [DiffusionPlanner(policy, "diffusion-ft") for _ in range(scenario.agents)]
-        traces.append(run_episode(scenario, s, planners, "diffusion-ft").record["final_trace"])
+        traces.append(float(run_episode(scenario, s, planners,
+                                        "diffusion-ft").record["final_trace"]))
     return {"seeds": list(seeds), "traces": traces, "trace_mean": float(np.mean(traces)),
             "trace_std": float(np.std(traces))}
