@@ -166,11 +166,14 @@ def train_dppo_cmd(
                                            "aid/train/<run>/ [default: OUT's name]"),
     scale: str = typer.Option("cpu", help="batching preset: cpu (6 episodes, 4 epochs, 50 "
                               "iterations) or reference (50, 10, 500)"),
-    iterations: Optional[int] = typer.Option(None, min=1, help="total iterations [scale]"),
+    iterations: Optional[int] = typer.Option(None, min=1,
+                                             help="total iterations (default: --scale's)"),
     episodes_per_iter: Optional[int] = typer.Option(None, min=1, help="team episodes an "
-                                                    "iteration [scale]"),
-    epochs: Optional[int] = typer.Option(None, min=1, help="PPO epochs an iteration [scale]"),
-    minibatch: Optional[int] = typer.Option(None, min=1, help="decisions a minibatch [scale]"),
+                                                    "iteration (default: --scale's)"),
+    epochs: Optional[int] = typer.Option(None, min=1,
+                                         help="PPO epochs an iteration (default: --scale's)"),
+    minibatch: Optional[int] = typer.Option(None, min=1,
+                                            help="decisions a minibatch (default: --scale's)"),
     agents: int = typer.Option(3, min=1, help="team size"),
     eval_every: int = typer.Option(5, min=0, help="iterations between evaluations"),
     eval_seeds: str = typer.Option("100-109", help="validation seeds (100-199); 'none': skip"),
@@ -229,12 +232,14 @@ def train_dppo_cmd(
     try:
         summary = train_dppo(cfg, typer.echo)
     except TrainError as e:
-        raise bad("--resume" if "--resume" in str(e) else "--init", str(e)) from None
+        raise bad(e.param, str(e)) from None
     except BusError as e:
         raise bad("--connect" if connect else "--port", str(e)) from None
+    best = summary["best_eval_trace"]
+    where = (f"best validation trace {best:.2f} -> {out}/best" if best != float("inf")
+             else f"not evaluated -> {out}/last")
     typer.echo(f"dppo: {summary['iterations']} iterations in {summary['wall_time_s']:.0f} s; "
-               f"best validation trace {summary['best_eval_trace']:.2f} -> {out}/best, "
-               f"curves {summary['curves']}")
+               f"{where}; curves {summary['curves']}")
 
 
 def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:

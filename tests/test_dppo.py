@@ -174,6 +174,21 @@ def test_update_first_minibatch_ratio_one_and_warmup(tmp_path):
                                                  before.values(), strict=True))  # frozen
 
 
+def test_update_with_a_trained_encoder_copy(tmp_path):
+    policy = ft_policy(tiny_checkpoint(tmp_path / "ck"))
+    b = batch_from_payloads([collect_episode(policy, SC, 5005, core.DPPOConfig())])
+    ft_enc = copy.deepcopy(policy.encoder)
+    cfg = core.DPPOConfig(minibatch=4, epochs=2, critic_warmup=0, actor_lr=1e-3,
+                          train_encoder=True)
+    learner = core.Learner(policy.ddpm, policy.encoder, policy.ft_denoiser,
+                           Critic(policy.config), cfg, 0.1, ft_encoder=ft_enc)
+    frozen = copy.deepcopy(policy.encoder.state_dict())
+    st = learner.update(b, 0, np.random.default_rng(0))
+    assert st["first_ratio_dev"] == 0 and st["first_approx_kl"] == 0
+    assert any(not torch.equal(frozen[k], v) for k, v in ft_enc.state_dict().items())
+    assert all(torch.equal(frozen[k], v) for k, v in policy.encoder.state_dict().items())
+
+
 def test_bandit_moves_the_mean_toward_the_optimum():
     """One-step bandit: reward -|executed action - target|^2, the trainer's Learner (loss,
     clips, GAE, critic) and U-Net; the deterministic-sampling mean approaches the target."""

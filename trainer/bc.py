@@ -127,6 +127,7 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
         ema_den.load_state_dict(st["ema_denoiser"])
         opt.load_state_dict(st["optimizer"])
         step, best = int(st["step"]), float(st["best"])
+        started -= float(st.get("wall_s", 0.0))  # wall time counts across resumes
         rng = np.random.default_rng(cfg.seed + step)
     batches = Batches(data, policy_cfg, mu_th, cfg.device)
     log_path = out / "train_log.csv"
@@ -135,7 +136,7 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
     writer = csv.writer(log)
     if new_log:
         writer.writerow(["step", "wall_s", "lr", "loss", "val_loss", "eval_trace", "best"])
-    deadline = started + 60 * cfg.max_minutes if cfg.max_minutes else None
+    deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else None
     summary = {"samples": len(data), "episodes": n_ep, "expert": data.config.get("expert"),
                "preset": cfg.preset, "config": cfg.__dict__ | {"eval_seeds": cfg.eval_seeds}}
     losses: list[float] = []
@@ -170,7 +171,8 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
                 torch.save({"encoder": encoder.state_dict(), "denoiser": denoiser.state_dict(),
                             "ema_encoder": ema_enc.state_dict(),
                             "ema_denoiser": ema_den.state_dict(),
-                            "optimizer": opt.state_dict(), "step": step, "best": best},
+                            "optimizer": opt.state_dict(), "step": step, "best": best,
+                            "wall_s": time.time() - started},
                            state_file)
     finally:
         log.close()

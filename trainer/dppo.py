@@ -93,7 +93,11 @@ class TrainConfig:
 
 
 class TrainError(RuntimeError):
-    pass
+    """A run that cannot go on; `param` names the flag to change."""
+
+    def __init__(self, param: str, message: str):
+        super().__init__(message)
+        self.param = param
 
 
 def run_name(out: Path) -> str:
@@ -238,8 +242,8 @@ class Trainer:
         out.mkdir(parents=True, exist_ok=True)
         state_path = out / STATE_FILE
         if state_path.exists() and not cfg.resume:
-            raise TrainError(f"{out} already holds a run ({STATE_FILE}); use --resume or "
-                             "another --out")
+            raise TrainError("--resume", f"{out} already holds a run ({STATE_FILE}); use "
+                             "--resume or another --out")
         torch.manual_seed(cfg.seed)
         self.base = load_checkpoint(cfg.init)
         b, pc = self.base, self.base.config
@@ -268,13 +272,15 @@ class Trainer:
         st = torch.load(path, map_location="cpu", weights_only=True)
         meta = json.loads(st["meta"])
         if meta["base_version"] != self.base.version:
-            raise TrainError(f"--init {self.cfg.init} (version {self.base.version}) is not the "
-                             f"checkpoint this run started from ({meta['base_version']})")
+            raise TrainError("--init", f"--init {self.cfg.init} (version {self.base.version})"
+                             f" is not the checkpoint this run started from "
+                             f"({meta['base_version']})")
         self.ft_denoiser.load_state_dict(st["ft_denoiser"])
         self.critic.load_state_dict(st["critic"])
         if self.ft_encoder is not None:
             if not st["ft_encoder"]:
-                raise TrainError("this run did not train the encoder: drop --train-encoder")
+                raise TrainError("--train-encoder",
+                                 "this run did not train the encoder: drop --train-encoder")
             self.ft_encoder.load_state_dict(st["ft_encoder"])
         self.learner.load_state_dict(st["learner"])
         torch.set_rng_state(st["torch_rng"])
@@ -338,6 +344,7 @@ class Trainer:
         else:
             port = c.port or bus.free_port()
             self.session, self.endpoint = bus.open_router(port), bus.endpoint(port)
+        self.bus_opened = time.monotonic()
         self.inbox = Inbox(self.session, self.run, self.base.config.ft_steps)
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
                                                          congestion_control=bus.BLOCK)
@@ -360,7 +367,8 @@ class Trainer:
             if proc.poll() is not None:
                 self.respawns += 1
                 if self.respawns > 3 * max(1, self.cfg.workers):
-                    raise TrainError(f"workers keep dying (see {self.cfg.out / 'logs'})")
+                    raise TrainError("--workers",
+                                     f"workers keep dying (see {self.cfg.out / 'logs'})")
                 self.children.remove((slot, proc))
                 self.spawn(slot)
 
@@ -388,8 +396,8 @@ class Trainer:
     def seeds(self) -> list[int]:
         s = list(range(self.next_seed, self.next_seed + self.cfg.episodes_per_iter))
         if s[-1] not in DPPO_SEEDS:
-            raise TrainError(f"the DPPO training seeds {DPPO_SEEDS.start}-{DPPO_SEEDS.stop - 1}"
-                             f" are used up (next {self.next_seed})")
+            raise TrainError("--iterations", f"the DPPO training seeds {DPPO_SEEDS.start}-"
+                             f"{DPPO_SEEDS.stop - 1} are used up (next {self.next_seed})")
         return s
 
     def iteration_dir(self) -> Path:
@@ -417,8 +425,10 @@ class Trainer:
                 return False
             self.watch_children()
             live = self.inbox.live(c.worker_timeout_s)
-            # Right after a (re)start, wait for every spawned worker before handing out.
-            if (len(live) >= expected or time.monotonic() - first > c.start_grace_s) and \
+            # Right after a (re)start, wait for every spawned worker (and two heartbeats,
+            # so that running remote workers are heard too) before handing out seeds.
+            ready = len(live) >= expected and time.monotonic() - self.bus_opened > 2.0
+            if (ready or time.monotonic() - first > c.start_grace_s) and \
                     self.inbox.assign(c.worker_timeout_s):
                 self.publish()
             elif self.inbox.lacking(c.worker_timeout_s) and \
@@ -431,9 +441,11 @@ class Trainer:
 
     def update(self, collect_s: float) -> dict:
         files = sorted(self.iteration_dir().glob("*.msg"))
-        msgs = sorted((ip.decode(f.read_bytes(), ip.Rollout) for f in files),
-                      key=lambda m: m.payload["seed"])  # arrival order must not matter
-        msgs = [m for m in msgs if m.version == self.iteration]
+        with self.inbox.lock:
+            received = dict(self.inbox.received)
+        msgs = [m for m in (ip.decode(f.read_bytes(), ip.Rollout) for f in files)
+                if received.get(m.payload["seed"]) == f"{m.worker}:{m.seq}"]
+        msgs.sort(key=lambda m: m.payload["seed"])  # arrival order must not matter
         payloads = [dict(m.payload) for m in msgs]
         batch = batch_from_payloads(payloads)
         t0 = time.monotonic()
