@@ -153,7 +153,7 @@ def train_bc_cmd(
 @train_app.command("dppo")
 @with_scenario_options
 def train_dppo_cmd(
-    init: Path = typer.Option(..., help="behaviour-cloned checkpoint to fine-tune"),
+    init: Optional[Path] = typer.Option(None, help="behaviour-cloned checkpoint to fine-tune"),
     out: Path = typer.Option(..., help="run directory (last/, best/, train_log.csv, "
                              "curves.png, train_state.pt)"),
     workers: int = typer.Option(2, min=0, help="rollout worker processes spawned here "
@@ -204,6 +204,8 @@ def train_dppo_cmd(
     if scale not in SCALES:
         raise bad("--scale", f"unknown scale {scale!r} (choose from {', '.join(SCALES)})")
     preset = SCALES[scale]
+    if init is None:
+        raise bad("--init", "give the behaviour-cloned checkpoint to fine-tune")
     planner_list(f"diffusion:{init}", "--init")  # a loadable checkpoint, or say why not
     seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
     warn_seed_range(seed_list, range(100, 200), "validation")

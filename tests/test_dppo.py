@@ -438,3 +438,10 @@ def test_sigkill_mid_iteration_then_resume_loses_nothing(tmp_path):
     assert hist[1]["seeds"] == list(range(5000, 5005)) and hist[1]["episodes"] == 5
     assert hist[2]["seeds"] == list(range(5005, 5010))
     assert [int(x["iteration"]) for x in log_rows(out)] == [0, 1, 2]  # no row twice
+
+
+def test_bad_dppo_arguments_name_the_flag(tmp_path):
+    r = aid_dppo(tmp_path / "o", tmp_path / "missing")
+    assert r.returncode == 2 and "--init" in r.stderr
+    r = aid_dppo(tmp_path / "o", tiny_checkpoint(tmp_path / "ck"), "--floor-units", "feet")
+    assert r.returncode == 2 and "--floor-units" in r.stderr
