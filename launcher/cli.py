@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Optional
@@ -54,16 +55,25 @@ def bench(
         make_scenario(scenario_overrides, n)
     jobs = [(s, n, seed) for s in specs for n in sizes for seed in seed_list]
     records = []
+    partial = None
+    if out is not None:  # records land on disk as they come: a crash keeps what ran
+        out.mkdir(parents=True, exist_ok=True)
+        partial = open(out / "records.partial.jsonl", "w")
     with Progress(disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("bench", total=len(jobs))
         for rec in run_jobs(jobs, base_sc, workers, lambda: prog.advance(task)):
             records.append(rec)
+            if partial is not None:
+                partial.write(json.dumps(rec) + "\n")
+                partial.flush()
             if not sys.stdout.isatty() and len(records) % max(1, len(jobs) // 20) == 0:
                 typer.echo(f"bench: {len(records)}/{len(jobs)} episodes", err=True)
     summary = summarize(records, baseline)
     print_summary(summary)
     if out is not None:
+        partial.close()
         write_outputs(out, records, summary, sys.argv, workers)
+        (out / "records.partial.jsonl").unlink()
         typer.echo(f"wrote {out}/records.jsonl and {out}/bench.json")
 
 

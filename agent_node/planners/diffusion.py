@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,21 @@ def resolve_checkpoint(name: str, ckpt: str | None) -> Path:
     return Path(ckpt) if ckpt else checkpoint_root() / BUNDLED[name]
 
 
+_TRACED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # unet -> {batch: traced}
+_POLICIES: dict[tuple, LoadedPolicy] = {}
+
+
+def shared_policy(path: Path, device: str = "cpu") -> LoadedPolicy:
+    """One loaded policy per checkpoint (and version on disk) per process: planners only
+    read it, so the agents of a bench episode share it instead of loading it each."""
+    weights = Path(path) / "model.safetensors"
+    stat = weights.stat() if weights.exists() else None
+    key = (str(Path(path).resolve()), device, stat and (stat.st_mtime_ns, stat.st_size))
+    if key not in _POLICIES:
+        _POLICIES[key] = load_checkpoint(path, device=device)
+    return _POLICIES[key]
+
+
 def cut_to_budget(start: np.ndarray, way: np.ndarray, budget: float) -> np.ndarray:
     """(C, T, 2) waypoints -> bool mask of those reachable within the remaining budget."""
     pts = np.concatenate([np.broadcast_to(start, (len(way), 1, 2)), way], axis=1)
@@ -61,11 +77,10 @@ class DiffusionPlanner:
         self.candidates, self.execute_waypoints = candidates, execute_waypoints
         self.virtual, self.score_with_peers = virtual, score_with_peers
         self.device = next(policy.denoiser.parameters()).device
-        self.traced: dict[int, torch.nn.Module] = {}
 
     @classmethod
     def from_spec(cls, name: str, ckpt: str | None, device: str = "cpu") -> DiffusionPlanner:
-        return cls(load_checkpoint(resolve_checkpoint(name, ckpt), device=device), name)
+        return cls(shared_policy(resolve_checkpoint(name, ckpt), device), name)
 
     @property
     def version(self) -> str:
@@ -76,27 +91,29 @@ class DiffusionPlanner:
         frame-(t-1) embedding belongs to the old encoder, so it is dropped."""
         self.policy = policy
         self.previous = {}
-        self.traced = {}
         self.roadmap = None  # the attention mask depends on the new config: rebuild
 
     def _fast(self, unet):
         """The U-Net traced and frozen for this batch size: at 5 candidates x 8 steps a
         denoising call is all call overhead, and tracing (with oneDNN off for convolutions
-        this small) measured 2-2.5x faster here. Falls back to the module if tracing fails."""
+        this small) measured 2-2.5x faster here. Traced once per module per process (each
+        trace keeps compiled graphs alive: tracing per episode grew a bench worker to 11 GB).
+        Falls back to the module if tracing fails."""
         if self.device.type != "cpu":
             return unet
-        key = id(unet)
-        if key not in self.traced:
+        cache = _TRACED.setdefault(unet, {})
+        if self.candidates not in cache:
             x = torch.zeros(self.candidates, unet.horizon, unet.action_dim)
             k = torch.zeros(self.candidates, dtype=torch.long)
             c = torch.zeros(self.candidates, self.policy.config.cond_dim)
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    self.traced[key] = torch.jit.freeze(torch.jit.trace(unet.eval(), (x, k, c)))
+                    cache[self.candidates] = torch.jit.freeze(torch.jit.trace(unet.eval(),
+                                                                              (x, k, c)))
             except Exception:  # an exotic module tracing cannot follow: run it as it is
-                self.traced[key] = unet
-        return self.traced[key]
+                cache[self.candidates] = unet
+        return cache[self.candidates]
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.scenario = scenario
