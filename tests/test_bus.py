@@ -18,6 +18,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from procs import children_of
 
 import intent_proto as ip
 from belief_service import bus
@@ -60,23 +61,6 @@ def engine_record(seed: int, agents: int, budget: float, planner: str = "rigtree
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=120, check=True)
     return json.loads(r.stdout)
-
-
-def children_of(pid: int) -> dict[int, str]:
-    """Processes started with `--parent <pid>` (every child of that launcher)."""
-    found = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            argv = (d / "cmdline").read_bytes().split(b"\0")
-            state = (d / "stat").read_text().split(") ")[-1].split()[0]
-        except OSError:
-            continue
-        if b"--parent" in argv and argv[argv.index(b"--parent") + 1:][:1] == [str(pid).encode()]:
-            if state != "Z":  # a zombie is already dead, its parent just has not reaped it
-                found[int(d.name)] = b" ".join(argv).decode()
-    return found
 
 
 def agent_pid(launcher: int, agent: int, timeout=30.0) -> int:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from procs import children_of
 
 import intent_proto as ip
 from agent_node.planners.diffusion import DiffusionPlanner
@@ -385,20 +386,8 @@ def test_bus_training_with_actor_lr_zero(tmp_path):
 
 
 def spawned_by(pid: int) -> list[int]:
-    """Processes started with `--parent <pid>` (the trainer's workers), zombies excluded."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            argv = (d / "cmdline").read_bytes().split(b"\0")
-            state = (d / "stat").read_text().split(") ")[-1].split()[0]
-        except OSError:
-            continue
-        if b"--parent" in argv and argv[argv.index(b"--parent") + 1:][:1] == [str(pid).encode()]:
-            if state != "Z":
-                found.append(int(d.name))
-    return found
+    """The trainer's live workers (started with `--parent <pid>`)."""
+    return list(children_of(pid))
 
 
 @pytest.mark.slow
