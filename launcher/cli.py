@@ -97,9 +97,7 @@ def collect(
     planner_list(expert, "--expert")
     seed_list = seeds_option(seeds)
     warn_seed_range(seed_list, range(1000, 5000), "behaviour-cloning")
-    sc = make_scenario(scenario_overrides, agents) if agents >= 1 else None
-    if sc is None:
-        raise bad("--agents", f"{agents} is below the minimum 1")
+    sc = make_scenario(scenario_overrides, agents)  # names --agents when it is below 1
     with Progress(disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("collect", total=len(seed_list))
         try:

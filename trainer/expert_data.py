@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.intent import fuse_intents
-from agent_node.observation import future_deltas, laplacian_encoding
+from agent_node.observation import build_frame, future_deltas, laplacian_encoding
 from belief_service.episode import run_episode
 from belief_service.field import make_roadmap
 from belief_service.scenario import Scenario
@@ -33,11 +32,11 @@ def collect_episode(scenario: Scenario, seed: int, expert: str) -> dict[str, np.
     last_row: dict[int, int] = {}
 
     def on_decision(agent: int, obs, plan) -> None:
-        mean, var = obs.belief.predict(roadmap.nodes)
-        fused = fuse_intents(roadmap.nodes, obs.peers.values())
+        # The planner's own frame; only the per-node belief columns (mean, std, fused
+        # intent) are stored, the relative positions are rebuilt from the roadmap.
+        frame = build_frame(obs, roadmap, scenario.mu_th)
         rows.append({"agent": agent, "position": obs.position, "remaining": obs.remaining,
-                     "distance": obs.distance,
-                     "belief": np.column_stack([mean, np.sqrt(var), fused]),
+                     "distance": obs.distance, "belief": frame.node_feats[:, 2:5],
                      "prev": last_row.get(agent, len(rows))})
         last_row[agent] = len(rows) - 1
 
