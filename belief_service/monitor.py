@@ -60,6 +60,11 @@ class AgentView:
         return self.done or self.dead or self.hung
 
 
+# Messages that arrive before the start message are kept to be applied once it comes (an
+# agent may start first); a team's worth is a few hundred, so this only stops a flood.
+EARLY_LIMIT = 10_000
+
+
 class Monitor:
     def __init__(self, session, team: str, out: Path | None):
         self.session, self.team, self.out = session, team, out
@@ -133,6 +138,9 @@ class Monitor:
             return
         with self.cv:
             if self.control is None:
+                if len(self.early) >= EARLY_LIMIT:  # a flood before the start: drop, count
+                    self.counters.count("dropped.before_start")
+                    return
                 self.early.append((expect.__name__, msg))
             else:
                 self._take(expect.__name__, msg)

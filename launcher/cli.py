@@ -196,6 +196,11 @@ def train_dppo_cmd(
     logprob_elements: str = typer.Option("executed", help="executed (the T_a=2 executed "
                                          "waypoints) or all (8)"),
     train_encoder: bool = typer.Option(False, help="also fine-tune a copy of the encoder"),
+    reward: str = typer.Option("terminal", help="terminal (r_f at each agent's last "
+                               "decision, the reference) or shaped (the same sum, paid per "
+                               "decision as the team trace falls)"),
+    clip_base: float = typer.Option(1e-3, help="PPO clip of the noisiest fine-tuned step"),
+    clip_final: float = typer.Option(1e-2, help="PPO clip of the step that outputs the action"),
     threads: int = typer.Option(2, min=1, help="torch threads of the trainer"),
     plot_only: bool = typer.Option(False, help="only redraw OUT/curves.png from the log"),
     scenario_overrides: dict = None,
@@ -227,10 +232,14 @@ def train_dppo_cmd(
         dppo = DPPOConfig(actor_lr=actor_lr, critic_lr=critic_lr, critic_warmup=critic_warmup,
                           std_floor=std_floor, floor_units=floor_units,
                           logprob_elements=logprob_elements, train_encoder=train_encoder,
+                          reward=reward, clip_base=clip_base, clip_final=clip_final,
                           epochs=epochs or preset["epochs"],
                           minibatch=minibatch or preset["minibatch"])
     except ValueError as e:
-        raise bad("--floor-units" if "floor" in str(e) else "--logprob-elements", str(e)) from None
+        names = (("std_floor", "--std-floor"), ("floor_units", "--floor-units"),
+                 ("reward", "--reward"), ("clip", "--clip-base"),
+                 ("logprob", "--logprob-elements"))
+        raise bad(next((f for k, f in names if k in str(e)), "--reward"), str(e)) from None
     cfg = TrainConfig(init=init, out=out, scenario=make_scenario(scenario_overrides, agents),
                       dppo=dppo, scale=scale, iterations=iterations or preset["iterations"],
                       episodes_per_iter=episodes_per_iter or preset["episodes_per_iter"],

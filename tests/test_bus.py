@@ -319,3 +319,30 @@ def test_ctrl_c_leaves_no_process_behind(tmp_path):
     rc, _, err = finish(proc, timeout=30)
     assert rc == 130, err
     assert children_of(proc.pid) == {}
+
+
+def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
+    """Messages before the start message are kept for it, up to a cap; the rest are counted
+    and dropped, so a flood before the start cannot grow the monitor without bound."""
+    from belief_service import monitor as mon
+
+    monkeypatch.setattr(mon, "EARLY_LIMIT", 5)
+    port = bus.free_port()
+    router = bus.open_router(port)
+    client = bus.open_client(f"tcp/127.0.0.1:{port}")
+    try:
+        m = mon.Monitor(router, "early", None)
+        pub = client.declare_publisher(ip.keys.odom("early", 0))
+        time.sleep(0.5)
+        for i in range(8):
+            pub.put(ip.encode(ip.Odom(agent=0, position=(0.5, 0.5), distance=0.0,
+                                      remaining=3.0, done=False, heartbeat=i,
+                                      stamp=time.time(), episode="e0")))
+        deadline = time.monotonic() + 10
+        while m.counters.snapshot().get("decoded", 0) < 8 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert m.counters.snapshot()["decoded"] == 8
+        assert len(m.early) == 5 and m.counters.snapshot()["dropped.before_start"] == 3
+    finally:
+        client.close()
+        router.close()

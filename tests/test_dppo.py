@@ -151,6 +151,32 @@ def test_episode_payload_rewards_and_logprobs(tmp_path):
     assert np.abs(lp.numpy() - b.worker_logprobs).max() < 1e-4
 
 
+def test_shaped_rewards_sum_to_the_terminal_reward(tmp_path):
+    """Per agent, shaped rewards sum to r_f minus the potential at its first decision, and
+    each one is the change of -5 sqrt(trace / trace0) since that agent's previous decision."""
+    from agent_node.planners import make_planner
+    from trainer.rollout import shaped_rewards, terminal_rewards
+
+    sc = Scenario(agents=3, budget=0.6)
+    rec = run_episode(sc, 5003, [make_planner("greedy") for _ in range(3)]).record
+    agents = np.array([d["agent"] for d in rec["decisions"]])
+    phi = -5 * np.sqrt(np.array([t for _, t in rec["trace_curve"]]) / rec["trace_curve"][0][1])
+    r, done = shaped_rewards(rec)
+    r_term, done_term = terminal_rewards(rec)
+    assert np.array_equal(done, done_term)
+    for a in range(3):
+        ds = np.flatnonzero(agents == a)
+        assert len(ds) > 2
+        assert np.isclose(r[ds].sum(), r_term[ds[-1]] - phi[ds[0]], atol=1e-5)
+        assert np.allclose(r[ds[1:]], phi[ds[1:] + 1] - phi[ds[:-1] + 1], atol=1e-6)
+    # in a DPPO episode the reward changes no sample
+    policy = ft_policy(tiny_checkpoint(tmp_path / "ck"))
+    term = collect_episode(policy, SC, 5002, core.DPPOConfig())
+    shaped = collect_episode(policy, SC, 5002, core.DPPOConfig(reward="shaped"))
+    assert np.array_equal(term["chains"], shaped["chains"])
+    assert np.any(shaped["rewards"][~shaped["dones"]] != 0)
+
+
 def learner_for(policy, **kw):
     cfg = core.DPPOConfig(**{"minibatch": 4, "epochs": 3, **kw})
     return core.Learner(policy.ddpm, policy.encoder, policy.ft_denoiser, Critic(policy.config),
@@ -434,3 +460,7 @@ def test_bad_dppo_arguments_name_the_flag(tmp_path):
     assert r.returncode == 2 and "--init" in r.stderr
     r = aid_dppo(tmp_path / "o", tiny_checkpoint(tmp_path / "ck"), "--floor-units", "feet")
     assert r.returncode == 2 and "--floor-units" in r.stderr
+    r = aid_dppo(tmp_path / "o", tmp_path / "ck", "--reward", "dense")
+    assert r.returncode == 2 and "--reward" in r.stderr
+    r = aid_dppo(tmp_path / "o", tmp_path / "ck", "--clip-base", "0.5")
+    assert r.returncode == 2 and "--clip-base" in r.stderr

@@ -251,7 +251,7 @@ class Trainer:
         self.ft_denoiser = copy.deepcopy(b.ft_denoiser or b.denoiser)
         self.ft_encoder = (copy.deepcopy(b.ft_encoder or b.encoder)
                            if cfg.dppo.train_encoder else None)
-        self.critic = b.critic if b.critic is not None else Critic(pc)
+        self.critic = b.critic if b.critic is not None else self.new_critic()
         self.learner = Learner(b.ddpm, b.encoder, self.ft_denoiser, self.critic, cfg.dppo,
                                pc.action_scale, self.ft_encoder)
         self.iteration, self.next_seed, self.elapsed = 0, cfg.first_seed, 0.0
@@ -266,6 +266,14 @@ class Trainer:
         self.respawns = 0
         self.session = self.inbox = self.policy_pub = None
         self.started = time.monotonic()
+
+    def new_critic(self) -> Critic:
+        """A critic whose own encoder starts as a copy of the pretrained actor's: a critic
+        learned from scratch on a few hundred decisions an iteration explained none of the
+        return's variance in our first run (README, DPPO)."""
+        critic = Critic(self.base.config)
+        critic.encoder.load_state_dict(self.base.encoder.state_dict())
+        return critic
 
     # ---- state ----
     def _load_state(self, path: Path) -> None:

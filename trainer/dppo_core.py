@@ -61,6 +61,13 @@ class DPPOConfig:
     critic_warmup: int = 2  # iterations in which only the critic learns
     max_grad_norm: float | None = None  # DPPO's option; the reference facts name none
     train_encoder: bool = False  # fine-tune a copy of the actor's encoder too
+    # "terminal": r_f at each agent's last decision only (REFERENCE.md). "shaped": the same
+    # objective as potential-based shaping (Ng et al. 1999): every decision is paid the drop
+    # of Phi = -5 sqrt(Tr(P)/Tr(P_0)) of the team belief since the agent's previous decision.
+    # The rewards of a trajectory sum to r_f minus Phi at its first decision, a constant of
+    # the start state, so the optimal policy is unchanged while the return no longer carries
+    # the trace already reached, which the critic would otherwise have to explain.
+    reward: str = "terminal"
 
     def __post_init__(self) -> None:
         if self.floor_units not in ("model", "raw"):
@@ -68,6 +75,11 @@ class DPPOConfig:
         if self.logprob_elements not in ("executed", "all"):
             raise ValueError("logprob_elements must be 'executed' or 'all', "
                              f"got {self.logprob_elements!r}")
+        if self.reward not in ("terminal", "shaped"):
+            raise ValueError(f"reward must be 'terminal' or 'shaped', got {self.reward!r}")
+        if not 0 < self.clip_base <= self.clip_final:
+            raise ValueError(f"clip coefficients need 0 < clip_base <= clip_final, got "
+                             f"{self.clip_base} and {self.clip_final}")
         if self.std_floor <= 0:
             raise ValueError(f"std_floor must be > 0, got {self.std_floor}")
 

@@ -3,9 +3,10 @@ turned into the payload a worker publishes, and payloads back into a training ba
 
 Per decision the rollout keeps what PPO needs: the agent's two-frame observation, the
 denoising chain of the executed candidate over the fine-tuned steps (the DPPO action), its
-log-probabilities, and the reward. The reward is zero except at each agent's last
+log-probabilities, and the reward. The reference reward is zero except at each agent's last
 decision, where it is r_f = -5 * sqrt(Tr(P_f) / Tr(P_0)) with Tr(P_f) the team belief's
-trace right after that agent's last move (REFERENCE.md).
+trace right after that agent's last move (REFERENCE.md); `shaped_rewards` spreads the same
+sum over the decisions (DPPOConfig.reward).
 """
 
 from __future__ import annotations
@@ -96,6 +97,29 @@ def terminal_rewards(record: dict) -> tuple[np.ndarray, np.ndarray]:
     return rewards, dones
 
 
+def shaped_rewards(record: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Potential-based rewards: decision d of agent a is paid Phi(after d) - Phi(after a's
+    previous decision), Phi = -5 sqrt(trace / trace0) of the team belief, the first
+    decision measured from the trace when it was taken. An agent's rewards sum to its
+    terminal r_f minus Phi at its first decision."""
+    agents = np.array([d["agent"] for d in record["decisions"]])
+    curve = np.array([t for _, t in record["trace_curve"]])
+    phi = -REWARD_SCALE * np.sqrt(np.maximum(curve, 0.0) / curve[0])  # phi[d]: before d
+    rewards = np.zeros(len(agents), dtype=np.float32)
+    dones = np.zeros(len(agents), dtype=bool)
+    for a in np.unique(agents):
+        ds = np.flatnonzero(agents == a)
+        before = phi[ds[0]]
+        for d in ds:
+            rewards[d] = phi[d + 1] - before
+            before = phi[d + 1]
+        dones[ds[-1]] = True
+    return rewards, dones
+
+
+REWARDS = {"terminal": terminal_rewards, "shaped": shaped_rewards}
+
+
 def collect_episode(policy: LoadedPolicy, scenario: Scenario, seed: int,
                     cfg: DPPOConfig) -> dict:
     """One team episode with the current policy -> the rollout payload (arrays, scalars),
@@ -106,7 +130,7 @@ def collect_episode(policy: LoadedPolicy, scenario: Scenario, seed: int,
     result = run_episode(scenario, seed, planners, "diffusion-dppo",
                          on_decision=lambda i, obs, plan: steps.append(plan.info["dppo"]))
     rec = result.record
-    rewards, dones = terminal_rewards(rec)
+    rewards, dones = REWARDS[cfg.reward](rec)
     agent = np.array([d["agent"] for d in rec["decisions"]], dtype=np.int32)
     order = np.argsort(agent, kind="stable")
     b = planners[0]
