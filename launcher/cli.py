@@ -250,6 +250,9 @@ def train_dppo_cmd(
 
     try:
         summary = train_dppo(cfg, typer.echo)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: workers are stopped, the state is kept
+        typer.echo(f"dppo: stopped; `--resume` continues the run in {out}", err=True)
+        raise typer.Exit(130) from None
     except TrainError as e:
         raise bad(e.param, str(e)) from None
     except BusError as e:

@@ -455,6 +455,27 @@ def test_sigkill_mid_iteration_then_resume_loses_nothing(tmp_path):
     assert [int(x["iteration"]) for x in log_rows(out)] == [0, 1, 2]  # no row twice
 
 
+@pytest.mark.slow
+def test_sigterm_stops_trainer_and_workers(tmp_path):
+    init, out = tiny_checkpoint(tmp_path / "ck"), tmp_path / "run"
+    proc = aid_dppo(out, init, "--workers", "2", "--iterations", "50", "--eval-seeds", "none",
+                    popen=True)
+    deadline = time.monotonic() + 120
+    try:
+        while len(spawned_by(proc.pid)) < 2 or not list(out.glob("rollouts/*/*.msg")):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        workers = spawned_by(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "--resume" in err
+    assert not any(os.path.exists(f"/proc/{pid}") for pid in workers)  # reaped, not orphaned
+
+
 def test_bad_dppo_arguments_name_the_flag(tmp_path):
     r = aid_dppo(tmp_path / "o", tmp_path / "missing")
     assert r.returncode == 2 and "--init" in r.stderr

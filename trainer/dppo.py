@@ -473,7 +473,14 @@ class Trainer:
         return row
 
     def evaluate(self, row: dict) -> None:
-        ev = evaluate(self.policy(), self.cfg.scenario, self.cfg.eval_seeds)
+        # One thread: the workers are collecting on the other cores meanwhile, and an
+        # oversubscribed torch pool ran the evaluation 4x slower than the bench.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            ev = evaluate(self.policy(), self.cfg.scenario, self.cfg.eval_seeds)
+        finally:
+            torch.set_num_threads(threads)
         row.update({"eval_trace": ev["trace_mean"], "eval_std": ev["trace_std"],
                     "eval_traces": ev["traces"]})
 
@@ -655,6 +662,12 @@ def plot_curves(out: Path) -> Path:
     return path
 
 
+def _stop_on_sigterm(signum, frame):
+    raise KeyboardInterrupt  # `kill` stops the workers and the router like Ctrl-C does
+
+
 def train_dppo(cfg: TrainConfig, echo=print) -> dict:
     torch.set_num_threads(cfg.threads)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _stop_on_sigterm)
     return Trainer(cfg).train(echo)
