@@ -172,8 +172,9 @@ def train_dppo_cmd(
     port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
     run_name: Optional[str] = typer.Option(None, "--run", help="run name in the keys "
                                            "aid/train/<run>/ [default: OUT's name]"),
-    scale: str = typer.Option("cpu", help="batching preset: cpu (6 episodes, 4 epochs, 50 "
-                              "iterations) or reference (50, 10, 500)"),
+    scale: str = typer.Option("cpu", help="preset: cpu (6 episodes, 4 epochs, 150 iterations, "
+                              "actor lr 2e-4, clip 0.005-0.05, shaped reward) or reference "
+                              "(50, 10, 500, 1e-5, 0.001-0.01, terminal)"),
     iterations: Optional[int] = typer.Option(None, min=1,
                                              help="total iterations (default: --scale's)"),
     episodes_per_iter: Optional[int] = typer.Option(None, min=1, help="team episodes an "
@@ -186,7 +187,8 @@ def train_dppo_cmd(
     eval_every: int = typer.Option(5, min=0, help="iterations between evaluations"),
     eval_seeds: str = typer.Option("100-109", help="validation seeds (100-199); 'none': skip"),
     max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
-    actor_lr: float = typer.Option(1e-5, help="learning rate of the fine-tuned denoiser"),
+    actor_lr: Optional[float] = typer.Option(None, help="learning rate of the fine-tuned "
+                                             "denoiser (default: --scale's)"),
     critic_lr: float = typer.Option(1e-4, help="learning rate of the critic"),
     critic_warmup: int = typer.Option(2, min=0, help="iterations with the actor frozen"),
     std_floor: float = typer.Option(0.1, help="sampling and log-prob std floor"),
@@ -196,11 +198,14 @@ def train_dppo_cmd(
     logprob_elements: str = typer.Option("executed", help="executed (the T_a=2 executed "
                                          "waypoints) or all (8)"),
     train_encoder: bool = typer.Option(False, help="also fine-tune a copy of the encoder"),
-    reward: str = typer.Option("terminal", help="terminal (r_f at each agent's last "
-                               "decision, the reference) or shaped (the same sum, paid per "
-                               "decision as the team trace falls)"),
-    clip_base: float = typer.Option(1e-3, help="PPO clip of the noisiest fine-tuned step"),
-    clip_final: float = typer.Option(1e-2, help="PPO clip of the step that outputs the action"),
+    reward: Optional[str] = typer.Option(None, help="terminal (r_f at each agent's last "
+                                         "decision, the reference) or shaped (the same sum, "
+                                         "paid per decision as the team trace falls) "
+                                         "(default: --scale's)"),
+    clip_base: Optional[float] = typer.Option(None, help="PPO clip of the noisiest "
+                                              "fine-tuned step (default: --scale's)"),
+    clip_final: Optional[float] = typer.Option(None, help="PPO clip of the step that outputs "
+                                               "the action (default: --scale's)"),
     threads: int = typer.Option(2, min=1, help="torch threads of the trainer"),
     plot_only: bool = typer.Option(False, help="only redraw OUT/curves.png from the log"),
     scenario_overrides: dict = None,
@@ -229,10 +234,13 @@ def train_dppo_cmd(
     except ValueError:
         raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
     try:
-        dppo = DPPOConfig(actor_lr=actor_lr, critic_lr=critic_lr, critic_warmup=critic_warmup,
+        dppo = DPPOConfig(actor_lr=preset["actor_lr"] if actor_lr is None else actor_lr,
+                          critic_lr=critic_lr, critic_warmup=critic_warmup,
                           std_floor=std_floor, floor_units=floor_units,
                           logprob_elements=logprob_elements, train_encoder=train_encoder,
-                          reward=reward, clip_base=clip_base, clip_final=clip_final,
+                          reward=reward or preset["reward"],
+                          clip_base=preset["clip_base"] if clip_base is None else clip_base,
+                          clip_final=preset["clip_final"] if clip_final is None else clip_final,
                           epochs=epochs or preset["epochs"],
                           minibatch=minibatch or preset["minibatch"])
     except ValueError as e:

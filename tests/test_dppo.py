@@ -405,6 +405,10 @@ def test_bus_training_with_actor_lr_zero(tmp_path):
     ck = load_checkpoint(out / "last")
     assert ck.ft_denoiser is not None and ck.critic is not None
     assert ck.meta["training"]["scale"] == "cpu" and ck.meta["training"]["iterations"] == 3
+    # the cpu preset's settings, with the flags given on top, are recorded with the weights
+    assert ck.meta["training"]["dppo"]["reward"] == "shaped"
+    assert ck.meta["training"]["dppo"]["clip_final"] == 0.05
+    assert ck.meta["training"]["dppo"]["actor_lr"] == 0.0
     for a, b in zip(ck.denoiser.state_dict().values(), ck.ft_denoiser.state_dict().values(),
                     strict=True):
         assert torch.equal(a, b)  # lr 0: the fine-tuned copy never moved

@@ -50,10 +50,15 @@ from belief_service.scenario import DPPO_SEEDS, Scenario
 from trainer.dppo_core import DPPOConfig, Learner
 from trainer.rollout import batch_from_payloads, check_payload, evaluate
 
-# Per-iteration batching: ours for a 2-core CPU, and the reference's (REFERENCE.md).
+# Batching and step sizes: the reference's (REFERENCE.md), and ours for a 2-core CPU, where
+# ~150 iterations of 6 episodes must show learning: 20x the actor lr and 5x the clip, and
+# the shaped reward (same objective; with the terminal one the critic explained nothing).
 SCALES = {
-    "cpu": {"episodes_per_iter": 6, "epochs": 4, "minibatch": 128, "iterations": 50},
-    "reference": {"episodes_per_iter": 50, "epochs": 10, "minibatch": 128, "iterations": 500},
+    "cpu": {"episodes_per_iter": 6, "epochs": 4, "minibatch": 128, "iterations": 150,
+            "actor_lr": 2e-4, "clip_base": 5e-3, "clip_final": 5e-2, "reward": "shaped"},
+    "reference": {"episodes_per_iter": 50, "epochs": 10, "minibatch": 128, "iterations": 500,
+                  "actor_lr": 1e-5, "clip_base": 1e-3, "clip_final": 1e-2,
+                  "reward": "terminal"},
 }
 STATE_FILE = "train_state.pt"
 LOG_FILE = "train_log.csv"
