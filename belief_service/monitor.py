@@ -139,7 +139,7 @@ class Monitor:
         with self.cv:
             if self.control is None:
                 if len(self.early) >= EARLY_LIMIT:  # a flood before the start: drop, count
-                    self.counters.count("dropped.before_start")
+                    self.counters.count("dropped.early")
                     return
                 self.early.append((expect.__name__, msg))
             else:

@@ -342,7 +342,46 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
         while m.counters.snapshot().get("decoded", 0) < 8 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert m.counters.snapshot()["decoded"] == 8
-        assert len(m.early) == 5 and m.counters.snapshot()["dropped.before_start"] == 3
+        assert len(m.early) == 5 and m.counters.snapshot()["dropped.early"] == 3
     finally:
+        client.close()
+        router.close()
+
+
+def test_agent_counts_gaps_and_duplicates_in_a_peer_stream():
+    """A lost batch or intent is counted as a gap and a repeated one as a duplicate; the
+    stream goes on from the newest, so one lost message does not stall the agent."""
+    from agent_node.node import AgentNode
+    from belief_service.scenario import Scenario
+
+    port = bus.free_port()
+    router = bus.open_router(port)
+    client = bus.open_client(f"tcp/127.0.0.1:{port}")
+    node = AgentNode(router, "gaps", 1, "greedy")
+    try:
+        time.sleep(0.5)
+        control = client.declare_publisher(ip.keys.control("gaps"))
+        control.put(ip.encode(ip.Control(action="start", episode="e1", seed=3, agents=2,
+                                         scenario=Scenario(agents=2).model_dump())))
+        batches = client.declare_publisher(ip.keys.measurements("gaps", 0))
+        intents = client.declare_publisher(ip.keys.intent("gaps", 0))
+        for seq in (0, 3, 1):  # 1 and 2 lost, then 1 arrives late
+            batches.put(ip.encode(ip.MeasurementBatch(
+                agent=0, seq=seq, episode="e1", points=np.full((2, 2), 0.5),
+                values=np.zeros(2), distance=0.2 * (seq + 1))))
+            intents.put(ip.encode(ip.Intent(
+                agent=0, episode="e1", mean=(0.5, 0.5), cov=np.eye(2) * 0.01,
+                waypoints=np.full((1, 2), 0.5), distance=0.2 * seq, stamp=time.time(),
+                seq=seq)))
+        deadline = time.monotonic() + 10
+        while node.counters.snapshot().get("decoded", 0) < 7 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        c = node.counters.snapshot()
+        assert c["decoded"] == 7  # the start and six peer messages
+        assert c["gaps"] == 4 and c["duplicates"] == 2  # 2 batches + 2 intents lost
+        assert node.peers[0].batches == 4 and node.peers[0].intent_seq == 3
+        assert c["fused"] == 2
+    finally:
+        node.close()
         client.close()
         router.close()
