@@ -206,6 +206,8 @@ def train_dppo_cmd(
                                               "fine-tuned step (default: --scale's)"),
     clip_final: Optional[float] = typer.Option(None, help="PPO clip of the step that outputs "
                                                "the action (default: --scale's)"),
+    target_kl: Optional[float] = typer.Option(None, help="skip the rest of an iteration's "
+                                              "minibatches once one's approx-KL exceeds this"),
     threads: int = typer.Option(2, min=1, help="torch threads of the trainer"),
     plot_only: bool = typer.Option(False, help="only redraw OUT/curves.png from the log"),
     scenario_overrides: dict = None,
@@ -241,11 +243,11 @@ def train_dppo_cmd(
                           reward=reward or preset["reward"],
                           clip_base=preset["clip_base"] if clip_base is None else clip_base,
                           clip_final=preset["clip_final"] if clip_final is None else clip_final,
-                          epochs=epochs or preset["epochs"],
+                          target_kl=target_kl, epochs=epochs or preset["epochs"],
                           minibatch=minibatch or preset["minibatch"])
     except ValueError as e:
         names = (("std_floor", "--std-floor"), ("floor_units", "--floor-units"),
-                 ("reward", "--reward"), ("clip", "--clip-base"),
+                 ("reward", "--reward"), ("clip", "--clip-base"), ("target_kl", "--target-kl"),
                  ("logprob", "--logprob-elements"))
         raise bad(next((f for k, f in names if k in str(e)), "--reward"), str(e)) from None
     cfg = TrainConfig(init=init, out=out, scenario=make_scenario(scenario_overrides, agents),

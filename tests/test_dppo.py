@@ -199,6 +199,14 @@ def test_update_first_minibatch_ratio_one_and_warmup(tmp_path):
     assert any(not torch.equal(before[k], v) for k, v in policy.ft_denoiser.state_dict().items())
     assert all(torch.equal(a, c) for a, c in zip(policy.denoiser.state_dict().values(),
                                                  before.values(), strict=True))  # frozen
+    n_mb = st["minibatches"]
+    assert n_mb == 3 * -(-len(b) // 4) and not st["kl_stop"]  # epochs x minibatches
+
+    # target KL: the first minibatch (KL exactly 0) steps, the second one sees KL > 0 and
+    # ends the iteration before its step
+    kl_learner = learner_for(policy, target_kl=1e-12, actor_lr=1e-3)
+    st = kl_learner.update(b, 2, rng)
+    assert st["kl_stop"] and st["minibatches"] == 1
 
 
 def test_update_with_a_trained_encoder_copy(tmp_path):
@@ -388,7 +396,7 @@ def test_bus_training_with_actor_lr_zero(tmp_path):
     init, out = tiny_checkpoint(tmp_path / "ck"), tmp_path / "run"
     r = aid_dppo(out, init, "--workers", "2", "--iterations", "3", "--episodes-per-iter", "3",
                  "--actor-lr", "0", "--critic-warmup", "0", "--critic-lr", "1e-3",
-                 "--eval-every", "1", "--eval-seeds", "100-101")
+                 "--eval-every", "1", "--eval-seeds", "100-101", "--reward", "terminal")
     assert r.returncode == 0, r.stderr + r.stdout
     rows = log_rows(out)
     assert [int(x["iteration"]) for x in rows] == [0, 1, 2, 3]
@@ -400,13 +408,14 @@ def test_bus_training_with_actor_lr_zero(tmp_path):
         assert row["actor_updated"] == "True"
         assert float(row["v_loss_last_epoch"]) < float(row["v_loss_first_epoch"])
         assert float(row["logprob_gap"]) < 1e-4
+        assert float(row["agent_return"]) < 0  # terminal rewards only, with --reward given
     hist = history(out)
     assert [s for h in hist[1:] for s in h["seeds"]] == list(range(5000, 5009))
     ck = load_checkpoint(out / "last")
     assert ck.ft_denoiser is not None and ck.critic is not None
     assert ck.meta["training"]["scale"] == "cpu" and ck.meta["training"]["iterations"] == 3
     # the cpu preset's settings, with the flags given on top, are recorded with the weights
-    assert ck.meta["training"]["dppo"]["reward"] == "shaped"
+    assert ck.meta["training"]["dppo"]["reward"] == "terminal"
     assert ck.meta["training"]["dppo"]["clip_final"] == 0.05
     assert ck.meta["training"]["dppo"]["actor_lr"] == 0.0
     for a, b in zip(ck.denoiser.state_dict().values(), ck.ft_denoiser.state_dict().values(),

@@ -65,11 +65,11 @@ LOG_FILE = "train_log.csv"
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 COLUMNS = ["iteration", "version", "wall_s", "episodes", "decisions", "reward_mean",
-           "train_trace", "eval_trace", "eval_std", "approx_kl", "clipfrac", "ratio_mean",
+           "agent_return", "train_trace", "eval_trace", "eval_std", "approx_kl", "clipfrac", "ratio_mean",
            "ratio_min", "ratio_max", "first_ratio_dev", "first_approx_kl",
            "explained_variance", "pg_loss", "v_loss_first_epoch", "v_loss_last_epoch",
            "logprob_gap", "stale", "duplicates", "collect_s", "update_s", "iter_s",
-           "actor_updated"]
+           "actor_updated", "minibatches", "kl_stop"]
 
 
 @dataclass
@@ -471,6 +471,7 @@ class Trainer:
                "seeds": [int(p["seed"]) for p in payloads],
                "rollouts": [f"{m.worker}:{m.seq}" for m in msgs],
                "reward_mean": float(batch.rewards[batch.dones].mean()),
+               "agent_return": float(batch.rewards.sum() / batch.dones.sum()),
                "train_trace": float(np.mean([p["final_trace"] for p in payloads])),
                "stale": counts.get("ack.stale", 0) - prev.get("ack.stale", 0),
                "duplicates": counts.get("ack.duplicate", 0) - prev.get("ack.duplicate", 0),
@@ -619,14 +620,16 @@ class progress_bar:
 
 def progress_line(row: dict, total: int) -> str:
     ev = f"  eval {row['eval_trace']:.2f}" if "eval_trace" in row else ""
-    return (f"dppo it {row['iteration']}/{total}  reward {row['reward_mean']:.3f}  "
+    return (f"dppo it {row['iteration']}/{total}  return {row['agent_return']:.3f}  "
             f"train trace {row['train_trace']:.1f}{ev}  kl {row['approx_kl']:.2e}  "
             f"clip {row['clipfrac']:.3f}  ev {row['explained_variance']:.2f}  ratio "
             f"{row['ratio_mean']:.4f} [{row['ratio_min']:.4f}, {row['ratio_max']:.4f}]  "
             f"v_loss {row['v_loss_last_epoch']:.3f}  stale {row['stale']}  "
             f"collect {row['collect_s']:.1f}s update {row['update_s']:.1f}s "
             f"iteration {row['iter_s']:.1f}s"
-            + ("" if row["actor_updated"] else "  (critic warm-up)"))
+            + ("" if row["actor_updated"] else "  (critic warm-up)")
+            + (f"  (KL stop after {row['minibatches']} minibatches)" if row.get("kl_stop")
+               else ""))
 
 
 def plot_curves(out: Path) -> Path:
@@ -644,8 +647,12 @@ def plot_curves(out: Path) -> Path:
         return ([p[0] for p in pts], [p[1] for p in pts])
 
     fig, ax = plt.subplots(2, 2, figsize=(10, 7))
-    ax[0, 0].plot(*col("reward_mean"), ".-")
-    ax[0, 0].set_title("mean terminal reward (training episodes)")
+    if col("agent_return")[0]:
+        ax[0, 0].plot(*col("agent_return"), ".-")
+        ax[0, 0].set_title("mean return per agent (training episodes)")
+    else:  # logs written before agent_return was
+        ax[0, 0].plot(*col("reward_mean"), ".-")
+        ax[0, 0].set_title("mean reward at each agent's last decision")
     ax[0, 1].plot(*col("train_trace"), ".-", label="training episodes")
     ax[0, 1].plot(*col("eval_trace"), "o-", label="evaluation (validation seeds)")
     ax[0, 1].set_title("final covariance trace")

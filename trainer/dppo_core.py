@@ -60,6 +60,9 @@ class DPPOConfig:
     minibatch: int = 128  # decisions per minibatch (each brings its K' denoising steps)
     critic_warmup: int = 2  # iterations in which only the critic learns
     max_grad_norm: float | None = None  # DPPO's option; the reference facts name none
+    # DPPO's and CleanRL's early stop: the iteration's remaining minibatches are skipped once
+    # one shows an approx-KL above this (None: never)
+    target_kl: float | None = None
     train_encoder: bool = False  # fine-tune a copy of the actor's encoder too
     # "terminal": r_f at each agent's last decision only (REFERENCE.md). "shaped": the same
     # objective as potential-based shaping (Ng et al. 1999): every decision is paid the drop
@@ -80,6 +83,8 @@ class DPPOConfig:
         if not 0 < self.clip_base <= self.clip_final:
             raise ValueError(f"clip coefficients need 0 < clip_base <= clip_final, got "
                              f"{self.clip_base} and {self.clip_final}")
+        if self.target_kl is not None and self.target_kl <= 0:
+            raise ValueError(f"target_kl must be > 0, got {self.target_kl}")
         if self.std_floor <= 0:
             raise ValueError(f"std_floor must be > 0, got {self.std_floor}")
 
@@ -288,7 +293,10 @@ class Learner:
         log: dict[str, list] = {k: [] for k in ("pg_loss", "v_loss", "approx_kl", "clipfrac")}
         ratios, v_first = [], []
         first_dev = first_kl = float("nan")
+        kl_stop = False
         for epoch in range(cfg.epochs):
+            if kl_stop:
+                break
             order = first if epoch == 0 else np.array_split(rng.permutation(n), n_mb)
             for j, mb in enumerate(order):
                 with torch.set_grad_enabled(learn_actor):
@@ -297,6 +305,9 @@ class Learner:
                 a = adv_t[mb]
                 a = (a - a.mean()) / (a.std() + 1e-8) if len(mb) > 1 else a * 0
                 pg, st = ppo_loss(new_lp, old_lp[mb], a, clip, discount)
+                if learn_actor and cfg.target_kl is not None and st["approx_kl"] > cfg.target_kl:
+                    kl_stop = True
+                    break
                 if learn_actor:
                     self.actor_opt.zero_grad(set_to_none=True)
                     pg.backward()
@@ -321,7 +332,8 @@ class Learner:
                 ratios.append(st["ratio"].flatten())
         r = torch.cat(ratios)
         last = log["v_loss"][-n_mb:]
-        return {"decisions": n, "actor_updated": learn_actor,
+        return {"decisions": n, "actor_updated": learn_actor, "minibatches": len(log["pg_loss"]),
+                "kl_stop": kl_stop,
                 "pg_loss": float(np.mean(log["pg_loss"])),
                 "v_loss_first_epoch": float(np.mean(v_first)),
                 "v_loss_last_epoch": float(np.mean(last)),
