@@ -184,8 +184,8 @@ def train_dppo_cmd(
     minibatch: Optional[int] = typer.Option(None, min=1,
                                             help="decisions a minibatch (default: --scale's)"),
     agents: int = typer.Option(3, min=1, help="team size"),
-    eval_every: int = typer.Option(5, min=0, help="iterations between evaluations"),
-    eval_seeds: str = typer.Option("100-109", help="validation seeds (100-199); 'none': skip"),
+    eval_every: int = typer.Option(10, min=0, help="iterations between evaluations"),
+    eval_seeds: str = typer.Option("100-129", help="validation seeds (100-199); 'none': skip"),
     max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
     actor_lr: Optional[float] = typer.Option(None, help="learning rate of the fine-tuned "
                                              "denoiser (default: --scale's)"),
