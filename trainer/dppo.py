@@ -65,8 +65,8 @@ LOG_FILE = "train_log.csv"
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 COLUMNS = ["iteration", "version", "wall_s", "episodes", "decisions", "reward_mean",
-           "agent_return", "train_trace", "eval_trace", "eval_std", "approx_kl", "clipfrac", "ratio_mean",
-           "ratio_min", "ratio_max", "first_ratio_dev", "first_approx_kl",
+           "agent_return", "train_trace", "eval_trace", "eval_std", "approx_kl", "clipfrac",
+           "ratio_mean", "ratio_min", "ratio_max", "first_ratio_dev", "first_approx_kl",
            "explained_variance", "pg_loss", "v_loss_first_epoch", "v_loss_last_epoch",
            "logprob_gap", "stale", "duplicates", "collect_s", "update_s", "iter_s",
            "actor_updated", "minibatches", "kl_stop"]
