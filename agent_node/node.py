@@ -46,7 +46,6 @@ log = logging.getLogger("agent")
 
 INTENT_TTL_S = 10.0  # free-running: a peer's intent older than this is no longer used
 MEASURE_TIMEOUT_S = 10.0  # give up on a world that does not answer
-EARLY_LIMIT = 10_000  # messages kept from before our control message arrived
 SEND_KINDS = ("odom", "measurements", "intent")
 
 
@@ -154,7 +153,7 @@ class AgentNode:
             return
         with self.cv:
             if self.control is None:
-                if len(self.early) < EARLY_LIMIT:
+                if len(self.early) < bus.EARLY_LIMIT:
                     self.early.append((expect.__name__, msg))
                 else:
                     self.counters.count("dropped.early")

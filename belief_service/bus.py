@@ -27,6 +27,9 @@ DEFAULT_PORT = 7447
 LEASE_MS = 2000
 HANG_S = 3.0  # a peer with no odometry for this long leaves the wait set
 HEARTBEAT_S = 0.1  # odometry heartbeat period (10 Hz)
+# Messages heard before the start message are kept for it (a peer may start first); a
+# team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
+EARLY_LIMIT = 10_000
 
 # Congestion control per key kind (DESIGN.md "Bus").
 BLOCK = zenoh.CongestionControl.BLOCK

@@ -60,11 +60,6 @@ class AgentView:
         return self.done or self.dead or self.hung
 
 
-# Messages that arrive before the start message are kept to be applied once it comes (an
-# agent may start first); a team's worth is a few hundred, so this only stops a flood.
-EARLY_LIMIT = 10_000
-
-
 class Monitor:
     def __init__(self, session, team: str, out: Path | None):
         self.session, self.team, self.out = session, team, out
@@ -138,7 +133,7 @@ class Monitor:
             return
         with self.cv:
             if self.control is None:
-                if len(self.early) >= EARLY_LIMIT:  # a flood before the start: drop, count
+                if len(self.early) >= bus.EARLY_LIMIT:  # a flood before the start
                     self.counters.count("dropped.early")
                     return
                 self.early.append((expect.__name__, msg))

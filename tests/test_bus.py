@@ -326,7 +326,7 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
     and dropped, so a flood before the start cannot grow the monitor without bound."""
     from belief_service import monitor as mon
 
-    monkeypatch.setattr(mon, "EARLY_LIMIT", 5)
+    monkeypatch.setattr(bus, "EARLY_LIMIT", 5)
     port = bus.free_port()
     router = bus.open_router(port)
     client = bus.open_client(f"tcp/127.0.0.1:{port}")

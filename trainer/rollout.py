@@ -109,10 +109,8 @@ def shaped_rewards(record: dict) -> tuple[np.ndarray, np.ndarray]:
     dones = np.zeros(len(agents), dtype=bool)
     for a in np.unique(agents):
         ds = np.flatnonzero(agents == a)
-        before = phi[ds[0]]
-        for d in ds:
-            rewards[d] = phi[d + 1] - before
-            before = phi[d + 1]
+        before = np.concatenate([phi[ds[:1]], phi[ds[:-1] + 1]])  # after the previous one
+        rewards[ds] = phi[ds + 1] - before
         dones[ds[-1]] = True
     return rewards, dones
 
