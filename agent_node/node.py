@@ -15,9 +15,12 @@ heartbeat and a progress display; it may be dropped.
 Event order (DESIGN.md): peer batches enter the local GP sorted by (decision distance,
 agent id). With `lockstep` in the control message an agent acts only when it is the
 unfinished agent with the least (distance, id) and holds every live peer's batches and
-intents up to its turn: this reproduces run_episode exactly. Free-running (the default) an
-agent only waits while it is ahead of a live peer in distance. A peer whose token is gone
-(dead) or whose odometry stopped for HANG_S (hung) leaves the wait set.
+intents up to its turn: this reproduces run_episode exactly. Free-running, the default
+order is `sequential`: an agent about to decide waits, up to the control's order_deadline,
+for the plans (intents) of the live unfinished peers that come before it in (distance, id)
+order, then decides with what it holds (the engine's sequential assignment without a
+global clock); `async`, the old order, only waits while it is ahead of a live peer.
+A peer whose token is gone (dead) or whose odometry stopped for HANG_S (hung) leaves the wait set.
 """
 
 from __future__ import annotations
@@ -269,21 +272,60 @@ class AgentNode:
         """Dead (token gone) or hung (no odometry for HANG_S): no longer waited for."""
         return self.alive.died("agent", j) or now - peer.last_odom > bus.HANG_S
 
-    def _my_turn(self, distance: float) -> bool:
+    def _blocking(self, distance: float) -> list[int]:
+        """The live peers this agent waits for before it decides at `distance`.
+
+        lockstep: every peer's latest intent, and every unfinished peer that comes before
+        us in (distance, id) order: exactly the engine's order.
+        sequential (free-running default): the unfinished peers that come before us and
+        have not yet published their plan for that point (intent seq < batches held), so
+        we plan knowing their intents, as the engine's sequential assignment does; the
+        caller gives up on them after the control's order_deadline.
+        async (the old free-running order): only the peers we are ahead of in distance.
+        """
         now = time.monotonic()
         me = (distance, self.id)
+        ctl = self.control
+        out = []
         for j, p in self.peers.items():
             if self._gone(j, p, now):
                 continue
-            if self.control.lockstep:
-                if p.intent_seq < p.batches - 1:  # its latest intent is still on the way
-                    return False
-                if not p.done and (p.distance, j) < me:
-                    return False
-            elif not (p.done or p.odom_done) and distance > max(p.distance,
-                                                               p.odom_distance) + EPS:
-                return False
-        return True
+            if ctl.lockstep:
+                if p.intent_seq < p.batches - 1 or (not p.done and (p.distance, j) < me):
+                    out.append(j)
+            elif p.done or p.odom_done:
+                continue
+            elif ctl.order == "sequential":
+                if (p.distance, j) < me and p.intent_seq < p.batches:
+                    out.append(j)
+            elif distance > max(p.distance, p.odom_distance) + EPS:
+                out.append(j)
+        return out
+
+    def _wait_turn(self, distance: float) -> tuple[float, list[int]]:
+        """Block (holding the lock) until it is our turn to decide at `distance`, or the
+        sequential order's deadline runs out; returns (seconds waited, peers given up on)."""
+        ctl = self.control
+        t0 = time.monotonic()
+        deadline = t0 + ctl.order_deadline
+        sequential = not ctl.lockstep and ctl.order == "sequential"
+        missed: list[int] = []
+        while not self.stop.is_set():
+            blocking = self._blocking(distance)
+            if not blocking:
+                break
+            if sequential and time.monotonic() >= deadline:
+                missed = blocking
+                self.counters.count("order.deadline_missed")
+                log.warning("order deadline (%.1f s) ran out at distance %.3f waiting for %s",
+                            ctl.order_deadline, distance, blocking)
+                break
+            self.cv.wait(0.02)
+        waited = time.monotonic() - t0
+        if waited > 1e-3:
+            self.counters.count("order.waits")
+        self.counters.count("order.wait_ms", int(round(waited * 1e3)))
+        return waited, missed
 
     def _peer_intents(self) -> dict[int, Intent]:
         """Peers' latest intents in id order (the engine's dict order: first decisions
@@ -355,8 +397,7 @@ class AgentNode:
         seq = 0
         while not self.stop.is_set():
             with self.cv:
-                while not (self.stop.is_set() or self._my_turn(state.distance)):
-                    self.cv.wait(0.05)
+                waited, missed = self._wait_turn(state.distance)
                 if self.stop.is_set():
                     break
                 batches, self.pending = sorted(self.pending, key=lambda b: b[0]), []
@@ -376,7 +417,8 @@ class AgentNode:
             it = plan.intent
             # The track file first, so that whoever sees our batch can read it.
             self.track["decisions"].append({"agent": self.id, "distance": obs.distance,
-                                            "seconds": seconds,
+                                            "seconds": seconds, "wait_s": waited,
+                                            "order_missed": missed,
                                             "version": plan.info.get("version"),
                                             "timings": {**plan.info.get("timings", {}),
                                                         "gp_update": gp_update}})

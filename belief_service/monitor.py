@@ -239,7 +239,8 @@ class Monitor:
             td = tr.get("decisions", [])
             d = td[seq] if seq < len(td) else {"seconds": None, "timings": {}}
             decisions.append({"agent": agent, "distance": distance, "seconds": d["seconds"],
-                              "timings": d["timings"]})
+                              "timings": d["timings"], "wait_s": d.get("wait_s"),
+                              "order_missed": d.get("order_missed", [])})
             it = self.intents.get((agent, seq))
             ti = tr.get("intents", [])
             if seq < len(ti):
@@ -272,6 +273,7 @@ class Monitor:
             "hung_agents": sorted(j for j, v in self.agents.items() if v.hung and not v.dead),
             "episode": ctl.episode,
             "lockstep": ctl.lockstep,
+            "order": "lockstep" if ctl.lockstep else ctl.order,
             "planners": specs,
             "distances": [self.agents[j].distance for j in range(ctl.agents)],
             "complete": complete,

@@ -48,6 +48,11 @@ class Control(Message):
     scenario: Tree  # the Scenario model, dumped to a plain map
     agents: Annotated[int, Field(ge=1)]
     lockstep: bool = False
+    # Free-running decision order (ignored under lockstep): "sequential" waits, up to
+    # order_deadline seconds, for the plans of the peers that come before an agent in
+    # (distance, id) order; "async" only waits while ahead of a live peer (the old order).
+    order: Literal["sequential", "async"] = "sequential"
+    order_deadline: Annotated[float, Field(gt=0.0, le=600.0)] = 2.0
     planners: dict[AgentId, Annotated[str, Field(min_length=1, max_length=1024)]] = Field(
         default_factory=dict
     )  # planner spec (NAME[:CHECKPOINT_DIR]) per agent id; absent ids use the default

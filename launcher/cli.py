@@ -293,6 +293,12 @@ def run(
         None, "--planner-for", help="ID=SPEC: another planner for one agent (repeatable)"),
     seed: int = typer.Option(0, min=0, help="episode seed"),
     lockstep: bool = typer.Option(False, help="reproduce the in-process event order exactly"),
+    order: str = typer.Option("sequential", help="free-running decision order: sequential "
+                              "(wait, up to --order-deadline, for the plans of the peers "
+                              "that come before, as the engine's sequential assignment) or "
+                              "async (the old order: only wait while ahead of a peer)"),
+    order_deadline: float = typer.Option(2.0, help="seconds an agent waits for the plans of "
+                                         "the peers before it (sequential order)"),
     out: Optional[Path] = typer.Option(None, help="run directory [default: runs/run-...]"),
     port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
     connect: Optional[str] = typer.Option(None, help="join this router (tcp/HOST:PORT) "
@@ -308,7 +314,8 @@ def run(
     from launcher.run import parse_run_options, run_command
 
     cfg = parse_run_options(scenario_overrides, agents, planner, planner_for, seed, lockstep,
-                            out, port, connect, team, timeout, spawn_agents)
+                            out, port, connect, team, timeout, spawn_agents, order,
+                            order_deadline)
     code = run_command(cfg)
     if code:  # sys.exit, not typer.Exit: main() drops the code typer returns for an Exit
         sys.exit(code)

@@ -32,6 +32,7 @@ import intent_proto as ip
 from belief_service import bus
 from belief_service.scenario import Scenario
 
+ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto Control.order)
 STARTUP_S = 60.0  # every token must appear within this
 STOP_GRACE_S = 3.0  # children get this long to exit after the stop message
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
@@ -44,6 +45,8 @@ class RunConfig:
     planners: dict[int, str]  # spec per agent id
     seed: int = 0
     lockstep: bool = False
+    order: str = "sequential"  # free-running order: sequential | async (ignored in lockstep)
+    order_deadline: float = 2.0  # seconds an agent waits for the peers before it
     out: Path | None = None
     port: int = bus.DEFAULT_PORT  # 0: a free one
     connect: str | None = None  # join this router instead of starting one
@@ -123,6 +126,8 @@ class Team:
             (d / sub).mkdir(parents=True, exist_ok=True)
         (d / "scenario.json").write_text(json.dumps({
             "scenario": cfg.scenario.model_dump(), "seed": cfg.seed, "lockstep": cfg.lockstep,
+            "order": "lockstep" if cfg.lockstep else cfg.order,
+            "order_deadline": cfg.order_deadline,
             "planners": cfg.planners, "team": cfg.team, "endpoint": self.endpoint,
             "episode": self.episode, "command": cfg.command}, indent=2))
         self._spawn("world", "belief_service.world", [])
@@ -171,7 +176,7 @@ class Team:
         self.control.put(ip.encode(ip.Control(
             action="start", episode=self.episode, seed=cfg.seed,
             scenario=cfg.scenario.model_dump(), agents=self.n, lockstep=cfg.lockstep,
-            planners=cfg.planners)))
+            order=cfg.order, order_deadline=cfg.order_deadline, planners=cfg.planners)))
 
     def wait_done(self, on_tick=None) -> dict:
         """Until the monitor has written the record and exited; returns the record."""
@@ -295,6 +300,7 @@ def summarize(team: Team, record: dict, stats: dict[int, dict]) -> dict:
                                   "hung" if i in record["hung_agents"] else "done")})
     summary = {"run_dir": str(team.run_dir), "seed": record["seed"],
                "planner": record["planner"], "lockstep": record["lockstep"],
+               "order": record.get("order", "lockstep" if record["lockstep"] else "async"),
                "final_trace": record["final_trace"], "wall_time_s": record["wall_time_s"],
                "complete": record["complete"], "dead_agents": record["dead_agents"],
                "hung_agents": record["hung_agents"], "agents": agents}
@@ -305,9 +311,10 @@ def summarize(team: Team, record: dict, stats: dict[int, dict]) -> dict:
 def print_summary(summary: dict, console) -> None:
     from rich.table import Table
 
+    mode = ("lockstep" if summary["lockstep"]
+            else f"free-running, {summary['order']} order")
     table = Table(title=f"final trace {summary['final_trace']:.6f}  "
-                        f"({summary['wall_time_s']:.2f} s, seed {summary['seed']}, "
-                        f"{'lockstep' if summary['lockstep'] else 'free-running'})",
+                        f"({summary['wall_time_s']:.2f} s, seed {summary['seed']}, {mode})",
                   title_justify="left")
     for col in ("agent", "planner", "distance", "decisions", "fused", "rejected", "gaps",
                 "status"):
@@ -373,7 +380,8 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
 
 def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, seed: int,
                       lockstep: bool, out, port: str, connect, team: str, timeout: float,
-                      spawn_agents: str | None = None) -> RunConfig:
+                      spawn_agents: str | None = None, order: str = "sequential",
+                      order_deadline: float = 2.0) -> RunConfig:
     """CLI values -> RunConfig; a bad value is a BadParameter naming its flag."""
     from launcher.options import bad, make_scenario, planner_list
 
@@ -416,8 +424,13 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
             raise bad("--spawn-agents", str(e)) from None
         if any(i >= agents for i in spawn):
             raise bad("--spawn-agents", f"ids must be below --agents {agents}")
+    if order not in ORDERS:
+        raise bad("--order", f"{order!r} is not one of {', '.join(ORDERS)}")
+    if not 0.0 < order_deadline <= 600.0:
+        raise bad("--order-deadline", f"{order_deadline} is not in (0, 600] seconds")
     return RunConfig(scenario=scenario, planners=planners, seed=seed, lockstep=lockstep,
-                     out=out, port=port_n, connect=connect, team=team, timeout=timeout,
+                     order=order, order_deadline=order_deadline, out=out, port=port_n,
+                     connect=connect, team=team, timeout=timeout,
                      spawn=spawn)
 
 
