@@ -207,6 +207,18 @@ class Team:
         (self.run_dir / "stats.json").write_text(json.dumps(stats, indent=2, sort_keys=True))
         return stats
 
+    def peak_memory_mb(self) -> dict[str, float]:
+        """Each live child's peak resident memory (VmHWM), in MiB; Linux only."""
+        out = {}
+        for c in self.children:
+            try:
+                for line in Path(f"/proc/{c.proc.pid}/status").read_text().splitlines():
+                    if line.startswith("VmHWM:"):
+                        out[c.name] = int(line.split()[1]) / 1024.0
+            except OSError:
+                pass
+        return out
+
     def stop(self) -> None:
         """Stop every child, politely first; no process is left behind."""
         if self.control is not None and not self.session.is_closed():
@@ -361,6 +373,8 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
             before_stop(team)
         stats = team.collect_stats()
         summary = summarize(team, record, stats)
+        summary["peak_memory_mb"] = team.peak_memory_mb()
+        (team.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     finally:
         # No second Ctrl-C may cut the cleanup short.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
