@@ -16,10 +16,12 @@ Event order (DESIGN.md): peer batches enter the local GP sorted by (decision dis
 agent id). With `lockstep` in the control message an agent acts only when it is the
 unfinished agent with the least (distance, id) and holds every live peer's batches and
 intents up to its turn: this reproduces run_episode exactly. Free-running, the default
-order is `sequential`: an agent about to decide waits, up to the control's order_deadline,
-for the plans (intents) of the live unfinished peers that come before it in (distance, id)
-order, then decides with what it holds (the engine's sequential assignment without a
-global clock); `async`, the old order, only waits while it is ahead of a live peer.
+order is `sequential`: the same wait, but only up to the control's order_deadline, after
+which the agent decides with what it holds (the engine's sequential assignment without a
+global clock: an agent plans knowing the plans of the peers that come before it, and a
+slow, hung or lost peer costs at most the deadline); `async`, the old order, only waits
+while it is ahead of a live peer in distance (agents that start together then decide
+together, with the same information).
 A peer whose token is gone (dead) or whose odometry stopped for HANG_S (hung) leaves the wait set.
 """
 
@@ -275,30 +277,25 @@ class AgentNode:
     def _blocking(self, distance: float) -> list[int]:
         """The live peers this agent waits for before it decides at `distance`.
 
-        lockstep: every peer's latest intent, and every unfinished peer that comes before
-        us in (distance, id) order: exactly the engine's order.
-        sequential (free-running default): the unfinished peers that come before us and
-        have not yet published their plan for that point (intent seq < batches held), so
-        we plan knowing their intents, as the engine's sequential assignment does; the
-        caller gives up on them after the control's order_deadline.
-        async (the old free-running order): only the peers we are ahead of in distance.
+        lockstep and sequential (the free-running default) wait for the same thing: every
+        peer's latest intent (it follows its batch at once), and every unfinished peer that
+        comes before us in (distance, id) order, until its plan and measurements for that
+        point have arrived: the engine's sequential assignment. Sequential gives up on
+        them after the control's order_deadline (see _wait_turn); lockstep never does.
+        async (the old free-running order) waits only while we are ahead of a peer.
         """
         now = time.monotonic()
         me = (distance, self.id)
-        ctl = self.control
+        ordered = self.control.lockstep or self.control.order == "sequential"
         out = []
         for j, p in self.peers.items():
             if self._gone(j, p, now):
                 continue
-            if ctl.lockstep:
+            if ordered:
                 if p.intent_seq < p.batches - 1 or (not p.done and (p.distance, j) < me):
                     out.append(j)
-            elif p.done or p.odom_done:
-                continue
-            elif ctl.order == "sequential":
-                if (p.distance, j) < me and p.intent_seq < p.batches:
-                    out.append(j)
-            elif distance > max(p.distance, p.odom_distance) + EPS:
+            elif not (p.done or p.odom_done) and distance > max(p.distance,
+                                                               p.odom_distance) + EPS:
                 out.append(j)
         return out
 
