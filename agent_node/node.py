@@ -22,7 +22,8 @@ global clock: an agent plans knowing the plans of the peers that come before it,
 slow, hung or lost peer costs at most the deadline); `async`, the old order, only waits
 while it is ahead of a live peer in distance (agents that start together then decide
 together, with the same information).
-A peer whose token is gone (dead) or whose odometry stopped for HANG_S (hung) leaves the wait set.
+A peer whose token is gone (dead) or whose odometry stopped for HANG_S (hung) leaves the
+wait set.
 """
 
 from __future__ import annotations
@@ -85,6 +86,7 @@ class AgentNode:
         self.latencies: list[float] = []  # intent publish -> fused here, seconds
         self.odom_state = None  # (position, distance, remaining, done), swapped whole
         self.heartbeats = 0
+        self.progress = 0.0  # monotonic time a peer's batch or intent was last taken
         self.track: dict = {}
         # Built before the token is declared, so a slow load (torch, a checkpoint) is paid
         # before the episode starts; a control message naming another spec rebuilds it.
@@ -190,6 +192,7 @@ class AgentNode:
         if msg.seq > peer.batches:  # lost batches: counted, never silent
             self.counters.count("gaps", msg.seq - peer.batches)
             log.warning("gap: agent %d batch %d, expected %d", msg.agent, msg.seq, peer.batches)
+        self.progress = time.monotonic()
         decided_at = peer.distance  # the distance after its previous move
         self.pending.append(((decided_at, msg.agent), np.array(msg.points),
                              np.array(msg.values)))
@@ -204,6 +207,7 @@ class AgentNode:
             return
         if msg.seq > peer.intent_seq + 1:
             self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
+        self.progress = time.monotonic()
         peer.intent = Intent(np.array(msg.mean), np.array(msg.cov), np.array(msg.waypoints),
                              msg.distance)
         peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
@@ -300,24 +304,26 @@ class AgentNode:
         return out
 
     def _wait_turn(self, distance: float) -> tuple[float, list[int]]:
-        """Block (holding the lock) until it is our turn to decide at `distance`, or the
-        sequential order's deadline runs out; returns (seconds waited, peers given up on)."""
+        """Block (holding the lock) until it is our turn to decide at `distance`, or, in the
+        sequential order, until order_deadline seconds pass with no peer making progress
+        (no batch or intent arriving): a chain of peers deciding one after another keeps
+        us waiting, a stopped or lost one costs at most the deadline. Returns (seconds
+        waited, the peers given up on)."""
         ctl = self.control
         t0 = time.monotonic()
-        deadline = t0 + ctl.order_deadline
         sequential = not ctl.lockstep and ctl.order == "sequential"
         missed: list[int] = []
         while not self.stop.is_set():
             blocking = self._blocking(distance)
             if not blocking:
                 break
-            if sequential and time.monotonic() >= deadline:
+            if sequential and time.monotonic() - max(t0, self.progress) >= ctl.order_deadline:
                 missed = blocking
                 self.counters.count("order.deadline_missed")
-                log.warning("order deadline (%.1f s) ran out at distance %.3f waiting for %s",
-                            ctl.order_deadline, distance, blocking)
+                log.warning("order deadline (%.1f s without progress) ran out at distance "
+                            "%.3f waiting for %s", ctl.order_deadline, distance, blocking)
                 break
-            self.cv.wait(0.02)
+            self.cv.wait(0.1)  # every applied message notifies; the timeout is for _gone
         waited = time.monotonic() - t0
         if waited > 1e-3:
             self.counters.count("order.waits")

@@ -26,7 +26,9 @@ from intent_proto import keys
 DEFAULT_PORT = 7447
 LEASE_MS = 2000
 HANG_S = 3.0  # a peer with no odometry for this long leaves the wait set
-HEARTBEAT_S = 0.1  # odometry heartbeat period (10 Hz)
+# Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
+# load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
+HEARTBEAT_S = 0.25
 # Messages heard before the start message are kept for it (a peer may start first); a
 # team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
 EARLY_LIMIT = 10_000
