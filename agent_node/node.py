@@ -68,6 +68,7 @@ class Peer:
     odom_distance: float = 0.0
     odom_done: bool = False
     last_odom: float = field(default_factory=time.monotonic)
+    last_progress: float = 0.0  # monotonic time its latest batch or intent was taken
 
 
 class AgentNode:
@@ -86,7 +87,6 @@ class AgentNode:
         self.latencies: list[float] = []  # intent publish -> fused here, seconds
         self.odom_state = None  # (position, distance, remaining, done), swapped whole
         self.heartbeats = 0
-        self.progress = 0.0  # monotonic time a peer's batch or intent was last taken
         self.track: dict = {}
         # Built before the token is declared, so a slow load (torch, a checkpoint) is paid
         # before the episode starts; a control message naming another spec rebuilds it.
@@ -192,7 +192,7 @@ class AgentNode:
         if msg.seq > peer.batches:  # lost batches: counted, never silent
             self.counters.count("gaps", msg.seq - peer.batches)
             log.warning("gap: agent %d batch %d, expected %d", msg.agent, msg.seq, peer.batches)
-        self.progress = time.monotonic()
+        peer.last_progress = time.monotonic()
         decided_at = peer.distance  # the distance after its previous move
         self.pending.append(((decided_at, msg.agent), np.array(msg.points),
                              np.array(msg.values)))
@@ -207,7 +207,7 @@ class AgentNode:
             return
         if msg.seq > peer.intent_seq + 1:
             self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
-        self.progress = time.monotonic()
+        peer.last_progress = time.monotonic()
         peer.intent = Intent(np.array(msg.mean), np.array(msg.cov), np.array(msg.waypoints),
                              msg.distance)
         peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
@@ -304,25 +304,32 @@ class AgentNode:
         return out
 
     def _wait_turn(self, distance: float) -> tuple[float, list[int]]:
-        """Block (holding the lock) until it is our turn to decide at `distance`, or, in the
-        sequential order, until order_deadline seconds pass with no peer making progress
-        (no batch or intent arriving): a chain of peers deciding one after another keeps
-        us waiting, a stopped or lost one costs at most the deadline. Returns (seconds
-        waited, the peers given up on)."""
+        """Block (holding the lock) until it is our turn to decide at `distance`; returns
+        (seconds waited, the peers given up on).
+
+        In the sequential order we give up on the head of the queue, the blocking peer
+        that comes first in (distance, id) order and so waits for nobody, once it has
+        made no progress (no batch or intent) for order_deadline seconds of our wait. A
+        chain of peers deciding one after another keeps us waiting; a stopped or lost one
+        costs each of its followers about one deadline, not one deadline per follower.
+        """
         ctl = self.control
         t0 = time.monotonic()
         sequential = not ctl.lockstep and ctl.order == "sequential"
         missed: list[int] = []
         while not self.stop.is_set():
-            blocking = self._blocking(distance)
+            blocking = [j for j in self._blocking(distance) if j not in missed]
             if not blocking:
                 break
-            if sequential and time.monotonic() - max(t0, self.progress) >= ctl.order_deadline:
-                missed = blocking
-                self.counters.count("order.deadline_missed")
-                log.warning("order deadline (%.1f s without progress) ran out at distance "
-                            "%.3f waiting for %s", ctl.order_deadline, distance, blocking)
-                break
+            if sequential:
+                head = min(blocking, key=lambda j: (self.peers[j].distance, j))
+                quiet = time.monotonic() - max(t0, self.peers[head].last_progress)
+                if quiet >= ctl.order_deadline:
+                    missed.append(head)
+                    self.counters.count("order.deadline_missed")
+                    log.warning("order deadline: no progress from agent %d for %.1f s at "
+                                "distance %.3f; deciding without it", head, quiet, distance)
+                    continue
             self.cv.wait(0.1)  # every applied message notifies; the timeout is for _gone
         waited = time.monotonic() - t0
         if waited > 1e-3:

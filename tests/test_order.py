@@ -71,12 +71,13 @@ def test_a_stopped_peer_delays_the_others_at_most_the_deadline(tmp_path):
         os.kill(victim, signal.SIGSTOP)
         stopped.append(victim)
 
-    out = bus_run(tmp_path, "stopped", seed=5, order="sequential", deadline=deadline,
-                  before_start=freeze)
+    # Four agents: were the deadline counted per follower, agent 3 would wait ~3 of them.
+    out = bus_run(tmp_path, "stopped", seed=5, order="sequential", agents=4,
+                  deadline=deadline, before_start=freeze)
     rec = out["record"]
     assert stopped
     assert 0 in rec["dead_agents"] + rec["hung_agents"]
-    assert rec["distances"][1] == pytest.approx(3.0) and rec["distances"][2] == pytest.approx(3.0)
+    assert rec["distances"][1:] == pytest.approx([3.0, 3.0, 3.0])
     others = [d for d in rec["decisions"] if d["agent"] != 0]
     assert others and all(d["wait_s"] is not None for d in others)
     # Without the deadline they would wait until agent 0 is declared hung (3 s) or dead.
