@@ -22,8 +22,9 @@ global clock: an agent plans knowing the plans of the peers that come before it,
 slow, hung or lost peer costs at most the deadline); `async`, the old order, only waits
 while it is ahead of a live peer in distance (agents that start together then decide
 together, with the same information).
-A peer whose token is gone (dead) or whose odometry stopped for HANG_S (hung) leaves the
-wait set.
+A peer whose token is gone (dead; a stopped process's lease runs out within 2 s) or, in the
+async order, whose odometry stopped for HANG_S (hung) leaves the wait set. Only the async
+order follows peers' odometry at all (decoding every peer's heartbeat is O(N^2)).
 """
 
 from __future__ import annotations
@@ -100,11 +101,14 @@ class AgentNode:
                                        lambda s: self._on_peer(s, ip.MeasurementBatch)),
             session.declare_subscriber(ip.keys.agent_wildcard(team, "intent"),
                                        lambda s: self._on_peer(s, ip.Intent)),
-            session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
-                                       lambda s: self._on_peer(s, ip.Odom)),
             session.declare_queryable(ip.keys.stats(team, agent_id), self._on_stats),
             session.declare_queryable(ip.keys.swap(team, agent_id), self._on_swap),
         ]
+        # Peers' odometry matters only to the async order (and the hang test there): every
+        # agent decoding every peer's heartbeat costs O(N^2), which starved 50 agents on
+        # 2 cores; ordered runs drop this subscriber at the start (see _episode).
+        self.odom_sub = session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
+                                                   lambda s: self._on_peer(s, ip.Odom))
         self.alive = bus.Liveliness(session, team, on_change=self._notify)
         # Declared last: a present token means every subscriber above is in place.
         self.token = session.liveliness().declare_token(ip.keys.alive(team, "agent", agent_id))
@@ -275,8 +279,11 @@ class AgentNode:
     # --- the wait set ------------------------------------------------------------------------
 
     def _gone(self, j: int, peer: Peer, now: float) -> bool:
-        """Dead (token gone) or hung (no odometry for HANG_S): no longer waited for."""
-        return self.alive.died("agent", j) or now - peer.last_odom > bus.HANG_S
+        """Dead (token gone, which a stopped process's lease expiry also brings) or, where
+        odometry is followed (async order), hung (none for HANG_S): no longer waited for."""
+        if self.alive.died("agent", j):
+            return True
+        return self.odom_sub is not None and now - peer.last_odom > bus.HANG_S
 
     def _blocking(self, distance: float) -> list[int]:
         """The live peers this agent waits for before it decides at `distance`.
@@ -295,7 +302,7 @@ class AgentNode:
         for j, p in self.peers.items():
             if self._gone(j, p, now):
                 continue
-            if ordered:
+            if ordered:  # odometry is not followed here: p.odom_* stay at their start
                 if p.intent_seq < p.batches - 1 or (not p.done and (p.distance, j) < me):
                     out.append(j)
             elif not (p.done or p.odom_done) and distance > max(p.distance,
@@ -337,17 +344,21 @@ class AgentNode:
         self.counters.count("order.wait_ms", int(round(waited * 1e3)))
         return waited, missed
 
+    def _async(self) -> bool:
+        return not self.control.lockstep and self.control.order == "async"
+
     def _peer_intents(self) -> dict[int, Intent]:
         """Peers' latest intents in id order (the engine's dict order: first decisions
-        happen in id order at distance 0). Free-running, stale ones expire, but a done
-        peer's last intent (empty waypoints) is kept, as the engine keeps it."""
+        happen in id order at distance 0). In the async order stale ones expire, but a done
+        peer's last intent (empty waypoints) is kept, as the engine keeps it; in the ordered
+        ones an intent stands until the peer's next, as in the engine."""
         now = time.time()
         out = {}
         for j in sorted(self.peers):
             p = self.peers[j]
             if p.intent is None:
                 continue
-            if (not self.control.lockstep and not (p.done or p.odom_done)
+            if (self._async() and not (p.done or p.odom_done)
                     and now - p.intent_stamp > INTENT_TTL_S):
                 continue
             out[j] = p.intent
@@ -393,6 +404,9 @@ class AgentNode:
         spec = ctl.planners.get(self.id, self.spec)
         if spec != self.spec:
             self.planner, self.spec = make_planner(spec), spec
+        if not self._async() and self.odom_sub is not None:
+            self.odom_sub.undeclare()
+            self.odom_sub = None
         planner = self.planner
         planner.reset(sc, ctl.seed, self.id)
         start = start_point(ctl.seed)
@@ -473,7 +487,7 @@ class AgentNode:
         self._write_track()
         self.token.undeclare()
         self.alive.undeclare()
-        for e in self.entities:
+        for e in self.entities + ([self.odom_sub] if self.odom_sub is not None else []):
             e.undeclare()
         for p in self.pub.values():
             p.undeclare()

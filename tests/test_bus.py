@@ -221,9 +221,9 @@ TYPE_OF = {"measurements": "MeasurementBatch", "intent": "Intent", "odom": "Odom
 
 def malformed(i: int, sender: int) -> tuple[str, bytes]:
     """The i-th malformed payload and the kind of key it goes on."""
-    kind = ("measurements", "intent", "odom")[i % 3]
-    good_odom = {"agent": 1 - sender, "position": np.array([0.5, 0.5]), "distance": 0.0,
-                 "remaining": 1.0, "done": False, "heartbeat": 1, "stamp": 1.0, "episode": "x"}
+    # Agents of an ordered run follow no peer odometry (only the monitor and async agents
+    # do), so the garbage goes on the keys every agent decodes.
+    kind = ("measurements", "intent")[(i // 2) % 2]
     variants = [
         os.urandom(1 + i % 50),  # not msgpack (or not a map)
         b"",
@@ -233,11 +233,13 @@ def malformed(i: int, sender: int) -> tuple[str, bytes]:
         ip.encode(ip.Score(distance=1.0, trace=1.0, measurements=0, stamp=1.0)),  # unexpected
         msgpack.packb({"v": 1, "type": TYPE_OF[kind], "body": {"agent": sender}}),  # invalid
         b"\x00" * (ip.SMALL_CAP + 10),  # oversize
-        ip.encode(ip.Odom(**good_odom)),  # well formed, but another agent's message on our key
+        ip.encode(ip.MeasurementBatch(  # well formed, but another agent's message on our key
+            agent=1 - sender, seq=0, episode="x", points=np.zeros((0, 2)), values=np.zeros(0),
+            distance=0.0)),
     ]
     payload = variants[i % len(variants)]
     if i % len(variants) == 8:
-        kind = "odom"
+        kind = "measurements"
     return kind, payload
 
 
@@ -269,12 +271,14 @@ def test_malformed_messages_are_counted_not_fatal(tmp_path):
         injector["thread"] = threading.Thread(target=send)
         injector["thread"].start()  # while the episode runs
 
+    heard = n_bad
+
     def check(team):
         injector["thread"].join()
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
             stats = team.query_stats()
-            if sum(c.get("rejected", 0) for c in stats.values()) >= n_bad:
+            if sum(c.get("rejected", 0) for c in stats.values()) >= heard:
                 break
             time.sleep(0.1)
         # The monitor exits once it has written the record; everyone else is still up.
@@ -284,7 +288,7 @@ def test_malformed_messages_are_counted_not_fatal(tmp_path):
     summary = run(cfg, before_start=inject, before_stop=check)
     stats = json.loads((tmp_path / "run" / "stats.json").read_text())
     assert sorted(stats) == ["0", "1"]
-    assert sum(c.get("rejected", 0) for c in stats.values()) == n_bad
+    assert sum(c.get("rejected", 0) for c in stats.values()) == heard
     assert all(c.get("rejected", 0) > 0 for c in stats.values())
     reasons = {k for c in stats.values() for k in c if k.startswith("rejected.")}
     assert {"rejected.not_msgpack", "rejected.oversize", "rejected.invalid",
