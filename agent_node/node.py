@@ -316,21 +316,24 @@ class AgentNode:
 
         In the sequential order we give up on the head of the queue, the blocking peer
         that comes first in (distance, id) order and so waits for nobody, once it has
-        made no progress (no batch or intent) for order_deadline seconds of our wait. A
-        chain of peers deciding one after another keeps us waiting; a stopped or lost one
-        costs each of its followers about one deadline, not one deadline per follower.
+        made no progress (no batch or intent) for order_deadline seconds since it became
+        the head. A chain of peers deciding one after another keeps us waiting; a stopped
+        or lost one costs each of its followers about one deadline, not one per follower.
         """
         ctl = self.control
         t0 = time.monotonic()
         sequential = not ctl.lockstep and ctl.order == "sequential"
         missed: list[int] = []
+        head, head_since = None, t0
         while not self.stop.is_set():
             blocking = [j for j in self._blocking(distance) if j not in missed]
             if not blocking:
                 break
             if sequential:
-                head = min(blocking, key=lambda j: (self.peers[j].distance, j))
-                quiet = time.monotonic() - max(t0, self.peers[head].last_progress)
+                first = min(blocking, key=lambda j: (self.peers[j].distance, j))
+                if first != head:  # a peer waiting behind others was not stalled
+                    head, head_since = first, time.monotonic()
+                quiet = time.monotonic() - max(head_since, self.peers[head].last_progress)
                 if quiet >= ctl.order_deadline:
                     missed.append(head)
                     self.counters.count("order.deadline_missed")
