@@ -225,15 +225,16 @@ def test_science_core_never_imports_zenoh():
             "agent_node.planners.random", "launcher.bench"]
     optional = ["agent_node.observation", "agent_node.policy", "agent_node.planners.diffusion",
                 "trainer.bc", "trainer.dppo_core"]
-    code = (
-        "import importlib, importlib.util, sys\n"
-        f"for m in {core!r}: importlib.import_module(m)\n"
-        f"for m in {optional!r}:\n"
-        "    if importlib.util.find_spec(m) is not None: importlib.import_module(m)\n"
-        "bad = [m for m in sys.modules if m.split('.')[0] == 'zenoh']\n"
-        "assert not bad, bad\n"
-        "assert 'torch' not in sys.modules or True\n"
-    )
+    # The non-learning core imports neither zenoh nor torch; the learning parts no zenoh.
+    check = ("bad = [m for m in sys.modules if m.split('.')[0] in {banned!r}]\n"
+             "assert not bad, bad\n")
+    code = ("import importlib, sys\n"
+            f"for m in {core!r}: importlib.import_module(m)\n"
+            + check.format(banned=("zenoh", "torch")))
+    subprocess.run([sys.executable, "-c", code], check=True)
+    code = ("import importlib, sys\n"
+            f"for m in {core + optional!r}: importlib.import_module(m)\n"
+            + check.format(banned=("zenoh",)))
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
