@@ -57,6 +57,14 @@ def records_file(path: Path) -> Path:
 
 
 def load_records(path: Path) -> list[dict]:
+    if path.suffix == ".mcap" and path.is_file():  # a recording: rebuilt from its messages
+        from launcher.mcap_io import RecordingError, record_from_mcap
+
+        try:
+            return [record_from_mcap(path)]
+        except RecordingError as e:
+            raise PlotError("RECORD", f"{path}: {e}" if str(path) not in str(e)
+                            else str(e)) from None
     file = records_file(path)
     records = []
     for n, line in enumerate(file.read_text().splitlines(), 1):
@@ -119,7 +127,9 @@ def timeline(record: dict) -> list[np.ndarray]:
     """Each agent's distance after every decision (first entry: all zero). A decision
     stores the distance it was made at; the move ends where that agent's next one starts."""
     paths = [np.asarray(p, float).reshape(-1, 2) for p in record["paths"]]
-    finals = [path_length(p) for p in paths]
+    # Bus records know each agent's distance; a path rebuilt from a recording runs
+    # through the measurement points and is a little shorter than the walk.
+    finals = record.get("distances") or [path_length(p) for p in paths]
     decisions = record.get("decisions", [])
     posts = []
     for k, d in enumerate(decisions):

@@ -54,6 +54,8 @@ class RunConfig:
     timeout: float = 600.0
     spawn: list[int] | None = None  # agent ids to spawn here (None: all); others join by hand
     live: bool = True  # rich live progress
+    record: Path | None = None  # MCAP file: a recorder child records the team (issue 16)
+    foxglove: int | None = None  # port: the recorder child serves Foxglove there (0: any)
     command: list[str] = field(default_factory=lambda: list(sys.argv))
 
 
@@ -130,6 +132,11 @@ class Team:
             "order_deadline": cfg.order_deadline,
             "planners": cfg.planners, "team": cfg.team, "endpoint": self.endpoint,
             "episode": self.episode, "command": cfg.command}, indent=2))
+        if cfg.record is not None or cfg.foxglove is not None:  # first: it hears everything
+            self._spawn("recorder", "launcher.recorder", [
+                "--exit-on-stop",
+                *(["--out", str(cfg.record)] if cfg.record is not None else []),
+                *(["--foxglove", str(cfg.foxglove)] if cfg.foxglove is not None else [])])
         self._spawn("world", "belief_service.world", [])
         self._spawn("monitor", "belief_service.monitor", ["--out", str(d)])
         for i in range(self.n) if cfg.spawn is None else cfg.spawn:
@@ -160,7 +167,8 @@ class Team:
                                + " | ".join(tail))
 
     def expected(self) -> set[tuple[str, int]]:
-        return {("world", 0), ("monitor", 0)} | {("agent", i) for i in range(self.n)}
+        rec = {("recorder", c.proc.pid) for c in self.children if c.name == "recorder"}
+        return {("world", 0), ("monitor", 0)} | {("agent", i) for i in range(self.n)} | rec
 
     def wait_ready(self) -> None:
         # Agents started by hand on other machines may take longer than spawned ones.
@@ -187,7 +195,8 @@ class Team:
                 raise RunError(f"the episode did not finish within --timeout "
                                f"{self.cfg.timeout:g} s")
             self.check_children(allowed={c.name for c in self.children
-                                         if c.name.startswith("agent-")} | {"monitor"})
+                                         if c.name.startswith("agent-")}
+                                | {"monitor", "recorder"})
             if on_tick is not None:
                 on_tick()
             time.sleep(0.1)
@@ -386,6 +395,10 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
             signal.signal(signal.SIGINT, old_int)
             signal.signal(signal.SIGTERM, old_term)
     print_summary(summary, console)
+    if cfg.record is not None or cfg.foxglove is not None:
+        rec = team.child("recorder")
+        what = f"recording: {cfg.record}" if cfg.record is not None else "foxglove view"
+        console.print(f"{what} (recorder exit {rec.proc.returncode}, log {rec.log})")
     return summary
 
 
