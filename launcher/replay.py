@@ -23,18 +23,23 @@ def _kind(key: str) -> str:
     return last if last in bus.CONGESTION else "control"  # the rest: BLOCK, nothing lost
 
 
-def replay(path: Path, session, rate: float = 1.0, loop: bool = False,
-           stop: threading.Event | None = None, keyexpr: str | None = None,
-           on_message=None) -> int:
-    """Publish the recording on `session`; returns how many payloads went out."""
-    import zenoh
-
-    from belief_service import bus
-
+def load(path: Path, keyexpr: str | None = None) -> list[tuple[str, int, int, bytes]]:
+    """The recording's payloads (those whose key matches `keyexpr`); RecordingError naming
+    the file if any part of it cannot be read."""
     messages = read_raw(path)
     if keyexpr is not None:
+        import zenoh
+
         want = zenoh.KeyExpr(keyexpr)
         messages = [m for m in messages if want.intersects(zenoh.KeyExpr(m[0]))]
+    return messages
+
+
+def replay(messages: list[tuple[str, int, int, bytes]], session, rate: float = 1.0,
+           loop: bool = False, stop: threading.Event | None = None, on_message=None) -> int:
+    """Publish `load`-ed payloads on `session` with their timing; returns how many went out."""
+    from belief_service import bus
+
     stop = stop or threading.Event()
     publishers = {}
     sent = 0
