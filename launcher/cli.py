@@ -486,7 +486,7 @@ def check_team_option(team: str) -> str:
         raise bad("--team", str(e)) from None
 
 
-def serve_recorder(connect, team, out, live_port, hz, duration) -> dict:
+def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False) -> dict:
     """`aid record` and `aid view`: the recorder in this process, until Ctrl-C."""
     import json as json_mod
     import threading
@@ -503,7 +503,7 @@ def serve_recorder(connect, team, out, live_port, hz, duration) -> dict:
 
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
-        done = serve(connect, team, out, live_port, hz, duration, stop=stop,
+        done = serve(connect, team, out, live_port, hz, duration, until_stop, stop=stop,
                      on_ready=lambda info: typer.echo(json_mod.dumps({"event": "ready",
                                                                       **info})))
     except StartError as e:
@@ -519,6 +519,7 @@ def record(
     team: str = typer.Option("aid", help="team name (records aid/<team>/**)"),
     duration: Optional[float] = typer.Option(None, help="stop after this many seconds "
                                              "[default: Ctrl-C]"),
+    until_stop: bool = typer.Option(False, help="end after the team's stop message"),
     foxglove: Optional[str] = typer.Option(None, help="also serve the team live to Foxglove "
                                            "on ws://127.0.0.1:PORT"),
     hz: float = typer.Option(4.0, help="at most this many drawings of the derived channels "
@@ -526,8 +527,8 @@ def record(
 ):
     """Record a team from the router to MCAP: every bus message and the derived channels."""
     port = foxglove_port(foxglove, "--foxglove") if foxglove is not None else None
-    serve_recorder(check_connect(connect), check_team_option(team), record_path(out, "--out"), port,
-                   hz, duration)
+    serve_recorder(check_connect(connect), check_team_option(team), record_path(out, "--out"),
+                   port, hz, duration, until_stop)
 
 
 @app.command()
