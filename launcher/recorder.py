@@ -189,11 +189,11 @@ def serve(connect: str, team: str, out: Path | None = None, live_port: int | Non
         raise StartError("--foxglove", f"cannot serve on 127.0.0.1:{live_port}: {e}") from None
     sub = session.declare_subscriber(f"{ip.keys.ROOT}/{team}/**",
                                      lambda s: rec.put(str(s.key_expr), bus.payload_bytes(s)))
-    token = session.liveliness().declare_token(ip.keys.alive(team, "recorder", os.getpid()))
     info = {"out": str(out) if out else None,
             "foxglove": f"ws://127.0.0.1:{rec.live.port}" if rec.live else None}
-    if on_ready is not None:
+    if on_ready is not None:  # before the token: whoever waits for it can read this
         on_ready(info)
+    token = session.liveliness().declare_token(ip.keys.alive(team, "recorder", os.getpid()))
     deadline = None if duration is None else time.monotonic() + duration
     try:
         rec.run(stop, deadline)
@@ -229,7 +229,11 @@ def main(argv=None) -> int:
     except StartError as e:
         log.error("%s: %s", e.param, e)
         return 1
-    print(json.dumps({"event": "done", **done}), flush=True)
+    import resource
+
+    cpu = resource.getrusage(resource.RUSAGE_SELF)
+    print(json.dumps({"event": "done", **done, "cpu_s": round(cpu.ru_utime + cpu.ru_stime, 3)}),
+          flush=True)
     return 0
 
 

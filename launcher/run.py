@@ -348,6 +348,15 @@ def print_summary(summary: dict, console) -> None:
     console.print(f"run directory: {summary['run_dir']}")
 
 
+def recorder_ready(log: Path) -> str:
+    """The recorder's ready line (its Foxglove address), from its log."""
+    for line in log.read_text().splitlines():
+        if line.startswith('{"event": "ready"'):
+            url = json.loads(line).get("foxglove")
+            return f"foxglove: {url} (layout: docs/foxglove_layout.json)"
+    return f"foxglove: see {log}"
+
+
 def _raise_interrupt(*_):
     raise KeyboardInterrupt
 
@@ -369,6 +378,8 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
         team.open()
         team.spawn()
         team.wait_ready()
+        if cfg.foxglove is not None:  # where to point Foxglove (the port may be any)
+            console.print(recorder_ready(team.child("recorder").log))
         if before_start is not None:
             before_start(team)
         team.start()

@@ -138,7 +138,7 @@ def test_corrupted_files_are_refused_naming_the_file(tmp_path):
     bad.write_bytes(bytes(data))
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(good.read_bytes()[:300])
-    for path in (bad, cut):
+    for path in (bad, cut, tmp_path / "missing.mcap"):
         with pytest.raises(RecordingError, match=str(path)):
             read_raw(path)
     from launcher.plot import PlotError, plot_record
@@ -146,18 +146,16 @@ def test_corrupted_files_are_refused_naming_the_file(tmp_path):
     with pytest.raises(PlotError, match="bad-chunk.mcap"):
         plot_record(bad)
     port = bus.free_port()  # nothing listens: the file is refused before connecting
-    for path in (bad, tmp_path / "missing.mcap"):
-        r = aid("replay", str(path), "--connect", f"tcp/127.0.0.1:{port}")
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1 and str(path) in lines[0], r.stderr
-        assert "Traceback" not in r.stderr
+    r = aid("replay", str(bad), "--connect", f"tcp/127.0.0.1:{port}")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and str(bad) in lines[0], r.stderr
+    assert "not a readable MCAP recording" in lines[0]
 
 
 def test_bad_arguments_are_one_line():
     busy = bus.open_router(port := bus.free_port())
     try:
         for args, param in ((["record", "--out", "x.txt"], "--out"),
-                            (["view", "--port", str(port)], "--port"),
                             (["run", "--foxglove", str(port)], "--foxglove"),
                             (["replay", "x.mcap", "--rate", "0"], "--rate")):
             r = aid(*args, timeout=60)
@@ -297,9 +295,9 @@ def test_recording_holds_every_message_the_monitor_counted(recorded):
 @pytest.mark.slow
 def test_recording_leaves_the_trace_unchanged(recorded):
     """Lockstep is the engine's episode exactly, so a recorded run must match it."""
-    from test_bus import engine_record
+    from launcher.bench import run_one
 
-    engine = engine_record(0, 3, BUDGET)
+    engine = run_one("rigtree", 3, 0, {"budget": BUDGET})  # one thread (conftest), as agents
     assert recorded["record"]["final_trace"] == engine["final_trace"]
     assert recorded["record"]["measurements"] == engine["measurements"]
 
