@@ -1,9 +1,10 @@
 """Draw a recording's derived Foxglove channels with matplotlib (for the README picture).
 
-    python docs/render_view.py RECORDING.mcap OUT.png
+    python docs/render_view.py RECORDING.mcap OUT.png [FRACTION]
 
-Not a Foxglove screenshot: it decodes the recording's last /aid/scene (foxglove.SceneUpdate)
-and /aid/gp/* (foxglove.Grid) messages with the schemas stored in the file, and the
+Not a Foxglove screenshot: it decodes the recording's latest /aid/scene
+(foxglove.SceneUpdate) and /aid/gp/* (foxglove.Grid) messages at FRACTION (default 1: the
+end) of the time from the first to the last score with the schemas stored in the file, and the
 /aid/score JSON messages, and draws them roughly as the layout docs/foxglove_layout.json
 arranges Foxglove's panels. Needs `protobuf` (pip install protobuf), which aid itself
 does not.
@@ -31,15 +32,19 @@ def message_class(schema):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
 
 
-def last_messages(path):
-    latest, scores = {}, []
+def messages_at(path, fraction: float):
+    derived, scores = [], []
     with open(path, "rb") as f:
         for schema, channel, msg in make_reader(f).iter_messages(log_time_order=True):
             if channel.topic == "/aid/score":
-                scores.append(json.loads(msg.data))
+                scores.append((msg.log_time, json.loads(msg.data)))
             elif channel.topic.startswith("/aid/"):
-                latest[channel.topic] = message_class(schema).FromString(msg.data)
-    return latest, scores
+                derived.append((msg.log_time, channel.topic, schema, msg.data))
+    t0, t1 = scores[0][0], scores[-1][0]
+    at = t0 + fraction * (t1 - t0) if fraction < 1 else float("inf")
+    latest = {topic: message_class(schema).FromString(data)
+              for t, topic, schema, data in derived if t <= at}
+    return latest, [s for t, s in scores if t <= at]
 
 
 def grid_array(grid) -> np.ndarray:
@@ -67,8 +72,8 @@ def draw_scene(ax, scene) -> None:
                     color=(t.color.r, t.color.g, t.color.b), ha="center")
 
 
-def main(path: str, out: str) -> None:
-    latest, scores = last_messages(path)
+def main(path: str, out: str, fraction: float = 1.0) -> None:
+    latest, scores = messages_at(path, fraction)
     fig, axes = plt.subplots(1, 4, figsize=(16, 4.3), dpi=80, layout="constrained")
     extent = None
     for ax, (topic, cmap) in zip(axes[:3], (("/aid/gp/mean", "turbo"),
@@ -90,10 +95,12 @@ def main(path: str, out: str) -> None:
     ax.set_xlabel("team distance (/aid/score.distance)")
     ax.set_ylabel("/aid/score.trace")
     ax.set_title("Plot: team covariance trace", fontsize=9)
-    fig.suptitle(f"derived channels of {path.split('/')[-1]}, last messages, drawn with "
-                 "matplotlib (not a Foxglove screenshot)", fontsize=10)
+    when = "at the end" if fraction >= 1 else f"at {fraction:.0%} of the episode"
+    fig.suptitle(f"derived channels of {path.split('/')[-1]} {when}, drawn with "
+                 "matplotlib from the recorded messages (not a Foxglove screenshot)",
+                 fontsize=10)
     fig.savefig(out)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    main(sys.argv[1], sys.argv[2], float(sys.argv[3]) if len(sys.argv) > 3 else 1.0)
