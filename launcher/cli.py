@@ -555,6 +555,8 @@ def replay(
     loop: bool = typer.Option(False, help="start again at the end, until Ctrl-C"),
     keys: Optional[str] = typer.Option(None, help="only the keys matching this key "
                                        "expression, e.g. 'aid/*/agent/**'"),
+    delay: float = typer.Option(0.0, min=0.0, help="seconds to wait before the first message "
+                                "(time for subscribers to join a --port router)"),
 ):
     """Publish a recording's bus messages again, on their keys, with their timing."""
     import signal
@@ -583,8 +585,10 @@ def replay(
         sys.exit(2)
     try:
         if port is not None:
-            n = 0 if port.strip().lower() == "auto" else int(port)
-            session = bus.open_router(n or bus.free_port())
+            n = int(port) if port.strip().lower() != "auto" else 0
+            n = n or bus.free_port()
+            session = bus.open_router(n)
+            typer.echo(f"router listening on {bus.endpoint(n)}")
         else:
             session = bus.open_client(check_connect(connect or "tcp/127.0.0.1:7447"))
     except ValueError:
@@ -595,7 +599,7 @@ def replay(
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        sent = do_replay(messages, session, rate, loop, stop)
+        sent = 0 if stop.wait(delay) else do_replay(messages, session, rate, loop, stop)
     finally:
         session.close()
     typer.echo(f"replayed {sent} messages from {file}")
