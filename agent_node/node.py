@@ -35,7 +35,6 @@ import logging
 import os
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +47,7 @@ from belief_service import bus
 from belief_service.episode import EPS, AgentState, execute_plan, is_done, new_belief
 from belief_service.field import make_roadmap, start_point
 from belief_service.scenario import Scenario
+from belief_service.stream import TeamStream
 
 log = logging.getLogger("agent")
 
@@ -56,25 +56,10 @@ MEASURE_TIMEOUT_S = 10.0  # give up on a world that does not answer
 SEND_KINDS = ("odom", "measurements", "intent")
 
 
-@dataclass
-class Peer:
-    """What this agent knows about one peer."""
-
-    batches: int = 0  # contiguous measurement batches held (the next expected seq)
-    distance: float = 0.0  # distance after the latest held batch
-    done: bool = False  # from the latest held batch, by the engine's own test
-    intent: Intent | None = None
-    intent_seq: int = -1
-    intent_stamp: float = 0.0
-    odom_distance: float = 0.0
-    odom_done: bool = False
-    last_odom: float = field(default_factory=time.monotonic)
-    last_progress: float = 0.0  # monotonic time its latest batch or intent was taken
-
-
 class AgentNode:
     def __init__(self, session, team: str, agent_id: int, planner: str,
-                 out: Path | None = None, stop: threading.Event | None = None):
+                 out: Path | None = None, stop: threading.Event | None = None,
+                 episode: str | None = None):
         self.session, self.team, self.id, self.spec = session, team, agent_id, planner
         self.out = out
         self.counters = ip.RejectCounter()
@@ -82,8 +67,6 @@ class AgentNode:
         self.stop = stop or threading.Event()
         self.control: ip.Control | None = None
         self.scenario: Scenario | None = None
-        self.early: list[tuple[str, ip.Message]] = []
-        self.peers: dict[int, Peer] = {}
         self.pending: list[tuple[tuple[float, int], np.ndarray, np.ndarray]] = []
         self.latencies: list[float] = []  # intent publish -> fused here, seconds
         self.odom_state = None  # (position, distance, remaining, done), swapped whole
@@ -93,14 +76,19 @@ class AgentNode:
         # before the episode starts; a control message naming another spec rebuilds it.
         self.planner = make_planner(planner)
 
+        # Every peer's stream: decoded and applied on its own worker, never on zenoh's threads.
+        self.stream = TeamStream(self.counters, self.cv, me=agent_id, episode=episode,
+                                 died=lambda j: self.alive.died("agent", j),
+                                 on_start=self._on_start, on_stop=self._on_stop,
+                                 on_batch=self._on_batch, on_intent=self._on_intent)
+        self.peers = self.stream.peers  # filled in place at the start
         self.pub = {k: bus.publisher(session, ip.keys.agent_key(team, agent_id, k), k)
                     for k in SEND_KINDS}
         self.entities = [
-            session.declare_subscriber(ip.keys.control(team), self._on_control),
+            session.declare_subscriber(ip.keys.control(team), self._on_control_sample),
             session.declare_subscriber(ip.keys.agent_wildcard(team, "measurements"),
-                                       lambda s: self._on_peer(s, ip.MeasurementBatch)),
-            session.declare_subscriber(ip.keys.agent_wildcard(team, "intent"),
-                                       lambda s: self._on_peer(s, ip.Intent)),
+                                       self._on_sample),
+            session.declare_subscriber(ip.keys.agent_wildcard(team, "intent"), self._on_sample),
             session.declare_queryable(ip.keys.stats(team, agent_id), self._on_stats),
             session.declare_queryable(ip.keys.swap(team, agent_id), self._on_swap),
         ]
@@ -108,113 +96,41 @@ class AgentNode:
         # agent decoding every peer's heartbeat costs O(N^2), which starved 50 agents on
         # 2 cores; ordered runs drop this subscriber at the start (see _episode).
         self.odom_sub = session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
-                                                   lambda s: self._on_peer(s, ip.Odom))
+                                                   self._on_sample)
         self.alive = bus.Liveliness(session, team, on_change=self._notify)
+        self.stream.start_worker()
         # Declared last: a present token means every subscriber above is in place.
         self.token = session.liveliness().declare_token(ip.keys.alive(team, "agent", agent_id))
         self.heart = threading.Thread(target=self._heartbeat, daemon=True, name="heartbeat")
         self.heart.start()
 
-    # --- callbacks (zenoh threads) -----------------------------------------------------------
+    # --- callbacks (zenoh threads: queue only) -----------------------------------------------
 
     def _notify(self) -> None:
         with self.cv:
             self.cv.notify_all()
 
-    def _on_control(self, sample) -> None:
-        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Control, self.counters)
-        if msg is None:
-            return
-        if msg.action == "stop":
-            self.stop.set()
-            self._notify()
-            return
-        try:
-            scenario = Scenario(**msg.scenario)
-        except ValueError as e:
-            self.counters.reject("bad_scenario")
-            log.error("cannot start episode %s: %s", msg.episode, e)
-            return
-        with self.cv:
-            if self.control is not None:
-                self.counters.count("ignored.second_start")
-                return
-            self.control, self.scenario = msg, scenario
-            self.odom_state = (start_point(msg.seed), 0.0, scenario.budget, False)
-            now = time.monotonic()
-            self.peers = {j: Peer(last_odom=now) for j in range(msg.agents) if j != self.id}
-            early, self.early = self.early, []
-            for kind, m in early:
-                self._apply(kind, m)
-            self.cv.notify_all()
+    def _on_control_sample(self, sample) -> None:
+        self.stream.offer_control(sample.payload)
 
-    def _on_peer(self, sample, expect) -> None:
-        try:
-            _, sender, _ = ip.keys.parse_agent_key(str(sample.key_expr))
-        except ValueError:
-            self.counters.reject("bad_key")
-            return
-        if sender == self.id:
-            return  # our own publication echoed back by the wildcard: not a peer message
-        msg = ip.safe_decode(bus.payload_bytes(sample), expect, self.counters)
-        if msg is None:
-            return
-        if msg.agent != sender:
-            self.counters.reject("wrong_agent")
-            return
-        with self.cv:
-            if self.control is None:
-                if len(self.early) < bus.EARLY_LIMIT:
-                    self.early.append((expect.__name__, msg))
-                else:
-                    self.counters.count("dropped.early")
-                return
-            self._apply(expect.__name__, msg)
-            self.cv.notify_all()
+    def _on_sample(self, sample) -> None:
+        self.stream.offer(sample.key_expr, sample.payload)
 
-    def _apply(self, kind: str, msg) -> None:
-        """Take one decoded peer message into the state (holding the lock)."""
-        if msg.episode != self.control.episode:
-            self.counters.count("ignored.other_episode")
-            return
-        peer = self.peers.get(msg.agent)
-        if peer is None:
-            self.counters.reject("unknown_agent")
-            return
-        if kind == "Odom":
-            peer.odom_distance, peer.odom_done = msg.distance, msg.done
-            peer.last_odom = time.monotonic()
-        elif kind == "MeasurementBatch":
-            self._take_batch(peer, msg)
-        else:
-            self._take_intent(peer, msg)
+    # --- the stream's hooks (its worker, holding cv) -----------------------------------------
 
-    def _take_batch(self, peer: Peer, msg: ip.MeasurementBatch) -> None:
-        if msg.seq < peer.batches:
-            self.counters.count("duplicates")
-            return
-        if msg.seq > peer.batches:  # lost batches: counted, never silent
-            self.counters.count("gaps", msg.seq - peer.batches)
-            log.warning("gap: agent %d batch %d, expected %d", msg.agent, msg.seq, peer.batches)
-        peer.last_progress = time.monotonic()
-        decided_at = peer.distance  # the distance after its previous move
-        self.pending.append(((decided_at, msg.agent), np.array(msg.points),
-                             np.array(msg.values)))
-        sc = self.scenario
-        walked = msg.distance - decided_at
-        peer.done = sc.budget - msg.distance <= EPS or walked <= EPS  # the engine's is_done
-        peer.distance, peer.batches = msg.distance, msg.seq + 1
+    def _on_start(self, msg: ip.Control, scenario: Scenario) -> None:
+        self.control, self.scenario = msg, scenario
+        self.odom_state = (start_point(msg.seed), 0.0, scenario.budget, False)
 
-    def _take_intent(self, peer: Peer, msg: ip.Intent) -> None:
-        if msg.seq <= peer.intent_seq:
-            self.counters.count("duplicates")
-            return
-        if msg.seq > peer.intent_seq + 1:
-            self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
-        peer.last_progress = time.monotonic()
+    def _on_stop(self, _msg: ip.Control) -> None:
+        self.stop.set()
+
+    def _on_batch(self, sender: int, _peer, msg: ip.MeasurementBatch, decided_at: float) -> None:
+        self.pending.append(((decided_at, sender), np.array(msg.points), np.array(msg.values)))
+
+    def _on_intent(self, _sender: int, peer, msg: ip.Intent) -> None:
         peer.intent = Intent(np.array(msg.mean), np.array(msg.cov), np.array(msg.waypoints),
                              msg.distance)
-        peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
         self.counters.count("fused")
         self.latencies.append(max(time.time() - msg.stamp, 0.0))
 
@@ -278,12 +194,11 @@ class AgentNode:
 
     # --- the wait set ------------------------------------------------------------------------
 
-    def _gone(self, j: int, peer: Peer, now: float) -> bool:
+    def _gone(self, j: int, peer, now: float) -> bool:
         """Dead (token gone, which a stopped process's lease expiry also brings) or, where
         odometry is followed (async order), hung (none for HANG_S): no longer waited for."""
-        if self.alive.died("agent", j):
-            return True
-        return self.odom_sub is not None and now - peer.last_odom > bus.HANG_S
+        why = self.stream.gone(j, now)
+        return why == "dead" or (why == "hung" and self.odom_sub is not None)
 
     def _blocking(self, distance: float) -> list[int]:
         """The live peers this agent waits for before it decides at `distance`.
@@ -487,6 +402,7 @@ class AgentNode:
     def close(self) -> None:
         self.stop.set()
         self.heart.join(timeout=1.0)
+        self.stream.close()
         self._write_track()
         self.token.undeclare()
         self.alive.undeclare()
@@ -524,7 +440,8 @@ def main(argv=None) -> int:
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
     try:
-        node = AgentNode(session, args.team, args.id, args.planner, args.out, stop)
+        node = AgentNode(session, args.team, args.id, args.planner, args.out, stop,
+                         episode=args.episode)
     except Exception as e:  # e.g. a checkpoint that is not there: one line, not a traceback
         log.error("cannot start: %s: %s", type(e).__name__, e)
         session.close()

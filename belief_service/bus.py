@@ -21,17 +21,14 @@ import time
 
 import zenoh
 
+from belief_service.stream import HANG_S  # noqa: F401  (one value for every process)
 from intent_proto import keys
 
 DEFAULT_PORT = 7447
 LEASE_MS = 2000
-HANG_S = 3.0  # a peer with no odometry for this long leaves the wait set
 # Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
 # load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
 HEARTBEAT_S = 0.25
-# Messages heard before the start message are kept for it (a peer may start first); a
-# team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
-EARLY_LIMIT = 10_000
 
 # Congestion control per key kind (DESIGN.md "Bus").
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -188,6 +185,9 @@ def common_args(parser) -> None:
                         help="router endpoint, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--parent", type=int, default=None,
                         help="exit when this process (the launcher) is gone")
+    parser.add_argument("--episode", default=None,
+                        help="the only episode id to accept control for (the launcher "
+                             "passes it; by hand: the first start)")
 
 
 def main(argv=None) -> int:

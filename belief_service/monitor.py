@@ -39,37 +39,28 @@ from belief_service.episode import EPS, new_belief
 from belief_service.field import start_point
 from belief_service.metric import covariance_trace
 from belief_service.scenario import Scenario
+from belief_service.stream import HANG_S, KINDS, Peer, TeamStream
 
 log = logging.getLogger("monitor")
 FINAL_GRACE_S = 1.0  # how long to wait for the last intents and odometry after the end
 
 
 @dataclass
-class AgentView:
-    batches: int = 0  # next expected batch seq
-    distance: float = 0.0  # distance after its latest received batch
-    applied: float = 0.0  # distance after its latest batch applied to the GP
-    done: bool = False
-    dead: bool = False
-    hung: bool = False
-    last_odom: float = field(default_factory=time.monotonic)
-    positions: list = field(default_factory=list)  # decision end points, from odometry
+class AgentView(Peer):
+    """A peer's stream, plus what the record needs."""
 
-    @property
-    def finished(self) -> bool:
-        return self.done or self.dead or self.hung
+    applied: float = 0.0  # distance after its latest batch applied to the GP
+    positions: list = field(default_factory=list)  # decision end points, from odometry
 
 
 class Monitor:
-    def __init__(self, session, team: str, out: Path | None):
+    def __init__(self, session, team: str, out: Path | None, episode: str | None = None):
         self.session, self.team, self.out = session, team, out
         self.counters = ip.RejectCounter()
         self.cv = threading.Condition()
         self.control: ip.Control | None = None
         self.scenario: Scenario | None = None
         self.stopped = False
-        self.early: list[tuple[str, ip.Message]] = []
-        self.agents: dict[int, AgentView] = {}
         self.heap: list = []  # ((decision distance, agent), seq, post distance, pts, vals)
         self.intents: dict[tuple[int, int], ip.Intent] = {}
         self.applied: list[tuple[int, int, float]] = []  # (agent, seq, decision distance)
@@ -77,97 +68,53 @@ class Monitor:
         self.trace_curve: list = []
         self.stuck: list[int] = []
         self.score_pub = bus.publisher(session, ip.keys.score(team), "score")
+        # Every agent's stream, decoded on its own worker, never on zenoh's threads.
+        self.stream = TeamStream(self.counters, self.cv, me=None, episode=episode,
+                                 died=lambda j: self.alive.died("agent", j),
+                                 on_start=self._on_start, on_stop=self._on_stop,
+                                 on_batch=self._on_batch, on_intent=self._on_intent,
+                                 on_odom=self._on_odom, peer_type=AgentView)
+        self.agents: dict[int, AgentView] = self.stream.peers  # filled in place at the start
         self.entities = [
-            session.declare_subscriber(ip.keys.control(team), self._on_control),
-            session.declare_subscriber(ip.keys.agent_wildcard(team, "measurements"),
-                                       lambda s: self._on_agent(s, ip.MeasurementBatch)),
-            session.declare_subscriber(ip.keys.agent_wildcard(team, "intent"),
-                                       lambda s: self._on_agent(s, ip.Intent)),
-            session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
-                                       lambda s: self._on_agent(s, ip.Odom)),
+            session.declare_subscriber(ip.keys.control(team),
+                                       lambda s: self.stream.offer_control(s.payload)),
+            *[session.declare_subscriber(ip.keys.agent_wildcard(team, kind),
+                                         lambda s: self.stream.offer(s.key_expr, s.payload))
+              for kind in KINDS],
         ]
         self.alive = bus.Liveliness(session, team, on_change=self._notify)
+        self.stream.start_worker()
         self.token = session.liveliness().declare_token(ip.keys.alive(team, "monitor", 0))
 
-    # --- callbacks ---------------------------------------------------------------------------
+    # --- the stream's hooks (its worker, holding cv) -----------------------------------------
 
     def _notify(self) -> None:
         with self.cv:
             self.cv.notify_all()
 
-    def _on_control(self, sample) -> None:
-        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Control, self.counters)
-        if msg is None:
-            return
-        with self.cv:
-            if msg.action == "stop":
-                self.stopped = True
-            elif self.control is None:
-                try:
-                    self.scenario = Scenario(**msg.scenario)
-                except ValueError as e:
-                    self.counters.reject("bad_scenario")
-                    log.error("cannot start episode %s: %s", msg.episode, e)
-                    return
-                self.control = msg
-                self.t_start = time.perf_counter()
-                self.gp = new_belief(self.scenario)
-                self.trace_curve.append([0.0, self._trace()])
-                self.agents = {j: AgentView() for j in range(msg.agents)}
-                early, self.early = self.early, []
-                for kind, m in early:
-                    self._take(kind, m)
-            self.cv.notify_all()
+    def _on_start(self, msg: ip.Control, scenario: Scenario) -> None:
+        self.control, self.scenario = msg, scenario
+        self.t_start = time.perf_counter()
+        self.gp = new_belief(scenario)
+        self.trace_curve.append([0.0, self._trace()])
 
-    def _on_agent(self, sample, expect) -> None:
-        try:
-            _, sender, _ = ip.keys.parse_agent_key(str(sample.key_expr))
-        except ValueError:
-            self.counters.reject("bad_key")
-            return
-        msg = ip.safe_decode(bus.payload_bytes(sample), expect, self.counters)
-        if msg is None:
-            return
-        if msg.agent != sender:
-            self.counters.reject("wrong_agent")
-            return
-        with self.cv:
-            if self.control is None:
-                if len(self.early) >= bus.EARLY_LIMIT:  # a flood before the start
-                    self.counters.count("dropped.early")
-                    return
-                self.early.append((expect.__name__, msg))
-            else:
-                self._take(expect.__name__, msg)
-            self.cv.notify_all()
+    def _on_stop(self, _msg: ip.Control) -> None:
+        self.stopped = True
 
-    def _take(self, kind: str, msg) -> None:
-        if msg.episode != self.control.episode:
-            self.counters.count("ignored.other_episode")
-            return
-        view = self.agents.get(msg.agent)
-        if view is None:
-            self.counters.reject("unknown_agent")
-            return
-        if kind == "Odom":
-            view.last_odom = time.monotonic()
-            if not view.positions or view.positions[-1][0] != msg.distance:
-                view.positions.append((msg.distance, msg.position.tolist()))
-        elif kind == "Intent":
-            self.intents[(msg.agent, msg.seq)] = msg
-        elif msg.seq < view.batches:
-            self.counters.count("duplicates")
-        else:
-            if msg.seq > view.batches:
-                self.counters.count("gaps", msg.seq - view.batches)
-            decided_at = view.distance
-            heapq.heappush(self.heap, ((decided_at, msg.agent), msg.seq, msg.distance,
-                                       np.array(msg.points), np.array(msg.values)))
-            walked = msg.distance - decided_at
-            view.done = self.scenario.budget - msg.distance <= EPS or walked <= EPS
-            if walked <= EPS:
-                self.stuck.append(msg.agent)
-            view.distance, view.batches = msg.distance, msg.seq + 1
+    def _on_odom(self, _sender: int, view: AgentView, msg: ip.Odom) -> None:
+        if not view.positions or view.positions[-1][0] != msg.distance:
+            view.positions.append((msg.distance, msg.position.tolist()))
+
+    def _on_intent(self, sender: int, view: AgentView, msg: ip.Intent) -> None:
+        view.intent = msg
+        self.intents[(sender, msg.seq)] = msg
+
+    def _on_batch(self, sender: int, view: AgentView, msg: ip.MeasurementBatch,
+                  decided_at: float) -> None:
+        heapq.heappush(self.heap, ((decided_at, sender), msg.seq, msg.distance,
+                                   np.array(msg.points), np.array(msg.values)))
+        if msg.distance - decided_at <= EPS:
+            self.stuck.append(sender)
 
     # --- the team belief ---------------------------------------------------------------------
 
@@ -180,14 +127,10 @@ class Monitor:
 
     def _advance(self) -> bool:
         """Mark dead/hung agents, apply every batch that is safe; True when it is over."""
-        now = time.monotonic()
-        for j, v in self.agents.items():
-            if not v.done and not v.dead and self.alive.died("agent", j):
-                v.dead = True
-                log.warning("agent %d died (liveliness token gone)", j)
-            if not v.finished and now - v.last_odom > bus.HANG_S:
-                v.hung = True
-                log.warning("agent %d hung (no odometry for %.0f s)", j, bus.HANG_S)
+        for j, why in self.stream.mark_gone():
+            log.warning("agent %d %s at distance %.3f", j, "died (liveliness token gone)"
+                        if why == "dead" else f"hung (no odometry for {HANG_S:.0f} s)",
+                        self.agents[j].distance)
         while self.heap:
             key, seq, post, points, values = self.heap[0]
             if any(self._next_key(j) < key for j in self.agents if j != key[1]):
@@ -297,16 +240,39 @@ class Monitor:
                     break
             if self.control is None:
                 return None
-            complete = not self.heap and all(v.finished for v in self.agents.values())
             # The last intents and odometry are sent just after the last batches.
             deadline = time.monotonic() + FINAL_GRACE_S
-            while not self._have_finals() and time.monotonic() < deadline:
+            while not (stop.is_set() or self.stopped or self._have_finals()) \
+                    and time.monotonic() < deadline:
                 self.cv.wait(0.02)
-            record = self._record(complete)
+            why = self.outcome("stopped by the launcher before the end" if self.stopped else
+                               "stopped (a signal, or the launcher went away)" if stop.is_set()
+                               else None)
+            record = self._record(complete=not why)
+            record["outcome"] = why
         self.write(record)
-        log.info("episode %s: final trace %.6f, dead %s, hung %s", record["episode"],
-                 record["final_trace"], record["dead_agents"], record["hung_agents"])
+        log.info("episode %s: final trace %.6f, %s", record["episode"], record["final_trace"],
+                 "complete" if not why else "incomplete: " + "; ".join(why))
         return record
+
+    def outcome(self, stopped: str | None) -> list[str]:
+        """Why the episode is not complete (empty: every agent spent its budget, or stopped
+        as the engine stops a stuck agent, and every batch entered the team belief)."""
+        why = [stopped] if stopped else []
+        budget = self.scenario.budget
+        for j, v in sorted(self.agents.items()):
+            where = f"at distance {v.distance:.3f} of {budget:g}"
+            if v.dead:
+                why.append(f"agent {j} died {where} (its liveliness token went away)")
+            elif v.hung:
+                why.append(f"agent {j} hung {where} (no odometry for {HANG_S:g} s)")
+            elif not v.done:
+                why.append(f"agent {j} unfinished {where}")
+        if self.heap:
+            why.append(f"{len(self.heap)} batches never entered the team belief")
+        if not self.measurements:
+            why.append("the team took no measurement (its belief never changed)")
+        return why
 
     def close(self) -> None:
         self.token.undeclare()
@@ -330,11 +296,12 @@ def main(argv=None) -> int:
     except bus.BusError as e:
         log.error("%s", e)
         return 1
-    monitor = Monitor(session, args.team, args.out)
+    monitor = Monitor(session, args.team, args.out, args.episode)
     try:
         record = monitor.run(stop)
     finally:
         monitor.close()
+        monitor.stream.close()
         session.close()
     return 0 if record is not None and record["complete"] else 1
 

@@ -17,33 +17,35 @@ import intent_proto as ip
 from belief_service import bus
 from belief_service.field import Environment
 from belief_service.scenario import Scenario
+from belief_service.stream import TeamStream
 
 log = logging.getLogger("world")
 
 
 class World:
-    def __init__(self, session, team: str):
+    def __init__(self, session, team: str, episode: str | None = None):
         self.team = team
         self.counters = ip.RejectCounter()
         self.env: Environment | None = None
         self.episode: str | None = None
         self.stopped = threading.Event()
+        # Control goes through the team's stream: decoded off zenoh's threads, an episode
+        # started once and stopped only by its own launcher (a second start once switched
+        # the truth mid-run).
+        self.stream = TeamStream(self.counters, episode=episode, on_start=self._on_start,
+                                 on_stop=lambda _msg: self.stopped.set())
         self._subs = [
-            session.declare_subscriber(ip.keys.control(team), self._on_control),
+            session.declare_subscriber(ip.keys.control(team),
+                                       lambda s: self.stream.offer_control(s.payload)),
             session.declare_queryable(ip.keys.world_measure(team), self._on_measure),
         ]
+        self.stream.start_worker()
         # Declared last: a present token means the queryable is ready.
         self._token = session.liveliness().declare_token(ip.keys.alive(team, "world", 0))
 
-    def _on_control(self, sample) -> None:
-        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Control, self.counters)
-        if msg is None:
-            return
-        if msg.action == "stop":
-            self.stopped.set()
-            return
+    def _on_start(self, msg: ip.Control, scenario: Scenario) -> None:
         try:
-            env = Environment.make(Scenario(**msg.scenario), msg.seed)
+            env = Environment.make(scenario, msg.seed)
         except ValueError as e:  # a scenario this version cannot build: say so, keep running
             self.counters.reject("bad_scenario")
             log.error("cannot start episode %s: %s", msg.episode, e)
@@ -67,6 +69,7 @@ class World:
         self._token.undeclare()
         for s in self._subs:
             s.undeclare()
+        self.stream.close()
 
 
 def main(argv=None) -> int:
@@ -77,7 +80,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(message)s")
     stop = bus.stop_event(args.parent)
     session = bus.open_client(args.connect)
-    world = World(session, args.team)
+    world = World(session, args.team, args.episode)
     try:
         while not (stop.wait(0.2) or world.stopped.is_set()):
             pass

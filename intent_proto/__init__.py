@@ -5,7 +5,7 @@ processes decode with this package and stay thin.
 """
 
 from . import keys
-from .codec import PROTOCOL_VERSION, REASONS, DecodeError, decode, encode
+from .codec import PROTOCOL_VERSION, REASONS, DecodeError, decode, encode, open_envelope, validate
 from .counters import RejectCounter, safe_decode
 from .messages import (
     LARGE_CAP,
@@ -52,5 +52,7 @@ __all__ = [
     "decode",
     "encode",
     "keys",
+    "open_envelope",
     "safe_decode",
+    "validate",
 ]

@@ -196,13 +196,12 @@ def _arrays(value: Any, depth: int = 0) -> Any:
     return value
 
 
-def decode(
+def open_envelope(
     payload: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None
-) -> Message:
-    """The message in ``payload``; DecodeError (see the module docstring) if it is refused.
-
-    ``expect``: the message class(es) this receiver accepts; anything else is
-    "unexpected_type", and the size cap before unpacking is theirs.
+) -> tuple[type[Message], dict]:
+    """The first half of ``decode``: the message class and the raw body (arrays rebuilt,
+    nothing validated yet), so that a receiver can refuse on a cheap field (the episode,
+    the sender, the sequence number) before it pays for validation. DecodeError as decode.
     """
     allowed = _expected(expect)
     data = _as_bytes(payload)
@@ -216,13 +215,28 @@ def decode(
         raise DecodeError("unexpected_type", f"got {cls.__name__}, expected {names}")
     if len(data) > cls.max_bytes:
         raise DecodeError("oversize", f"{cls.__name__} of {len(data)} bytes, cap {cls.max_bytes}")
-    body = _arrays(envelope["body"])
+    return cls, _arrays(envelope["body"])
+
+
+def validate(cls: type[Message], body: dict) -> Message:
+    """The second half of ``decode``: the model, or DecodeError("invalid")."""
     try:
         return cls.model_validate(body)
     except ValidationError as error:
         raise DecodeError("invalid", _summary(error)) from None
     except Exception as error:  # a validator tripped over something odd: still just invalid
         raise DecodeError("invalid", _short(error)) from None
+
+
+def decode(
+    payload: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None
+) -> Message:
+    """The message in ``payload``; DecodeError (see the module docstring) if it is refused.
+
+    ``expect``: the message class(es) this receiver accepts; anything else is
+    "unexpected_type", and the size cap before unpacking is theirs.
+    """
+    return validate(*open_envelope(payload, expect))
 
 
 def _summary(error: ValidationError) -> str:

@@ -16,8 +16,13 @@ from .codec import DecodeError, decode
 from .messages import Message
 
 
+# Counters saturate here, so that a Stats reply always encodes (msgpack's ints end at 2**64).
+COUNT_MAX = 2**63 - 1
+
+
 class RejectCounter:
-    """Thread-safe named counters; callbacks run on zenoh's threads."""
+    """Thread-safe named counters; callbacks run on zenoh's threads. Values saturate at
+    COUNT_MAX, and a bad ``n`` (negative, not an int) is a bug, not a payload: ValueError."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -25,21 +30,21 @@ class RejectCounter:
 
     def count(self, name: str, n: int = 1) -> int:
         """Add ``n`` to counter ``name`` (e.g. "fused") and return its new value."""
+        if type(n) is not int or n < 0:
+            raise ValueError(f"counter increment must be an int >= 0, got {n!r}")
         with self._lock:
-            self._counts[name] += n
+            self._counts[name] = min(self._counts[name] + n, COUNT_MAX)
             return self._counts[name]
 
     def ok(self, kind: str) -> None:
         """One payload decoded: bumps "decoded" and "decoded.<kind>" (kind: the type name)."""
-        with self._lock:
-            self._counts["decoded"] += 1
-            self._counts[f"decoded.{kind}"] += 1
+        self.count("decoded")
+        self.count(f"decoded.{kind}")
 
     def reject(self, reason: str) -> None:
         """One payload refused: bumps "rejected" and "rejected.<reason>"."""
-        with self._lock:
-            self._counts["rejected"] += 1
-            self._counts[f"rejected.{reason}"] += 1
+        self.count("rejected")
+        self.count(f"rejected.{reason}")
 
     def get(self, name: str) -> int:
         """The value of counter ``name`` (0 if it was never counted)."""

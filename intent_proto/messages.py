@@ -17,7 +17,7 @@ SMALL_CAP = 64 * 1024  # agent, control, score and world messages
 LARGE_CAP = 64 * 1024 * 1024  # rollouts and policy weights
 
 AgentId = Annotated[int, Field(ge=0)]
-Count = Annotated[int, Field(ge=0)]
+Count = Annotated[int, Field(ge=0, le=2**63 - 1)]  # every count re-encodes as msgpack
 Distance = Annotated[float, Field(ge=0.0)]
 Stamp = Annotated[float, Field(ge=0.0)]  # wall-clock seconds (time.time())
 EpisodeId = Annotated[str, Field(min_length=1, max_length=128)]

@@ -63,6 +63,10 @@ class RunError(RuntimeError):
     pass
 
 
+class TeamBusy(RunError):
+    """The team name is already in use on that router (another launch is live)."""
+
+
 @dataclass
 class Child:
     name: str
@@ -82,11 +86,11 @@ class Team:
         self.session = None
         self.counters = ip.RejectCounter()
         self.lock = threading.Lock()
-        self.trace: float | None = None
-        self.odom: dict[int, ip.Odom] = {}
+        self.score_raw = None  # latest payloads, decoded only when drawn (4 Hz), so that a
+        self.odom_raw: dict[int, object] = {}  # flood here cannot slow the router's process
         self.episode = f"{cfg.team}-s{cfg.seed}-{int(time.time() * 1000)}"
         self.entities = []
-        self.alive = self.control = None
+        self.alive = self.control = self.token = None
 
     # --- bus ---------------------------------------------------------------------------------
 
@@ -101,6 +105,7 @@ class Team:
             port = cfg.port or bus.free_port()
             self.session = bus.open_router(port)
             self.endpoint = bus.endpoint(port)
+        self.claim_team()
         self.alive = bus.Liveliness(self.session, cfg.team)
         self.entities = [
             self.session.declare_subscriber(ip.keys.score(cfg.team), self._on_score),
@@ -109,16 +114,60 @@ class Team:
         ]
         self.control = bus.publisher(self.session, ip.keys.control(cfg.team), "control")
 
+    def _tokens(self) -> set[tuple[str, int]]:
+        found = set()
+        for reply in self.session.liveliness().get(ip.keys.alive_wildcard(self.cfg.team),
+                                                   timeout=1.0):
+            if reply.ok is not None:
+                try:
+                    found.add(ip.keys.parse_alive_key(str(reply.ok.key_expr))[1:])
+                except ValueError:
+                    pass
+        return found
+
+    def claim_team(self) -> None:
+        """TeamBusy if another launch already holds the team on this router: its
+        launcher, world or monitor, or an agent we would spawn. Agents started by hand for
+        us (--spawn-agents) may be there first. Two launches at the same instant both see
+        each other's launcher token and both refuse."""
+        cfg, mine = self.cfg, os.getpid()
+        ours = set(range(self.n)) if cfg.spawn is None else set(cfg.spawn)
+
+        def clash(tokens):
+            return sorted(f"{role} {i}" for role, i in tokens
+                          if role in ("world", "monitor") or (role == "launcher" and i != mine)
+                          or (role == "agent" and i in ours))
+
+        live = clash(self._tokens())
+        if not live:
+            self.token = self.session.liveliness().declare_token(
+                ip.keys.alive(cfg.team, "launcher", mine))
+            live = clash(self._tokens())
+        if live:
+            raise TeamBusy(f"team {cfg.team!r} is already live on {self.endpoint} "
+                           f"({', '.join(live)}): choose another --team")
+
     def _on_score(self, sample) -> None:
-        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Score, self.counters)
-        if msg is not None:
-            self.trace = msg.trace
+        self.score_raw = sample.payload
 
     def _on_odom(self, sample) -> None:
-        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Odom, self.counters)
-        if msg is not None and msg.episode == self.episode:
-            with self.lock:
-                self.odom[msg.agent] = msg
+        try:
+            agent = ip.keys.parse_agent_key(str(sample.key_expr))[1]
+        except ValueError:
+            return
+        if agent < self.n:
+            self.odom_raw[agent] = sample.payload
+
+    def latest(self) -> tuple[float | None, dict[int, ip.Odom]]:
+        """The latest score and odometry of this episode, for the display."""
+        raw = self.score_raw
+        score = None if raw is None else ip.safe_decode(raw, ip.Score, self.counters)
+        odom = {}
+        for i, raw in list(self.odom_raw.items()):
+            msg = ip.safe_decode(raw, ip.Odom, self.counters)
+            if msg is not None and msg.episode == self.episode and msg.agent == i:
+                odom[i] = msg
+        return (score.trace if score else None), odom
 
     # --- processes ---------------------------------------------------------------------------
 
@@ -146,8 +195,9 @@ class Team:
     def _spawn(self, name: str, module: str, args: list[str]) -> None:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **{v: "1" for v in THREAD_VARS}}
         log = self.run_dir / "logs" / f"{name}.log"
+        # --episode: the children accept control for this episode only.
         cmd = [sys.executable, "-m", module, "--team", self.cfg.team, "--connect",
-               self.endpoint, "--parent", str(os.getpid()), *args]
+               self.endpoint, "--parent", str(os.getpid()), "--episode", self.episode, *args]
         with open(log, "w") as f:
             # A new session each: its own process group, killed as one; Ctrl-C on the
             # terminal reaches only the launcher, which stops them in order.
@@ -193,7 +243,7 @@ class Team:
         while monitor.proc.poll() is None:
             if time.monotonic() > deadline:
                 raise RunError(f"the episode did not finish within --timeout "
-                               f"{self.cfg.timeout:g} s")
+                               f"{self.cfg.timeout:g} s{self._stop_for_record()}")
             self.check_children(allowed={c.name for c in self.children
                                          if c.name.startswith("agent-")}
                                 | {"monitor", "recorder"})
@@ -205,6 +255,17 @@ class Team:
             raise RunError(f"the monitor exited with {monitor.proc.returncode} and wrote no "
                            f"record (log {monitor.log})")
         return json.loads(path.read_text().splitlines()[0])
+
+    def _stop_for_record(self) -> str:
+        """Stop the episode and let the monitor write its (incomplete) record; returns
+        what it says, for the error message."""
+        self.send_stop()
+        _wait(self.child("monitor").proc, STOP_GRACE_S)
+        try:
+            record = json.loads((self.run_dir / "record.jsonl").read_text().splitlines()[0])
+        except (OSError, ValueError, IndexError):
+            return ""
+        return ": " + "; ".join(record.get("outcome") or ["no reason recorded"])
 
     def query_stats(self) -> dict[int, dict]:
         """Every live agent's counters, from its stats queryable."""
@@ -228,15 +289,19 @@ class Team:
                 pass
         return out
 
-    def stop(self) -> None:
-        """Stop every child, politely first; no process is left behind."""
+    def send_stop(self) -> None:
+        """The stop message; only a stop naming our episode is obeyed."""
         if self.control is not None and not self.session.is_closed():
             try:
                 self.control.put(ip.encode(ip.Control(
                     action="stop", episode=self.episode, seed=self.cfg.seed,
                     scenario=self.cfg.scenario.model_dump(), agents=self.n)))
             except Exception:
-                pass  # the children still get SIGTERM below
+                pass  # the children still get SIGTERM in stop()
+
+    def stop(self) -> None:
+        """Stop every child, politely first; no process is left behind."""
+        self.send_stop()
         deadline = time.monotonic() + STOP_GRACE_S
         for c in self.children:
             _wait(c.proc, deadline - time.monotonic())
@@ -253,7 +318,7 @@ class Team:
             _killpg(c.proc, signal.SIGKILL)
 
     def close(self) -> None:
-        for e in [*self.entities, self.alive, self.control]:
+        for e in [*self.entities, self.alive, self.control, self.token]:
             if e is not None:
                 e.undeclare()
         if self.session is not None:
@@ -265,13 +330,12 @@ class Team:
         from rich.table import Table
 
         elapsed = time.monotonic() - getattr(self, "t_start", time.monotonic())
-        trace = "-" if self.trace is None else f"{self.trace:.3f}"
+        trace, odom = self.latest()
+        trace = "-" if trace is None else f"{trace:.3f}"
         table = Table(title=f"aid run  seed {self.cfg.seed}  team trace {trace}  "
                             f"{elapsed:.1f} s", title_justify="left")
         for col in ("agent", "planner", "distance", "remaining", "status"):
             table.add_column(col)
-        with self.lock:
-            odom = dict(self.odom)
         for i in range(self.n):
             o = odom.get(i)
             status = ("dead" if self.alive.died("agent", i) else
@@ -318,12 +382,16 @@ def summarize(team: Team, record: dict, stats: dict[int, dict]) -> dict:
                        "fused": c.get("fused"), "rejected": c.get("rejected", 0 if c else None),
                        "gaps": c.get("gaps", 0 if c else None),
                        "status": ("dead" if i in record["dead_agents"] else
-                                  "hung" if i in record["hung_agents"] else "done")})
+                                  "hung" if i in record["hung_agents"] else
+                                  "done" if record["complete"] or not any(
+                                      f"agent {i} " in w for w in record.get("outcome", []))
+                                  else "unfinished")})
     summary = {"run_dir": str(team.run_dir), "seed": record["seed"],
                "planner": record["planner"], "lockstep": record["lockstep"],
                "order": record.get("order", "lockstep" if record["lockstep"] else "async"),
                "final_trace": record["final_trace"], "wall_time_s": record["wall_time_s"],
-               "complete": record["complete"], "dead_agents": record["dead_agents"],
+               "complete": record["complete"], "outcome": record.get("outcome", []),
+               "dead_agents": record["dead_agents"],
                "hung_agents": record["hung_agents"], "agents": agents}
     (team.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
@@ -345,6 +413,9 @@ def print_summary(summary: dict, console) -> None:
                         ("agent", "planner", "distance", "decisions", "fused", "rejected",
                          "gaps", "status")])
     console.print(table)
+    if not summary["complete"]:
+        console.print("[bold red]incomplete:[/] " + "; ".join(summary["outcome"]
+                                                              or ["no reason recorded"]))
     console.print(f"run directory: {summary['run_dir']}")
 
 
@@ -473,14 +544,17 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
 
 
 def run_command(cfg: RunConfig) -> int:
-    """`aid run`: 0 when the episode completed, 1 when it did not; a busy port or an
-    unreachable router is a usage error naming the flag (exit 2)."""
+    """`aid run`: 0 when the episode completed (every agent spent its budget, none dead or
+    hung), 1 when it did not; a busy port, an unreachable router or a team name already
+    live there is a usage error naming the flag (exit 2)."""
     import typer
 
     from launcher.options import bad
 
     try:
         summary = run(cfg)
+    except TeamBusy as e:
+        raise bad("--team", str(e)) from None
     except bus.BusError as e:
         if cfg.connect:
             raise bad("--connect", str(e)) from None

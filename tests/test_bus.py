@@ -329,8 +329,9 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
     """Messages before the start message are kept for it, up to a cap; the rest are counted
     and dropped, so a flood before the start cannot grow the monitor without bound."""
     from belief_service import monitor as mon
+    from belief_service import stream
 
-    monkeypatch.setattr(bus, "EARLY_LIMIT", 5)
+    monkeypatch.setattr(stream, "EARLY_LIMIT", 5)
     port = bus.free_port()
     router = bus.open_router(port)
     client = bus.open_client(f"tcp/127.0.0.1:{port}")
@@ -346,7 +347,7 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
         while m.counters.snapshot().get("decoded", 0) < 8 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert m.counters.snapshot()["decoded"] == 8
-        assert len(m.early) == 5 and m.counters.snapshot()["dropped.early"] == 3
+        assert len(m.stream.early) == 5 and m.counters.snapshot()["dropped.early"] == 3
     finally:
         client.close()
         router.close()

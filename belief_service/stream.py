@@ -1,0 +1,477 @@
+"""One team's traffic as one process hears it: the control gate, every peer's stream and the
+bounded inbox that keeps both off zenoh's threads. The agent node, the monitor and the
+world all use it; it imports no zenoh (feed it key strings and payload bytes: the tests do,
+without a router).
+
+Why an inbox: zenoh runs subscriber callbacks on its own threads, in order, one link at a
+time, so a callback that decodes (validation costs 0.1-1 ms a message) holds up everything
+behind it on that link, odometry and world replies included: 5,000 junk intents once
+starved a whole team. Here a callback only reads the key, checks the size and queues the
+payload (microseconds). One worker thread decodes and applies, taking the queues in turn,
+so a flood on one key delays the others by its share of the worker and never starves them.
+
+What a stream checks, cheapest first, so that junk is refused before it costs validation:
+the key (`bad_key`), the size (`oversize`), the sender (`unknown_agent` once the team is
+known), the envelope (the codec's reasons), the sender field (`wrong_agent`), the episode
+(`ignored.other_episode`), the sequence number (`seq_ahead`: more than SEQ_AHEAD past the
+sender's next), then the whole message; after that the stream's own rules: a repeat is a
+`duplicates`, a skipped seq a `gaps` (the stream goes on from the newest), a batch past the
+budget or behind the sender's distance, or after its last one, is refused
+(`beyond_budget`, `distance_backwards`, `after_done`).
+
+Control (`ControlGate`): an episode is started once and stopped only by a stop naming it;
+a process spawned by the launcher knows its episode id from the command line and refuses
+any other (`foreign_start`); otherwise `second_start` and `stray_stop`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import intent_proto as ip
+from belief_service.episode import EPS
+from belief_service.scenario import Scenario
+
+log = logging.getLogger("stream")
+
+HANG_S = 3.0  # a peer with no odometry for this long is hung
+SEQ_AHEAD = 64  # a batch or intent further ahead of its sender's next seq is forged
+# Messages decoded before the start message are kept for it (a peer may start first); a
+# team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
+EARLY_LIMIT = 10_000
+# Inbox bounds: messages and bytes per queue (one per sender and kind), bytes in all.
+QUEUE_LIMIT = {"control": 256, "measurements": 4096, "intent": 4096, "odom": 64}
+DROP_OLDEST = frozenset({"odom"})  # a heartbeat is replaced by the next one
+QUEUE_BYTES = 4 << 20
+TOTAL_BYTES = 64 << 20
+MAX_QUEUES = 256  # before the team size is known, senders are not bounded otherwise
+TAKE = 16  # per queue per round of the worker
+
+KINDS = ("measurements", "intent", "odom")
+TYPES: dict[str, type[ip.Message]] = {"control": ip.Control, "measurements": ip.MeasurementBatch,
+                                      "intent": ip.Intent, "odom": ip.Odom}
+CONTROL = ("control", -1)  # the control key's queue
+
+
+def _size(payload: Any) -> int:
+    try:
+        return len(payload)  # bytes, or a zenoh ZBytes: no copy
+    except TypeError:
+        return 0  # not bytes at all: the codec refuses it
+
+
+class Inbox:
+    """Bounded FIFO queues keyed (kind, sender), filled on zenoh's threads and emptied in
+    turns by one worker. Overflow is dropped and counted as `dropped.<kind>`: the newest
+    message, or for heartbeats the oldest."""
+
+    def __init__(self, counters: ip.RejectCounter):
+        self.counters = counters
+        self._cond = threading.Condition()
+        self._queues: dict[tuple[str, int], deque] = {CONTROL: deque()}
+        self._bytes: dict[tuple[str, int], int] = {CONTROL: 0}
+        self._total = 0
+        self._waiting = 0
+
+    def put(self, queue: tuple[str, int], payload: Any, size: int, arrived: float) -> bool:
+        kind = queue[0]
+        with self._cond:
+            q = self._queues.get(queue)
+            if q is None:
+                if len(self._queues) >= MAX_QUEUES:
+                    self.counters.count(f"dropped.{kind}")
+                    return False
+                q = self._queues[queue] = deque()
+                self._bytes[queue] = 0
+            while (len(q) >= QUEUE_LIMIT[kind] or self._bytes[queue] + size > QUEUE_BYTES
+                   or self._total + size > TOTAL_BYTES):
+                if kind not in DROP_OLDEST or not q:
+                    self.counters.count(f"dropped.{kind}")
+                    return False
+                self._pop(queue, q)
+                self.counters.count(f"dropped.{kind}")
+            q.append((arrived, payload, size))
+            self._bytes[queue] += size
+            self._total += size
+            self._waiting += 1
+            self._cond.notify()
+        return True
+
+    def _pop(self, queue, q):
+        arrived, payload, size = q.popleft()
+        self._bytes[queue] -= size
+        self._total -= size
+        self._waiting -= 1
+        return arrived, payload
+
+    def take(self, timeout: float = 0.0) -> list[tuple[tuple[str, int], float, Any]]:
+        """Up to TAKE messages from every non-empty queue, control first; waits up to
+        `timeout` for one."""
+        with self._cond:
+            if not self._waiting and timeout > 0:
+                self._cond.wait(timeout)
+            out = []
+            for queue, q in self._queues.items():  # CONTROL was inserted first
+                for _ in range(min(TAKE, len(q))):
+                    out.append((queue, *self._pop(queue, q)))
+            return out
+
+    def newest(self, queue: tuple[str, int]) -> float | None:
+        """Arrival time of the newest message still queued there."""
+        with self._cond:
+            q = self._queues.get(queue)
+            return q[-1][0] if q else None
+
+    def waiting(self) -> int:
+        with self._cond:
+            return self._waiting
+
+
+class ControlGate:
+    """Who may start and stop the episode. `expected`: the episode id the launcher gave on
+    our command line (None for a process started by hand: it takes the first start)."""
+
+    def __init__(self, counters: ip.RejectCounter, expected: str | None = None):
+        self.counters, self.expected = counters, expected
+        self.control: ip.Control | None = None
+
+    def _refusal(self, action: Any, episode: Any) -> str | None:
+        if action == "start":
+            if self.control is not None:
+                return "second_start"
+            if self.expected is not None and episode != self.expected:
+                return "foreign_start"
+            return None
+        mine = self.control.episode if self.control is not None else self.expected
+        return None if mine is not None and episode == mine else "stray_stop"
+
+    def screen(self, body: dict) -> str | None:
+        """A refusal reason from the raw body, before validation (None: validate it)."""
+        return self._refusal(body.get("action"), body.get("episode"))
+
+    def take(self, msg: ip.Control) -> str | None:
+        """"start", "stop", or None when refused (counted as rejected.<reason>)."""
+        reason = self._refusal(msg.action, msg.episode)
+        if reason is not None:
+            self.counters.reject(reason)
+            return None
+        return msg.action
+
+    def latch(self, msg: ip.Control) -> None:
+        self.control = msg
+
+
+@dataclass
+class Peer:
+    """What one process knows about one agent of the team, from that agent's stream."""
+
+    batches: int = 0  # contiguous measurement batches held (the next expected seq)
+    distance: float = 0.0  # distance after the latest held batch
+    done: bool = False  # from the latest held batch, by the engine's own test
+    intent: Any = None  # the latest intent (whatever the owner's on_intent keeps)
+    intent_seq: int = -1
+    intent_stamp: float = 0.0
+    odom_distance: float = 0.0
+    odom_done: bool = False
+    last_odom: float = field(default_factory=time.monotonic)  # arrival of the latest odom
+    last_progress: float = 0.0  # monotonic time its latest batch or intent was taken
+    dead: bool = False  # sticky marks, set by TeamStream.mark_gone
+    hung: bool = False
+
+    @property
+    def finished(self) -> bool:
+        return self.done or self.dead or self.hung
+
+
+def _ignore(*_args) -> None:
+    return None
+
+
+def _keep_intent(_sender: int, peer: Peer, msg: ip.Intent) -> None:
+    peer.intent = msg
+
+
+class TeamStream:
+    """Control and every peer's stream of one team, as agent `me` (None: the monitor or
+    the world, which hear every agent) hears them.
+
+    Zenoh callbacks call `offer` / `offer_control`; the worker (`start_worker`, or `pump`
+    in tests) decodes and applies, holding `cv` while it changes state, and notifies it.
+    Hooks, called with `cv` held: on_start(control, scenario), on_stop(control),
+    on_batch(sender, peer, msg, decided_at), on_intent(sender, peer, msg) (keeps
+    `peer.intent`), on_odom(sender, peer, msg).
+    """
+
+    def __init__(self, counters: ip.RejectCounter, cv: threading.Condition | None = None,
+                 me: int | None = None, episode: str | None = None,
+                 died: Callable[[int], bool] = lambda j: False,
+                 on_start=_ignore, on_stop=_ignore, on_batch=_ignore, on_intent=_keep_intent,
+                 on_odom=_ignore, peer_type: type[Peer] = Peer):
+        self.counters = counters
+        self.cv = cv or threading.Condition()
+        self.me = me
+        self.gate = ControlGate(counters, episode)
+        self.inbox = Inbox(counters)
+        self.control: ip.Control | None = None
+        self.scenario: Scenario | None = None
+        self.stopped = False
+        self.peers: dict[int, Peer] = {}  # filled in place at the start (callers alias it)
+        self.early: list = []  # (kind, sender, arrived, msg) decoded before the start
+        self._died = died
+        self._hooks = (on_start, on_stop, on_batch, on_intent, on_odom)
+        self._peer_type = peer_type
+        self._keys: dict[str, tuple[int, str]] = {}
+        self._closed = threading.Event()
+        self._worker: threading.Thread | None = None
+
+    # --- zenoh's threads: queue only ---------------------------------------------------------
+
+    def offer(self, key: Any, payload: Any, arrived: float | None = None) -> None:
+        """A payload heard on `aid/<team>/agent/<id>/<kind>`."""
+        key = str(key)
+        parsed = self._keys.get(key)
+        if parsed is None:
+            try:
+                _, sender, kind = ip.keys.parse_agent_key(key)
+            except ValueError:
+                self.counters.reject("bad_key")
+                return
+            if kind not in KINDS:
+                self.counters.reject("bad_key")
+                return
+            parsed = (sender, kind)
+            if len(self._keys) < MAX_QUEUES:
+                self._keys[key] = parsed
+        sender, kind = parsed
+        if sender == self.me:
+            return  # our own publication echoed back by the wildcard
+        control = self.control
+        if control is not None and sender >= control.agents:
+            self.counters.reject("unknown_agent")
+            return
+        self._queue((kind, sender), payload, arrived)
+
+    def offer_control(self, payload: Any, arrived: float | None = None) -> None:
+        """A payload heard on `aid/<team>/control`."""
+        self._queue(CONTROL, payload, arrived)
+
+    def _queue(self, queue, payload, arrived) -> None:
+        size = _size(payload)
+        if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
+            self.counters.reject("oversize")
+            return
+        self.inbox.put(queue, payload, size, time.monotonic() if arrived is None else arrived)
+
+    # --- the worker --------------------------------------------------------------------------
+
+    def start_worker(self) -> None:
+        self._worker = threading.Thread(target=self._work, daemon=True, name="inbox")
+        self._worker.start()
+
+    def _work(self) -> None:
+        while not self._closed.is_set():
+            items = self.inbox.take(timeout=0.1)
+            if items:
+                try:
+                    self.handle(items)
+                except Exception:  # a bug here must not silence the team's stream
+                    log.exception("stream worker")
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._worker is not None:
+            self._worker.join(timeout=2.0)
+
+    def pump(self) -> int:
+        """Decode and apply everything queued, on this thread (router-free tests)."""
+        n = 0
+        while items := self.inbox.take():
+            self.handle(items)
+            n += len(items)
+        return n
+
+    def handle(self, items) -> None:
+        decoded = []
+        for (kind, sender), arrived, payload in items:  # decoding outside the lock
+            msg = self._screen(kind, sender, payload)
+            if msg is not None:
+                decoded.append((kind, sender, arrived, msg))
+        if decoded:
+            with self.cv:
+                for item in decoded:
+                    self._apply(*item)
+                self.cv.notify_all()
+
+    def _screen(self, kind: str, sender: int, payload: Any) -> ip.Message | None:
+        try:
+            cls, body = ip.codec.open_envelope(payload, TYPES[kind])
+            if kind == "control":
+                reason = self.gate.screen(body)
+            else:
+                reason = self._screen_body(kind, sender, body)
+            if reason == "ignored.other_episode":
+                self.counters.count(reason)
+                return None
+            if reason is not None:
+                self.counters.reject(reason)
+                return None
+            msg = ip.codec.validate(cls, body)
+        except ip.DecodeError as error:
+            self.counters.reject(error.reason)
+            return None
+        except Exception:  # anything else at all is still a rejection, not a dead worker
+            self.counters.reject("invalid")
+            return None
+        self.counters.ok(cls.__name__)
+        if kind != "control" and msg.agent != sender:
+            self.counters.reject("wrong_agent")
+            return None
+        return msg
+
+    def _screen_body(self, kind: str, sender: int, body: dict) -> str | None:
+        agent = body.get("agent")
+        if type(agent) is int and agent != sender:
+            return "wrong_agent"
+        episode = self.control.episode if self.control is not None else self.gate.expected
+        claimed = body.get("episode")
+        if episode is not None and isinstance(claimed, str) and claimed != episode:
+            return "ignored.other_episode"
+        peer = self.peers.get(sender)
+        seq = body.get("seq")
+        if peer is not None and type(seq) is int and seq > self._seq_limit(peer, kind):
+            return "seq_ahead"
+        return None
+
+    @staticmethod
+    def _seq_limit(peer: Peer, kind: str) -> int:
+        # Intent k follows batch k, but the two travel in different queues.
+        if kind == "intent":
+            return max(peer.intent_seq, peer.batches - 1) + SEQ_AHEAD
+        return peer.batches + SEQ_AHEAD
+
+    # --- state (the worker, holding cv) ------------------------------------------------------
+
+    def _apply(self, kind: str, sender: int, arrived: float, msg) -> None:
+        if kind == "control":
+            self._take_control(msg)
+        elif self.control is None:
+            if len(self.early) >= EARLY_LIMIT:  # a flood before the start
+                self.counters.count("dropped.early")
+            else:
+                self.early.append((kind, sender, arrived, msg))
+        else:
+            self._take(kind, sender, arrived, msg)
+
+    def _take_control(self, msg: ip.Control) -> None:
+        on_start, on_stop = self._hooks[0], self._hooks[1]
+        action = self.gate.take(msg)
+        if action == "stop":
+            self.stopped = True
+            on_stop(msg)
+        elif action == "start":
+            try:
+                scenario = Scenario(**msg.scenario)
+            except ValueError as e:
+                self.counters.reject("bad_scenario")
+                log.error("cannot start episode %s: %s", msg.episode, e)
+                return
+            self.gate.latch(msg)
+            self.control, self.scenario = msg, scenario
+            now = time.monotonic()
+            self.peers.clear()
+            self.peers.update({j: self._peer_type(last_odom=now)
+                               for j in range(msg.agents) if j != self.me})
+            on_start(msg, scenario)
+            early, self.early = self.early, []
+            for item in early:
+                self._take(*item)
+
+    def _take(self, kind: str, sender: int, arrived: float, msg) -> None:
+        if msg.episode != self.control.episode:
+            self.counters.count("ignored.other_episode")
+            return
+        peer = self.peers.get(sender)
+        if peer is None:
+            self.counters.reject("unknown_agent")
+            return
+        if kind == "odom":
+            peer.odom_distance, peer.odom_done = msg.distance, msg.done
+            peer.last_odom = max(peer.last_odom, arrived)
+            self._hooks[4](sender, peer, msg)
+        elif kind == "measurements":
+            self._take_batch(sender, peer, msg)
+        else:
+            self._take_intent(sender, peer, msg)
+
+    def _take_batch(self, sender: int, peer: Peer, msg: ip.MeasurementBatch) -> None:
+        if msg.seq < peer.batches:
+            self.counters.count("duplicates")
+            return
+        budget = self.scenario.budget
+        reason = ("seq_ahead" if msg.seq > peer.batches + SEQ_AHEAD else
+                  "after_done" if peer.done else
+                  "beyond_budget" if msg.distance > budget + EPS else
+                  "distance_backwards" if msg.distance < peer.distance - EPS else None)
+        if reason is not None:
+            self.counters.reject(reason)
+            return
+        if msg.seq > peer.batches:  # lost batches: counted, never silent
+            self.counters.count("gaps", msg.seq - peer.batches)
+            log.warning("gap: agent %d batch %d, expected %d", sender, msg.seq, peer.batches)
+        peer.last_progress = time.monotonic()
+        decided_at = peer.distance  # the distance after its previous move
+        walked = msg.distance - decided_at
+        peer.done = budget - msg.distance <= EPS or walked <= EPS  # the engine's is_done
+        peer.distance, peer.batches = msg.distance, msg.seq + 1
+        self._hooks[2](sender, peer, msg, decided_at)
+
+    def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent) -> None:
+        if msg.seq <= peer.intent_seq:
+            self.counters.count("duplicates")
+            return
+        if msg.seq > self._seq_limit(peer, "intent"):
+            self.counters.reject("seq_ahead")
+            return
+        if msg.distance > self.scenario.budget + EPS:
+            self.counters.reject("beyond_budget")
+            return
+        if msg.seq > peer.intent_seq + 1:
+            self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
+        peer.last_progress = time.monotonic()
+        peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
+        self._hooks[3](sender, peer, msg)
+
+    # --- liveness ----------------------------------------------------------------------------
+
+    def heard(self, j: int) -> float:
+        """When agent j's latest odometry arrived, counting what still waits in the inbox:
+        liveness is judged on arrivals, not on how far the worker has got."""
+        queued = self.inbox.newest(("odom", j))
+        last = self.peers[j].last_odom
+        return last if queued is None else max(last, queued)
+
+    def gone(self, j: int, now: float | None = None) -> str | None:
+        """"dead" (token gone), "hung" (no odometry for HANG_S) or None."""
+        if self._died(j):
+            return "dead"
+        now = time.monotonic() if now is None else now
+        return "hung" if now - self.heard(j) > HANG_S else None
+
+    def mark_gone(self, now: float | None = None) -> list[tuple[int, str]]:
+        """Mark unfinished peers dead or hung for good (the monitor's record); returns
+        the newly marked (id, "dead" | "hung")."""
+        marked = []
+        for j, p in self.peers.items():
+            if p.done or p.dead:
+                continue
+            why = self.gone(j, now)
+            if why == "dead" or (why == "hung" and not p.hung):
+                setattr(p, why, True)
+                marked.append((j, why))
+        return marked
