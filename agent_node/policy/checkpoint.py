@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Mapping
@@ -27,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
@@ -41,6 +42,11 @@ SCHEMA_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 VERSION_CHARS = 12
+# Checked before anything is read, built or hashed: a checkpoint arrives from anyone who
+# can call the swap queryable. Ours are 2-4 MB; the reference-size model is ~20 MB.
+MAX_CONFIG_BYTES = 1 << 20
+MAX_WEIGHTS_BYTES = 512 << 20
+MAX_PARAMETERS = 50_000_000
 
 
 class CheckpointError(Exception):
@@ -153,9 +159,12 @@ def save_checkpoint(
 def _read_meta(directory: Path) -> dict[str, Any]:
     if not directory.is_dir():
         raise CheckpointError(f"checkpoint directory {directory} does not exist")
-    for name in (CONFIG_FILE, WEIGHTS_FILE):
+    for name, cap in ((CONFIG_FILE, MAX_CONFIG_BYTES), (WEIGHTS_FILE, MAX_WEIGHTS_BYTES)):
         if not (directory / name).is_file():
             raise CheckpointError(f"checkpoint {directory} has no {name}")
+        size = (directory / name).stat().st_size
+        if size > cap:
+            raise CheckpointError(f"{directory / name} is {size} bytes, over the cap of {cap}")
     try:
         meta = json.loads((directory / CONFIG_FILE).read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -173,7 +182,7 @@ def _read_meta(directory: Path) -> dict[str, Any]:
     return meta
 
 
-def _check_tensors(found: dict[str, Tensor], expected: dict[str, Tensor]) -> None:
+def _check_tensors(found: dict[str, torch.Size], expected: dict[str, torch.Size]) -> None:
     """Same names, same shapes; report the first offender so the mismatch is findable."""
     missing = [k for k in expected if k not in found]
     if missing:
@@ -188,11 +197,48 @@ def _check_tensors(found: dict[str, Tensor], expected: dict[str, Tensor]) -> Non
         )
     for name, want in expected.items():
         got = found[name]
-        if got.shape != want.shape:
+        if got != want:
             raise CheckpointError(
-                f"tensor {name} has shape {tuple(got.shape)} in the weights but the config "
-                f"expects {tuple(want.shape)}"
+                f"tensor {name} has shape {tuple(got)} in the weights but the config "
+                f"expects {tuple(want)}"
             )
+
+
+def _modules(cfg: PolicyConfig, meta: dict[str, Any]) -> dict[str, nn.Module]:
+    modules: dict[str, nn.Module] = {
+        "encoder": ObservationEncoder(cfg),
+        "denoiser": ConditionalUnet1D.from_config(cfg),
+    }
+    if meta.get("has_ft_denoiser"):
+        modules["ft_denoiser"] = ConditionalUnet1D.from_config(cfg)
+    if meta.get("has_ft_encoder"):
+        modules["ft_encoder"] = ObservationEncoder(cfg)
+    if meta.get("has_critic"):
+        modules["critic"] = Critic(cfg)
+    return modules
+
+
+def _expected_shapes(cfg: PolicyConfig, meta: dict[str, Any]) -> dict[str, torch.Size]:
+    """Every tensor's shape, from modules built on the meta device: no memory, no init,
+    so a config asking for a huge layer costs nothing before it is refused."""
+    with torch.device("meta"):
+        modules = _modules(cfg, meta)
+    shapes = {f"{prefix}.{k}": v.shape for prefix, module in modules.items()
+              for k, v in module.state_dict().items()}
+    n = sum(math.prod(s) for s in shapes.values())
+    if n > MAX_PARAMETERS:
+        raise CheckpointError(f"the config asks for {n} parameters, over the cap of "
+                              f"{MAX_PARAMETERS}")
+    return shapes
+
+
+def _header_shapes(path: Path) -> dict[str, torch.Size]:
+    """Tensor names and shapes from the safetensors header, without reading the data."""
+    try:
+        with safe_open(path, framework="pt") as f:
+            return {k: torch.Size(f.get_slice(k).get_shape()) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"cannot read {path}: {e}") from e
 
 
 def load_checkpoint(
@@ -204,15 +250,11 @@ def load_checkpoint(
     weights whose sha256 differs from config.json, and tensors that do not fit the config.
     """
     directory = Path(directory)
-    meta = _read_meta(directory)
-    sha = _sha256(directory / WEIGHTS_FILE)
-    if sha != meta["weights_sha256"]:
-        raise CheckpointError(
-            f"sha256 mismatch for {directory / WEIGHTS_FILE}: config.json says "
-            f"{meta['weights_sha256']}, the file hashes to {sha} (weights changed or corrupt)"
-        )
+    meta = _read_meta(directory)  # file sizes first
+    if not isinstance(meta["policy"], dict):
+        raise CheckpointError(f"bad policy config in {directory / CONFIG_FILE}: not an object")
     try:
-        cfg = PolicyConfig.from_dict(meta["policy"])
+        cfg = PolicyConfig.from_dict(meta["policy"])  # every size bounded
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"bad policy config in {directory / CONFIG_FILE}: {e}") from e
     for key in ("action_scale", "denoise_steps", "ft_steps"):
@@ -221,25 +263,22 @@ def load_checkpoint(
                 f"config.json disagrees with itself: {key}={meta[key]!r} but "
                 f"policy.{key}={getattr(cfg, key)!r}"
             )
+    # Shapes from the header against the config, before the weights are hashed or read.
+    _check_tensors(_header_shapes(directory / WEIGHTS_FILE), _expected_shapes(cfg, meta))
+    sha = _sha256(directory / WEIGHTS_FILE)
+    if sha != meta["weights_sha256"]:
+        raise CheckpointError(
+            f"sha256 mismatch for {directory / WEIGHTS_FILE}: config.json says "
+            f"{meta['weights_sha256']}, the file hashes to {sha} (weights changed or corrupt)"
+        )
     try:
         found = load_file(directory / WEIGHTS_FILE, device="cpu")
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"cannot read {directory / WEIGHTS_FILE}: {e}") from e
-
-    modules: dict[str, nn.Module] = {
-        "encoder": ObservationEncoder(cfg),
-        "denoiser": ConditionalUnet1D.from_config(cfg),
-    }
-    if meta.get("has_ft_denoiser"):
-        modules["ft_denoiser"] = ConditionalUnet1D.from_config(cfg)
-    if meta.get("has_ft_encoder"):
-        modules["ft_encoder"] = ObservationEncoder(cfg)
-    if meta.get("has_critic"):
-        modules["critic"] = Critic(cfg)
-    expected: dict[str, Tensor] = {}
-    for prefix, module in modules.items():
-        expected.update({f"{prefix}.{k}": v for k, v in module.state_dict().items()})
-    _check_tensors(found, expected)
+    modules = _modules(cfg, meta)
+    expected = {f"{prefix}.{k}": v.shape for prefix, module in modules.items()
+                for k, v in module.state_dict().items()}
+    _check_tensors({k: v.shape for k, v in found.items()}, expected)
     for prefix, module in modules.items():
         sd = {k[len(prefix) + 1:]: v for k, v in found.items() if k.startswith(prefix + ".")}
         module.load_state_dict(sd, strict=True)

@@ -11,10 +11,18 @@ modules from it alone. Presets:
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 ATTENTION_MODES = ("full", "neighbors")
+# Upper bounds of every size, far above any model we train: a config.json comes from disk
+# or a swap request, and must not be able to ask for a layer that exhausts memory.
+LIMITS = {"node_features": 64, "pos_enc_dim": 1024, "agent_features": 64, "embed_dim": 2048,
+          "n_heads": 64, "n_layers": 32, "ff_dim": 16384, "frames": 16, "horizon": 256,
+          "action_dim": 16, "kernel_size": 31, "n_groups": 512, "step_embed_dim": 4096,
+          "denoise_steps": 1000, "ft_steps": 1000, "critic_hidden": 16384}
+MAX_CHANNELS, MAX_LEVELS = 4096, 8
 
 
 @dataclass(frozen=True)
@@ -69,12 +77,19 @@ class PolicyConfig:
             if f.type in ("int",):
                 need(isinstance(v, int) and not isinstance(v, bool) and v > 0,
                      f"{f.name} must be a positive int, got {v!r}")
+                need(v <= LIMITS.get(f.name, v), f"{f.name} {v} is over its limit "
+                     f"{LIMITS.get(f.name)}")
+            elif f.type in ("float",):
+                need(isinstance(v, (int, float)) and not isinstance(v, bool)
+                     and math.isfinite(v), f"{f.name} must be a finite number, got {v!r}")
         need(self.attention in ATTENTION_MODES,
              f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
         need(self.embed_dim % self.n_heads == 0,
              f"embed_dim {self.embed_dim} not divisible by n_heads {self.n_heads}")
-        need(len(self.unet_channels) >= 1 and all(c > 0 for c in self.unet_channels),
-             f"unet_channels must be positive, got {self.unet_channels}")
+        need(1 <= len(self.unet_channels) <= MAX_LEVELS
+             and all(0 < c <= MAX_CHANNELS for c in self.unet_channels),
+             f"unet_channels must be 1-{MAX_LEVELS} sizes in 1-{MAX_CHANNELS}, "
+             f"got {self.unet_channels}")
         need(all(c % self.n_groups == 0 for c in self.unet_channels),
              f"every unet channel must be divisible by n_groups {self.n_groups}, "
              f"got {self.unet_channels}")
