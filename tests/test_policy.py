@@ -380,3 +380,35 @@ def test_policy_package_is_transport_free():
     src = Path(__file__).resolve().parents[1] / "agent_node" / "policy"
     for f in src.glob("*.py"):
         assert "zenoh" not in f.read_text(), f
+
+
+def test_oversize_files_and_huge_configs_refused_before_building_or_hashing(saved: Path):
+    import time
+
+    from agent_node.policy import checkpoint as ck
+
+    meta = json.loads((saved / "config.json").read_text())
+    huge = dict(meta, policy={**meta["policy"], "ff_dim": 10**9})  # once: 16 s, 2 GB
+    (saved / "config.json").write_text(json.dumps(huge))
+    with pytest.raises(CheckpointError, match="ff_dim .* over its limit"):
+        load_checkpoint(saved)
+    big = dict(meta, policy={**meta["policy"], "embed_dim": 2048, "n_heads": 8,
+                             "ff_dim": 16384, "n_layers": 32})  # each size within its limit
+    (saved / "config.json").write_text(json.dumps(big))
+    t0 = time.perf_counter()
+    with pytest.raises(CheckpointError, match="parameters, over the cap"):
+        load_checkpoint(saved)
+    assert time.perf_counter() - t0 < 10.0  # built on the meta device: nothing allocated
+    (saved / "config.json").write_text(json.dumps(meta))
+    with open(saved / "config.json", "r+b") as f:  # 100 MB of config (sparse: no disk)
+        f.truncate(100 << 20)
+    with pytest.raises(CheckpointError, match="over the cap"):
+        load_checkpoint(saved)
+    (saved / "config.json").write_text(json.dumps(meta))
+    with open(saved / "model.safetensors", "r+b") as f:  # 4 GiB of weights, sparse
+        f.truncate(4 << 30)
+    t0 = time.perf_counter()
+    with pytest.raises(CheckpointError, match="over the cap"):
+        load_checkpoint(saved)
+    assert time.perf_counter() - t0 < 1.0  # never hashed
+    assert ck.MAX_WEIGHTS_BYTES < 4 << 30
