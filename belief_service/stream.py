@@ -46,7 +46,7 @@ SEQ_AHEAD = 64  # a batch or intent further ahead of its sender's next seq is fo
 # team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
 EARLY_LIMIT = 10_000
 # Inbox bounds: messages and bytes per queue (one per sender and kind), bytes in all.
-QUEUE_LIMIT = {"control": 256, "measurements": 4096, "intent": 4096, "odom": 64}
+QUEUE_LIMIT = {"control": 4096, "measurements": 4096, "intent": 4096, "odom": 64}
 DROP_OLDEST = frozenset({"odom"})  # a heartbeat is replaced by the next one
 QUEUE_BYTES = 4 << 20
 TOTAL_BYTES = 64 << 20

@@ -178,14 +178,16 @@ def test_free_running_agents_fuse_peer_intents(tmp_path):
 
 
 def test_killed_agent_leaves_the_team_finishing(tmp_path):
+    """The others finish, but the run is not complete: it says who and why, exit 1."""
     proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "4", "--budget", "3.0")
     victim = agent_pid(proc.pid, 1)
     when_moved(port, f"t{port}", 1, lambda: os.kill(victim, signal.SIGKILL))
-    rc, _, err = finish(proc)
-    assert rc == 0, err
+    rc, stdout, err = finish(proc)
+    assert rc == 1, err
     rec = record_of(out)
     assert rec["dead_agents"] == [1]
-    assert rec["complete"]
+    assert not rec["complete"] and any(w.startswith("agent 1 died") for w in rec["outcome"])
+    assert "incomplete: agent 1 died" in stdout
     assert rec["distances"][0] == pytest.approx(3.0) and rec["distances"][2] == pytest.approx(3.0)
     assert 0 < rec["distances"][1] < 3.0
     assert children_of(proc.pid) == {}
@@ -205,9 +207,10 @@ def test_stopped_agent_is_left_behind_within_seconds(tmp_path):
 
     when_moved(port, f"t{port}", 2, freeze)
     rc, _, err = finish(proc)
-    assert rc == 0, err
+    assert rc == 1, err
     rec = record_of(out)
     assert 2 in rec["dead_agents"] + rec["hung_agents"]  # lease (2 s) or heartbeat (3 s)
+    assert not rec["complete"] and any(w.startswith("agent 2 ") for w in rec["outcome"])
     assert rec["distances"][0] == pytest.approx(3.0) and rec["distances"][1] == pytest.approx(3.0)
     assert stopped_at and rec["wall_time_s"] < 15.0
     assert children_of(proc.pid) == {}  # the launcher killed the stopped one too

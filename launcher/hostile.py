@@ -1,0 +1,244 @@
+"""Hostile traffic against a team on the bus, for the robustness tests and table:
+
+    python -m launcher.hostile --messages 20000 --rates 0,5000 [--seed 0] [--out DIR]
+
+plays the undisturbed lockstep episode (rigtree, 3 agents, the full budget, `aid run`'s
+path), then the same episode once per rate while another client of the router sends
+--messages hostile messages at that rate (0: as fast as it can), and reports for each: the
+final trace against the in-process engine's (the bench), the episode's wall time against
+the undisturbed one, whether it completed, and the counters every agent gave each attack.
+
+The mix, in turn on every agent's keys (ATTACKS): valid messages of another episode; the
+right episode with forged sequence numbers (10^9, 2^63-1, 2^64-1, 500); oversize
+payloads; and on the control key a second start (seed 1), a stop naming another episode
+and bytes that are not msgpack. What each attack must end as in a hearer's counters is
+COUNTER.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+import intent_proto as ip
+from belief_service import bus
+
+ATTACKS = ("episode_intent", "episode_batch", "episode_odom", "seq_batch", "seq_intent",
+           "seq_raw", "oversize", "second_start", "stray_stop", "garbage_control")
+# The counter each attack ends in, at every process that hears it.
+COUNTER = {"episode_intent": "ignored.other_episode", "episode_batch": "ignored.other_episode",
+           "episode_odom": "ignored.other_episode", "seq_batch": "rejected.seq_ahead",
+           "seq_intent": "rejected.seq_ahead", "seq_raw": "rejected.seq_ahead",
+           "oversize": "rejected.oversize", "second_start": "rejected.second_start",
+           "stray_stop": "rejected.stray_stop", "garbage_control": "rejected.not_msgpack"}
+CONTROL_ATTACKS = frozenset({"second_start", "stray_stop", "garbage_control"})
+FORGED = (10**9, 2**63 - 1, 500)
+OVERSIZE = 100_000  # over the 64 KiB cap of agent messages
+
+
+def _payloads(team: str, episode: str, agent: int) -> dict[str, tuple[str, bytes]]:
+    """(key, payload) of every attack aimed at `agent` (control attacks: the control key)."""
+    other = "intruder-episode"
+    pts = np.full((2, 2), 0.5)
+    cov = np.eye(2) * 0.01
+
+    def batch(ep, seq):
+        return ip.encode(ip.MeasurementBatch(agent=agent, seq=seq, episode=ep, points=pts,
+                                             values=np.zeros(2), distance=0.2))
+
+    def intent(ep, seq):
+        return ip.encode(ip.Intent(agent=agent, episode=ep, mean=(0.5, 0.5), cov=cov,
+                                   waypoints=pts, distance=0.2, stamp=time.time(), seq=seq))
+
+    def control(action, ep, seed):
+        from belief_service.scenario import Scenario
+
+        return ip.encode(ip.Control(action=action, episode=ep, seed=seed, agents=3,
+                                    scenario=Scenario().model_dump()))
+
+    k = {kind: ip.keys.agent_key(team, agent, kind) for kind in ("odom", "measurements",
+                                                                  "intent")}
+    raw = msgpack.packb({"v": 1, "type": "MeasurementBatch",
+                         "body": {"agent": agent, "seq": 2**64 - 1, "episode": episode}})
+    return {
+        "episode_intent": (k["intent"], intent(other, 1)),
+        "episode_batch": (k["measurements"], batch(other, 1)),
+        "episode_odom": (k["odom"], ip.encode(ip.Odom(
+            agent=agent, position=(0.5, 0.5), distance=0.2, remaining=2.8, done=False,
+            heartbeat=1, stamp=time.time(), episode=other))),
+        "seq_batch": (k["measurements"], batch(episode, FORGED[agent % 3])),
+        "seq_intent": (k["intent"], intent(episode, FORGED[(agent + 1) % 3])),
+        "seq_raw": (k["measurements"], raw),
+        "oversize": (k["intent"], b"\x00" * OVERSIZE),
+        "second_start": (ip.keys.control(team), control("start", episode, 1)),
+        "stray_stop": (ip.keys.control(team), control("stop", other, 0)),
+        "garbage_control": (ip.keys.control(team), b"\xc1 not msgpack"),
+    }
+
+
+class Attacker:
+    """A client of the team's router that sends the hostile mix; `sent` counts
+    (attack, target agent) pairs."""
+
+    def __init__(self, endpoint: str, team: str, episode: str, agents: int = 3):
+        self.session = bus.open_client(endpoint)
+        self.team, self.agents = team, agents
+        self.table = [_payloads(team, episode, j) for j in range(agents)]
+        self.pubs = {}
+        self.sent: Counter = Counter()
+        self.t_first = self.t_last = None
+        self.moved = threading.Event()
+        self._sub = self.session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
+                                                    self._on_odom)
+
+    def _on_odom(self, sample) -> None:
+        msg = ip.safe_decode(bus.payload_bytes(sample), ip.Odom, ip.RejectCounter())
+        if msg is not None and msg.distance > 0:
+            self.moved.set()
+
+    def _pub(self, key):
+        if key not in self.pubs:  # BLOCK: nothing is lost on our side
+            self.pubs[key] = self.session.declare_publisher(key,
+                                                            congestion_control=bus.BLOCK)
+        return self.pubs[key]
+
+    def flood(self, messages: int, rate: float = 0.0, attacks=ATTACKS) -> None:
+        """Send `messages` in turn over attacks x agents, at `rate` per second (0: flat out)."""
+        self.t_first = time.monotonic()
+        for i in range(messages):
+            attack = attacks[i % len(attacks)]
+            agent = (i // len(attacks)) % self.agents
+            key, payload = self.table[agent][attack]
+            self._pub(key).put(payload)
+            self.sent[(attack, agent)] += 1
+            if rate > 0:
+                delay = self.t_first + (i + 1) / rate - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        self.t_last = time.monotonic()
+
+    def expected(self, hearer: int | None) -> Counter:
+        """What `hearer` (an agent id; None: a process that hears every agent, such as
+        the monitor) must have counted: an agent does not hear its own keys."""
+        want: Counter = Counter()
+        for (attack, agent), n in self.sent.items():
+            if attack in CONTROL_ATTACKS or agent != hearer:
+                want[COUNTER[attack]] += n
+        return want
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        for p in self.pubs.values():
+            p.undeclare()
+        self.session.close()
+
+
+def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float = 0.0,
+                 team: str = "hostile", budget: float = 3.0, timeout: float = 300.0) -> dict:
+    """One lockstep episode with the flood from its first move; returns the summary, the
+    record, every agent's counters and the attacker's (sent, expected, duration)."""
+    from belief_service.scenario import Scenario
+    from launcher.run import RunConfig, RunError, run
+
+    cfg = RunConfig(scenario=Scenario(agents=3, budget=budget),
+                    planners={i: "rigtree" for i in range(3)}, seed=seed, lockstep=True,
+                    out=out, port=0, team=team, timeout=timeout, live=False)
+    state: dict = {}
+
+    def before_start(t):
+        if messages <= 0:
+            return
+        attacker = state["attacker"] = Attacker(t.endpoint, t.cfg.team, t.episode)
+
+        def go():
+            if attacker.moved.wait(60):
+                attacker.flood(messages, rate)
+        state["thread"] = threading.Thread(target=go, daemon=True)
+        state["thread"].start()
+
+    def before_stop(t):
+        # Every hostile message counted somewhere before the counters are read.
+        if "thread" in state:
+            state["thread"].join(timeout=120)
+            a = state["attacker"]
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                stats = t.query_stats()
+                if all(sum(stats.get(j, {}).get(name, 0) for name in a.expected(j)) +
+                       sum(v for k, v in stats.get(j, {}).items() if k.startswith("dropped."))
+                       >= sum(a.expected(j).values()) for j in range(3)):
+                    break
+                time.sleep(0.2)
+
+    from rich.console import Console
+
+    result: dict = {"rate": rate, "messages": messages}
+    try:
+        summary = run(cfg, console=Console(quiet=True), before_start=before_start,
+                      before_stop=before_stop)
+        result["exit_code"] = 0 if summary["complete"] else 1
+    except RunError as e:
+        summary, result["exit_code"], result["error"] = None, 1, str(e)
+    finally:
+        if "attacker" in state:
+            state["attacker"].close()
+    result["summary"] = summary
+    rec_path = out / "record.jsonl"
+    result["record"] = json.loads(rec_path.read_text()) if rec_path.exists() else None
+    stats_path = out / "stats.json"
+    result["stats"] = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    if "attacker" in state:
+        a = state["attacker"]
+        result["sent"] = sum(a.sent.values())
+        result["flood_s"] = (a.t_last - a.t_first) if a.t_last else None
+        result["expected"] = {j: dict(a.expected(j)) for j in range(3)}
+    return result
+
+
+def main(argv=None) -> int:
+    from launcher.bench import run_one, single_thread_env
+
+    single_thread_env()
+    ap = argparse.ArgumentParser(prog="python -m launcher.hostile", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--messages", type=int, default=20_000)
+    ap.add_argument("--rates", default="0", help="messages per second, comma-separated "
+                    "(0: as fast as one Python sender can)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("runs/hostile"))
+    args = ap.parse_args(argv)
+    engine = run_one("rigtree", 3, args.seed, {})["final_trace"]
+    rows = []
+    for i, rate in enumerate([None] + [float(r) for r in args.rates.split(",")]):
+        r = attacked_run(args.out / f"run{i}", args.seed, 0 if rate is None else
+                         args.messages, rate or 0.0, team=f"hostile{i}")
+        rec = r["record"] or {}
+        counters = {j: {k: v for k, v in c.items() if k.startswith(("rejected", "ignored",
+                                                                   "dropped"))}
+                    for j, c in r["stats"].items()}
+        row = {"rate": rate, "sent": r.get("sent", 0), "flood_s": r.get("flood_s"),
+               "exit_code": r["exit_code"], "final_trace": rec.get("final_trace"),
+               "engine_trace": engine, "exact": rec.get("final_trace") == engine,
+               "wall_time_s": rec.get("wall_time_s"), "outcome": rec.get("outcome"),
+               "counters": counters}
+        rows.append(row)
+        print(json.dumps({k: v for k, v in row.items() if k != "counters"}), flush=True)
+    base = rows[0]["wall_time_s"]
+    for row in rows[1:]:
+        if base and row["wall_time_s"]:
+            row["slowdown"] = row["wall_time_s"] / base
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "hostile.json").write_text(json.dumps(rows, indent=2))
+    print(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
