@@ -237,9 +237,14 @@ def test_spy_beside_a_three_agent_run(tmp_path):
             assert max(s["keys"].get(key, {}).get("rate_hz", 0) for s in summaries) > 0, key
     assert final["keys"][bad_keys[0]]["reasons"] == {r: 2 for r in GARBAGE.values()}
     tokens = {f"aid/{team}/alive/{r}" for r in ("world/0", "monitor/0", "agent/0",
-                                                  "agent/1", "agent/2")}
-    assert {e["token"] for e in events if e["event"] == "join"} == tokens
-    assert {e["token"] for e in events if e["event"] == "leave"} == tokens
+                                                  "agent/1", "agent/2", "launcher/*")}
+
+    def seen(event):  # the launcher's token carries its pid
+        return {e["token"].rsplit("/", 1)[0] + "/*" if "/launcher/" in e["token"]
+                else e["token"] for e in events if e["event"] == event}
+
+    assert seen("join") == tokens
+    assert seen("leave") <= tokens and tokens - seen("leave") <= {f"aid/{team}/alive/launcher/*"}
 
     r = spied["stats"]
     assert r.returncode == 0, r.stderr
