@@ -124,11 +124,15 @@ class Attacker:
                     time.sleep(delay)
         self.t_last = time.monotonic()
 
-    def expected(self, hearer: int | None) -> Counter:
+    def expected(self, hearer: int | None, odom: bool = True) -> Counter:
         """What `hearer` (an agent id; None: a process that hears every agent, such as
-        the monitor) must have counted: an agent does not hear its own keys."""
+        the monitor) must have counted: an agent does not hear its own keys, and with
+        `odom` False (an agent of an ordered run: it follows no odometry once started)
+        the odometry attacks are not counted."""
         want: Counter = Counter()
         for (attack, agent), n in self.sent.items():
+            if attack == "episode_odom" and not odom:
+                continue
             if attack in CONTROL_ATTACKS or agent != hearer:
                 want[COUNTER[attack]] += n
         return want
@@ -173,7 +177,7 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
                 stats = t.query_stats()
                 if all(sum(stats.get(j, {}).get(name, 0) for name in a.expected(j)) +
                        sum(v for k, v in stats.get(j, {}).items() if k.startswith("dropped."))
-                       >= sum(a.expected(j).values()) for j in range(3)):
+                       >= sum(a.expected(j, odom=False).values()) for j in range(3)):
                     break
                 time.sleep(0.2)
 
@@ -199,6 +203,7 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
         result["sent"] = sum(a.sent.values())
         result["flood_s"] = (a.t_last - a.t_first) if a.t_last else None
         result["expected"] = {j: dict(a.expected(j)) for j in range(3)}
+        result["expected_without_odom"] = {j: dict(a.expected(j, odom=False)) for j in range(3)}
     return result
 
 

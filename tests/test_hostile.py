@@ -36,14 +36,15 @@ def test_soak_20000_hostile_messages_during_a_lockstep_run(tmp_path):
     assert rec["trace_curve"] == engine["trace_curve"]
     assert rec["complete"] and rec["outcome"] == []
     for j in range(3):
-        got, want = r["stats"][str(j)], r["expected"][j]
-        # Each message ends in its own reason, or as dropped where a queue overflowed
-        # (dropped.odom also counts the agent's own older heartbeats: it can be more).
+        # An agent of a lockstep run stops following odometry once it starts, so the
+        # odometry attacks reach it only until then: between the two expectations.
+        got, most, least = r["stats"][str(j)], r["expected"][j], r["expected_without_odom"][j]
+        # Each message ends in its own reason, or as dropped where a queue overflowed.
         dropped = sum(v for k, v in got.items() if k.startswith("dropped."))
-        counted = {name: got.get(name, 0) for name in want}
-        assert all(counted[n] <= want[n] for n in want), (j, counted, want)
-        assert sum(counted.values()) + dropped >= sum(want.values()), (j, counted, want)
-        assert sum(counted.values()) >= sum(want.values()) // 2, (j, counted, want)
+        counted = {name: got.get(name, 0) for name in most}
+        assert all(counted[n] <= most[n] for n in most), (j, counted, most)
+        assert sum(counted.values()) + dropped >= sum(least.values()), (j, counted, least)
+        assert sum(counted.values()) >= sum(least.values()) // 2, (j, counted, least)
         assert got.get("gaps", 0) == 0 and got.get("duplicates", 0) == 0
         assert got["decisions"] == 15
     assert set(COUNTER.values()) <= set(rec["monitor_counters"])  # the monitor too
