@@ -221,6 +221,7 @@ class Monitor:
             "distances": [self.agents[j].distance for j in range(ctl.agents)],
             "complete": complete,
             "monitor_counters": self.counters.snapshot(),
+            "monitor_peak_mb": _peak_mb(),
         }
 
     def write(self, record: dict) -> None:
@@ -280,6 +281,17 @@ class Monitor:
         for e in self.entities:
             e.undeclare()
         self.score_pub.undeclare()
+
+
+def _peak_mb() -> float | None:
+    """This process's peak resident memory (VmHWM) in MiB; None off Linux."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
 
 
 def main(argv=None) -> int:

@@ -32,12 +32,14 @@ from belief_service import bus
 
 ATTACKS = ("episode_intent", "episode_batch", "episode_odom", "seq_batch", "seq_intent",
            "seq_raw", "oversize", "second_start", "stray_stop", "garbage_control")
+EXTRA = ("huge",)  # a 50 MB payload: not in the default mix
 # The counter each attack ends in, at every process that hears it.
 COUNTER = {"episode_intent": "ignored.other_episode", "episode_batch": "ignored.other_episode",
            "episode_odom": "ignored.other_episode", "seq_batch": "rejected.seq_ahead",
            "seq_intent": "rejected.seq_ahead", "seq_raw": "rejected.seq_ahead",
            "oversize": "rejected.oversize", "second_start": "rejected.second_start",
-           "stray_stop": "rejected.stray_stop", "garbage_control": "rejected.not_msgpack"}
+           "stray_stop": "rejected.stray_stop", "garbage_control": "rejected.not_msgpack",
+           "huge": "rejected.oversize"}
 CONTROL_ATTACKS = frozenset({"second_start", "stray_stop", "garbage_control"})
 FORGED = (10**9, 2**63 - 1, 500)
 OVERSIZE = 100_000  # over the 64 KiB cap of agent messages
@@ -115,7 +117,10 @@ class Attacker:
         for i in range(messages):
             attack = attacks[i % len(attacks)]
             agent = (i // len(attacks)) % self.agents
-            key, payload = self.table[agent][attack]
+            if attack == "huge":  # made when sent: 50 MB
+                key, payload = ip.keys.intent(self.team, agent), bytes(50 << 20)
+            else:
+                key, payload = self.table[agent][attack]
             self._pub(key).put(payload)
             self.sent[(attack, agent)] += 1
             if rate > 0:
@@ -145,7 +150,8 @@ class Attacker:
 
 
 def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float = 0.0,
-                 team: str = "hostile", budget: float = 3.0, timeout: float = 300.0) -> dict:
+                 team: str = "hostile", budget: float = 3.0, timeout: float = 300.0,
+                 attacks=ATTACKS) -> dict:
     """One lockstep episode with the flood from its first move; returns the summary, the
     record, every agent's counters and the attacker's (sent, expected, duration)."""
     from belief_service.scenario import Scenario
@@ -163,7 +169,7 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
 
         def go():
             if attacker.moved.wait(60):
-                attacker.flood(messages, rate)
+                attacker.flood(messages, rate, attacks)
         state["thread"] = threading.Thread(target=go, daemon=True)
         state["thread"].start()
 
@@ -217,18 +223,28 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", default="0", help="messages per second, comma-separated "
                     "(0: as fast as one Python sender can)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--each", action="store_true",
+                    help="also one run per attack alone (--messages of it; huge: 3)")
     ap.add_argument("--out", type=Path, default=Path("runs/hostile"))
     args = ap.parse_args(argv)
     engine = run_one("rigtree", 3, args.seed, {})["final_trace"]
+    plan = [(None, 0, ATTACKS)] + [(float(r), args.messages, ATTACKS)
+                                   for r in args.rates.split(",")]
+    if args.each:
+        plan += [(0.0, 3 if a == "huge" else args.messages, (a,)) for a in ATTACKS + EXTRA]
     rows = []
-    for i, rate in enumerate([None] + [float(r) for r in args.rates.split(",")]):
-        r = attacked_run(args.out / f"run{i}", args.seed, 0 if rate is None else
-                         args.messages, rate or 0.0, team=f"hostile{i}")
+    for i, (rate, messages, attacks) in enumerate(plan):
+        r = attacked_run(args.out / f"run{i}", args.seed, messages, rate or 0.0,
+                         team=f"hostile{i}", attacks=attacks)
         rec = r["record"] or {}
         counters = {j: {k: v for k, v in c.items() if k.startswith(("rejected", "ignored",
                                                                    "dropped"))}
                     for j, c in r["stats"].items()}
-        row = {"rate": rate, "sent": r.get("sent", 0), "flood_s": r.get("flood_s"),
+        summary = r["summary"] or {}
+        row = {"attacks": "none" if rate is None else "mix" if len(attacks) > 1 else attacks[0],
+               "rate": rate, "sent": r.get("sent", 0), "flood_s": r.get("flood_s"),
+               "peak_memory_mb": {**(summary.get("peak_memory_mb") or {}),
+                                  "monitor": (r["record"] or {}).get("monitor_peak_mb")},
                "exit_code": r["exit_code"], "final_trace": rec.get("final_trace"),
                "engine_trace": engine, "exact": rec.get("final_trace") == engine,
                "wall_time_s": rec.get("wall_time_s"), "outcome": rec.get("outcome"),
