@@ -14,7 +14,9 @@ What a stream checks, cheapest first, so that junk is refused before it costs va
 the key (`bad_key`), the size (`oversize`), the sender (`unknown_agent` once the team is
 known), the envelope (the codec's reasons), the sender field (`wrong_agent`), the episode
 (`ignored.other_episode`), the sequence number (`seq_ahead`: more than SEQ_AHEAD past the
-sender's next), then the whole message; after that the stream's own rules: a repeat is a
+sender's next), then the whole message (a queue under a flood runs the envelope checks
+already at the door, so that junk cannot push real messages out); after that the stream's
+own rules: a repeat is a
 `duplicates`, a skipped seq a `gaps` (the stream goes on from the newest), a batch past the
 budget or behind the sender's distance, or after its last one, is refused
 (`beyond_budget`, `distance_backwards`, `after_done`).
@@ -47,6 +49,10 @@ SEQ_AHEAD = 64  # a batch or intent further ahead of its sender's next seq is fo
 EARLY_LIMIT = 10_000
 # Inbox bounds: messages and bytes per queue (one per sender and kind), bytes in all.
 QUEUE_LIMIT = {"control": 4096, "measurements": 4096, "intent": 4096, "odom": 64}
+# Past a quarter of its limit a queue is under a flood: each new arrival is screened at the
+# door (its envelope's fields, on zenoh's thread) and only a plausible one joins the queue,
+# so junk at any rate cannot push the sender's real messages out.
+PRESSURE = 4
 DROP_OLDEST = frozenset({"odom"})  # a heartbeat is replaced by the next one
 QUEUE_BYTES = 4 << 20
 TOTAL_BYTES = 64 << 20
@@ -121,6 +127,11 @@ class Inbox:
                 for _ in range(min(TAKE, len(q))):
                     out.append((queue, *self._pop(queue, q)))
             return out
+
+    def length(self, queue: tuple[str, int]) -> int:
+        with self._cond:
+            q = self._queues.get(queue)
+            return len(q) if q is not None else 0
 
     def newest(self, queue: tuple[str, int]) -> float | None:
         """Arrival time of the newest message still queued there."""
@@ -266,7 +277,30 @@ class TeamStream:
         if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
             self.counters.reject("oversize")
             return
+        kind, sender = queue
+        if self.inbox.length(queue) >= QUEUE_LIMIT[kind] // PRESSURE:
+            reason = self._refusal(kind, sender, payload)
+            if reason is not None:
+                self._count_refusal(reason)
+                return
         self.inbox.put(queue, payload, size, time.monotonic() if arrived is None else arrived)
+
+    def _refusal(self, kind: str, sender: int, payload: Any) -> str | None:
+        """Why the envelope alone refuses `payload` (None: it may be real; validate it)."""
+        try:
+            _, body = ip.codec.open_envelope(payload, TYPES[kind])
+        except ip.DecodeError as error:
+            return error.reason
+        except Exception:
+            return "invalid"
+        return self.gate.screen(body) if kind == "control" else \
+            self._screen_body(kind, sender, body)
+
+    def _count_refusal(self, reason: str) -> None:
+        if reason.startswith("ignored."):
+            self.counters.count(reason)
+        else:
+            self.counters.reject(reason)
 
     # --- the worker --------------------------------------------------------------------------
 
@@ -315,11 +349,8 @@ class TeamStream:
                 reason = self.gate.screen(body)
             else:
                 reason = self._screen_body(kind, sender, body)
-            if reason == "ignored.other_episode":
-                self.counters.count(reason)
-                return None
             if reason is not None:
-                self.counters.reject(reason)
+                self._count_refusal(reason)
                 return None
             msg = ip.codec.validate(cls, body)
         except ip.DecodeError as error:

@@ -165,6 +165,23 @@ def test_a_flood_on_one_key_does_not_starve_another():
     assert c.get("ignored.other_episode") == 3000
 
 
+def test_a_flood_on_a_real_key_does_not_push_out_its_real_messages(monkeypatch):
+    """Forged intents on agent 0's own key, far more than its queue holds: past a quarter
+    of the limit they are refused at the door, and agent 0's real intent still gets in."""
+    monkeypatch.setitem(st.QUEUE_LIMIT, "intent", 64)
+    s, c = make()
+    s.offer_control(start())
+    s.pump()
+    forged = intent(0, 2**63 - 1)
+    for _ in range(5000):
+        s.offer(key(0, "intent"), forged)
+    s.offer(key(0, "intent"), intent(0, 0))
+    assert s.inbox.length(("intent", 0)) == 64 // st.PRESSURE + 1
+    s.pump()
+    assert s.peers[0].intent_seq == 0
+    assert c.get("rejected.seq_ahead") == 5000 and c.get("dropped.intent") == 0
+
+
 def test_hung_is_judged_on_arrivals_not_on_the_backlog():
     s, c = make()
     s.offer_control(start())
