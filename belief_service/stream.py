@@ -29,6 +29,7 @@ any other (`foreign_start`); otherwise `second_start` and `stray_stop`.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -240,6 +241,10 @@ class TeamStream:
         self._keys: dict[str, tuple[int, str]] = {}
         self._closed = threading.Event()
         self._worker: threading.Thread | None = None
+        # When we last screened at the door (a flood): zenoh delivers in order, so while
+        # we are busy with a flood a peer's odometry waits behind it, or the router drops
+        # it for us. Silence then says nothing about the peer: no one is hung for it.
+        self.flooded = -math.inf
 
     # --- zenoh's threads: queue only ---------------------------------------------------------
 
@@ -287,8 +292,9 @@ class TeamStream:
 
     def _refusal(self, kind: str, sender: int, payload: Any) -> str | None:
         """Why the envelope alone refuses `payload` (None: it may be real; validate it)."""
+        self.flooded = time.monotonic()
         try:
-            _, body = ip.codec.open_envelope(payload, TYPES[kind])
+            _, body = ip.codec.peek(payload, TYPES[kind])
         except ip.DecodeError as error:
             return error.reason
         except Exception:
@@ -488,11 +494,13 @@ class TeamStream:
         return last if queued is None else max(last, queued)
 
     def gone(self, j: int, now: float | None = None) -> str | None:
-        """"dead" (token gone), "hung" (no odometry for HANG_S) or None."""
+        """"dead" (token gone), "hung" (no odometry for HANG_S, and no flood on our side
+        in that time: a flood may delay this, never fake it) or None."""
         if self._died(j):
             return "dead"
         now = time.monotonic() if now is None else now
-        return "hung" if now - self.heard(j) > HANG_S else None
+        quiet = now - max(self.heard(j), self.flooded)
+        return "hung" if quiet > HANG_S else None
 
     def mark_gone(self, now: float | None = None) -> list[tuple[int, str]]:
         """Mark unfinished peers dead or hung for good (the monitor's record); returns

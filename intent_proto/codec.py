@@ -196,13 +196,12 @@ def _arrays(value: Any, depth: int = 0) -> Any:
     return value
 
 
-def open_envelope(
+def peek(
     payload: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None
 ) -> tuple[type[Message], dict]:
-    """The first half of ``decode``: the message class and the raw body (arrays rebuilt,
-    nothing validated yet), so that a receiver can refuse on a cheap field (the episode,
-    the sender, the sequence number) before it pays for validation. DecodeError as decode.
-    """
+    """The message class and the raw unpacked body, arrays still as maps: the cheapest look
+    at a payload's fields (a receiver under a flood refuses on the episode, the sender or
+    the sequence number from this). DecodeError as decode."""
     allowed = _expected(expect)
     data = _as_bytes(payload)
     cap = max(t.max_bytes for t in allowed)
@@ -215,7 +214,17 @@ def open_envelope(
         raise DecodeError("unexpected_type", f"got {cls.__name__}, expected {names}")
     if len(data) > cls.max_bytes:
         raise DecodeError("oversize", f"{cls.__name__} of {len(data)} bytes, cap {cls.max_bytes}")
-    return cls, _arrays(envelope["body"])
+    return cls, envelope["body"]
+
+
+def open_envelope(
+    payload: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None
+) -> tuple[type[Message], dict]:
+    """The first half of ``decode``: ``peek`` with the body's arrays rebuilt, nothing
+    validated yet, so that a receiver can refuse on a cheap field before it pays for
+    validation. DecodeError as decode."""
+    cls, body = peek(payload, expect)
+    return cls, _arrays(body)
 
 
 def validate(cls: type[Message], body: dict) -> Message:

@@ -226,3 +226,19 @@ def test_the_shared_stream_has_no_zenoh():
 
     code = "import sys, belief_service.stream; assert 'zenoh' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_a_flood_delays_the_hung_verdict_never_fakes_it(monkeypatch):
+    """While we screen a flood at the door, a peer's odometry waits behind it (or the
+    router drops it for us): silence then is no evidence, so nobody is hung for it."""
+    monkeypatch.setitem(st.QUEUE_LIMIT, "intent", 8)
+    s, c = make()
+    s.offer_control(start())
+    s.pump()
+    t = time.monotonic()
+    for _ in range(100):
+        s.offer(key(0, "intent"), intent(0, 1, episode="other"))
+    flooded = s.flooded
+    assert flooded >= t
+    assert s.gone(2, flooded + st.HANG_S - 0.1) is None  # odometry of 2 silent meanwhile
+    assert s.gone(2, flooded + st.HANG_S + 0.1) == "hung"
