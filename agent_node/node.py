@@ -1,7 +1,9 @@
 """One agent as a process on the bus (`python -m agent_node`).
 
-The node is thin: it decodes what arrives, keeps the agent's own belief and its peers'
-latest intents, and calls the same engine functions as the in-process simulation
+The node is thin: its peers' streams (decoding off zenoh's threads, sequence numbers,
+control, dead and hung) are belief_service.stream's, shared with the monitor; it keeps the
+agent's own belief and its peers' latest intents, and calls the same engine functions as
+the in-process simulation
 (belief_service.episode: AgentState, execute_plan, is_done, new_belief) with any planner
 from make_planner. The truth stays in the world process: measurements are queries.
 

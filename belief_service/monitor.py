@@ -5,7 +5,9 @@
 It subscribes to every agent's measurement batches, keeps the team GP, publishes the
 team's covariance trace on `aid/<team>/score`, and when every agent is done, dead (token
 gone) or hung (no odometry for 3 s) writes RUN_DIR/record.jsonl in the DESIGN.md record
-format, plus `dead_agents` and `hung_agents`, and exits.
+format, plus `dead_agents`, `hung_agents`, `complete` and `outcome` (why it is not
+complete: every agent must spend its budget or stop as the engine stops it), and exits.
+The agents' streams are belief_service.stream's, shared with the agent node.
 
 Batches enter the GP in the global event order (decision distance, agent id), as in
 run_episode: a batch is applied only once no unfinished agent can still send one with a

@@ -15,7 +15,6 @@ from typing import Any
 from .codec import DecodeError, decode
 from .messages import Message
 
-
 # Counters saturate here, so that a Stats reply always encodes (msgpack's ints end at 2**64).
 COUNT_MAX = 2**63 - 1
 

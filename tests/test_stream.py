@@ -204,7 +204,7 @@ def test_hung_is_judged_on_arrivals_not_on_the_backlog():
 def test_early_messages_are_bounded(monkeypatch):
     monkeypatch.setattr(st, "EARLY_LIMIT", 5)
     s, c = make()
-    for i in range(8):
+    for _ in range(8):
         s.offer(key(0, "odom"), odom(0, distance=0.0))
         s.pump()
     assert len(s.early) == 5 and c.get("dropped.early") == 3
