@@ -59,6 +59,9 @@ QUEUE_BYTES = 4 << 20
 TOTAL_BYTES = 64 << 20
 MAX_QUEUES = 256  # before the team size is known, senders are not bounded otherwise
 TAKE = 16  # per queue per round of the worker
+# This many refusals within a second is a flood (a healthy team causes none): while one
+# lasts and for HANG_S after, a peer's silence is no evidence that it hung (see gone).
+FLOOD_REFUSALS = 100
 
 KINDS = ("measurements", "intent", "odom")
 TYPES: dict[str, type[ip.Message]] = {"control": ip.Control, "measurements": ip.MeasurementBatch,
@@ -245,6 +248,7 @@ class TeamStream:
         # we are busy with a flood a peer's odometry waits behind it, or the router drops
         # it for us. Silence then says nothing about the peer: no one is hung for it.
         self.flooded = -math.inf
+        self._window, self._in_window = -math.inf, 0
 
     # --- zenoh's threads: queue only ---------------------------------------------------------
 
@@ -256,10 +260,10 @@ class TeamStream:
             try:
                 _, sender, kind = ip.keys.parse_agent_key(key)
             except ValueError:
-                self.counters.reject("bad_key")
+                self._refused("bad_key")
                 return
             if kind not in KINDS:
-                self.counters.reject("bad_key")
+                self._refused("bad_key")
                 return
             parsed = (sender, kind)
             if len(self._keys) < MAX_QUEUES:
@@ -269,7 +273,7 @@ class TeamStream:
             return  # our own publication echoed back by the wildcard
         control = self.control
         if control is not None and sender >= control.agents:
-            self.counters.reject("unknown_agent")
+            self._refused("unknown_agent")
             return
         self._queue((kind, sender), payload, arrived)
 
@@ -280,13 +284,13 @@ class TeamStream:
     def _queue(self, queue, payload, arrived) -> None:
         size = _size(payload)
         if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
-            self.counters.reject("oversize")
+            self._refused("oversize")
             return
         kind, sender = queue
         if self.inbox.length(queue) >= QUEUE_LIMIT[kind] // PRESSURE:
             reason = self._refusal(kind, sender, payload)
             if reason is not None:
-                self._count_refusal(reason)
+                self._refused(reason)
                 return
         self.inbox.put(queue, payload, size, time.monotonic() if arrived is None else arrived)
 
@@ -302,11 +306,19 @@ class TeamStream:
         return self.gate.screen(body) if kind == "control" else \
             self._screen_body(kind, sender, body)
 
-    def _count_refusal(self, reason: str) -> None:
+    def _refused(self, reason: str) -> None:
+        """Count one refusal (rejected.<reason>, or an ignored.* as itself) and note a
+        flood. Called on zenoh's threads and the worker: the window is approximate."""
         if reason.startswith("ignored."):
             self.counters.count(reason)
         else:
             self.counters.reject(reason)
+        now = time.monotonic()
+        if now - self._window > 1.0:
+            self._window, self._in_window = now, 0
+        self._in_window += 1
+        if self._in_window >= FLOOD_REFUSALS:
+            self.flooded = now
 
     # --- the worker --------------------------------------------------------------------------
 
@@ -356,18 +368,18 @@ class TeamStream:
             else:
                 reason = self._screen_body(kind, sender, body)
             if reason is not None:
-                self._count_refusal(reason)
+                self._refused(reason)
                 return None
             msg = ip.codec.validate(cls, body)
         except ip.DecodeError as error:
-            self.counters.reject(error.reason)
+            self._refused(error.reason)
             return None
         except Exception:  # anything else at all is still a rejection, not a dead worker
-            self.counters.reject("invalid")
+            self._refused("invalid")
             return None
         self.counters.ok(cls.__name__)
         if kind != "control" and msg.agent != sender:
-            self.counters.reject("wrong_agent")
+            self._refused("wrong_agent")
             return None
         return msg
 
@@ -415,7 +427,7 @@ class TeamStream:
             try:
                 scenario = Scenario(**msg.scenario)
             except ValueError as e:
-                self.counters.reject("bad_scenario")
+                self._refused("bad_scenario")
                 log.error("cannot start episode %s: %s", msg.episode, e)
                 return
             self.gate.latch(msg)
@@ -431,11 +443,11 @@ class TeamStream:
 
     def _take(self, kind: str, sender: int, arrived: float, msg) -> None:
         if msg.episode != self.control.episode:
-            self.counters.count("ignored.other_episode")
+            self._refused("ignored.other_episode")
             return
         peer = self.peers.get(sender)
         if peer is None:
-            self.counters.reject("unknown_agent")
+            self._refused("unknown_agent")
             return
         if kind == "odom":
             peer.odom_distance, peer.odom_done = msg.distance, msg.done
@@ -456,7 +468,7 @@ class TeamStream:
                   "beyond_budget" if msg.distance > budget + EPS else
                   "distance_backwards" if msg.distance < peer.distance - EPS else None)
         if reason is not None:
-            self.counters.reject(reason)
+            self._refused(reason)
             return
         if msg.seq > peer.batches:  # lost batches: counted, never silent
             self.counters.count("gaps", msg.seq - peer.batches)
@@ -473,10 +485,10 @@ class TeamStream:
             self.counters.count("duplicates")
             return
         if msg.seq > self._seq_limit(peer, "intent"):
-            self.counters.reject("seq_ahead")
+            self._refused("seq_ahead")
             return
         if msg.distance > self.scenario.budget + EPS:
-            self.counters.reject("beyond_budget")
+            self._refused("beyond_budget")
             return
         if msg.seq > peer.intent_seq + 1:
             self.counters.count("gaps", msg.seq - peer.intent_seq - 1)

@@ -242,3 +242,18 @@ def test_a_flood_delays_the_hung_verdict_never_fakes_it(monkeypatch):
     assert flooded >= t
     assert s.gone(2, flooded + st.HANG_S - 0.1) is None  # odometry of 2 silent meanwhile
     assert s.gone(2, flooded + st.HANG_S + 0.1) == "hung"
+
+
+def test_many_refusals_are_a_flood_too():
+    """Junk that is refused fast never backs a queue up, but it still crowds the link:
+    FLOOD_REFUSALS of it within a second count as a flood; a few do not."""
+    s, c = make()
+    s.offer_control(start())
+    s.pump()
+    for _ in range(st.FLOOD_REFUSALS - 1):
+        s.offer(key(0, "measurements"), b"\xc1")
+    s.pump()
+    assert s.flooded == -float("inf") and c.get("rejected.not_msgpack") == st.FLOOD_REFUSALS - 1
+    s.offer(key(0, "measurements"), b"\xc1")
+    s.pump()
+    assert s.gone(2, s.flooded + st.HANG_S - 0.1) is None
