@@ -244,9 +244,9 @@ class TeamStream:
         self._keys: dict[str, tuple[int, str]] = {}
         self._closed = threading.Event()
         self._worker: threading.Thread | None = None
-        # When we last screened at the door (a flood): zenoh delivers in order, so while
-        # we are busy with a flood a peer's odometry waits behind it, or the router drops
-        # it for us. Silence then says nothing about the peer: no one is hung for it.
+        # When we last saw a flood (screened at the door, or FLOOD_REFUSALS refusals in a
+        # second): zenoh delivers in order, so meanwhile a peer's odometry waits behind the
+        # flood, or the router drops it for us. Silence then says nothing about the peer.
         self.flooded = -math.inf
         self._window, self._in_window = -math.inf, 0
 
