@@ -77,6 +77,7 @@ class AgentNode:
         # Built before the token is declared, so a slow load (torch, a checkpoint) is paid
         # before the episode starts; a control message naming another spec rebuilds it.
         self.planner = make_planner(planner)
+        warm_up(self.planner)
 
         # Every peer's stream: decoded and applied on its own worker, never on zenoh's threads.
         self.stream = TeamStream(self.counters, self.cv, me=agent_id, episode=episode,
@@ -324,6 +325,7 @@ class AgentNode:
         spec = ctl.planners.get(self.id, self.spec)
         if spec != self.spec:
             self.planner, self.spec = make_planner(spec), spec
+            warm_up(self.planner)
         if not self._async() and self.odom_sub is not None:
             self.odom_sub.undeclare()
             self.odom_sub = None
@@ -412,6 +414,13 @@ class AgentNode:
             e.undeclare()
         for p in self.pub.values():
             p.undeclare()
+
+
+def warm_up(planner) -> None:
+    """Pay a planner's one-off costs (e.g. tracing the diffusion U-Net, seconds on a loaded
+    machine) before the episode: in the sequential order every follower would wait on it."""
+    if hasattr(planner, "warm_up"):
+        planner.warm_up()
 
 
 def main(argv=None) -> int:

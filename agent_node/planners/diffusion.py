@@ -115,6 +115,12 @@ class DiffusionPlanner:
                 cache[self.candidates] = unet
         return cache[self.candidates]
 
+    def warm_up(self) -> None:
+        """Trace the denoisers for this candidate count now, not at the first decision."""
+        self._fast(self.policy.denoiser)
+        if self.policy.ft_denoiser is not None:
+            self._fast(self.policy.ft_denoiser)
+
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.scenario = scenario
         self.roadmap = None
