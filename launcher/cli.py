@@ -129,6 +129,11 @@ def train_bc_cmd(
     threads: int = typer.Option(2, min=1, help="torch threads"),
     resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),
     max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+    planning: Optional[str] = typer.Option(
+        None, help="the checkpoint's planning settings, e.g. candidates=16,virtual=mean "
+        "(used by its evaluations too) [default: none, the paper's 5 and value 0]"),
+    init: Optional[Path] = typer.Option(None, help="start from this checkpoint's weights "
+                                        "(same preset)"),
 ):
     """Behaviour cloning on expert demonstrations; keeps the best validation checkpoint."""
     import torch
@@ -144,10 +149,17 @@ def train_bc_cmd(
         raise bad("--data", f"{data} holds no expert data (run `aid collect` first)")
     seed_list = seeds_option(eval_seeds, "--eval-seeds")
     warn_seed_range(seed_list, range(100, 200), "validation")
+    plan_cfg = planning_option(planning, "--planning")
+    if init is not None:
+        planner_list(f"diffusion:{init}", "--init")  # loadable, or say why not
+        from agent_node.policy.checkpoint import load_checkpoint
+
+        if load_checkpoint(init).config != PRESETS[preset]():
+            raise bad("--init", f"{init} is not a checkpoint of preset {preset!r}")
     torch.set_num_threads(threads)
     cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
                    eval_every=eval_every, eval_seeds=seed_list, device=device,
-                   max_minutes=max_minutes)
+                   max_minutes=max_minutes, planning=plan_cfg, init=init)
     cols = [TextColumn("bc"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
             TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]
     with Progress(*cols, disable=not sys.stdout.isatty()) as prog:
@@ -272,6 +284,18 @@ def train_dppo_cmd(
              else f"not evaluated -> {out}/last")
     typer.echo(f"dppo: {summary['iterations']} iterations in {summary['wall_time_s']:.0f} s; "
                f"{where}; curves {summary['curves']}")
+
+
+def planning_option(text: Optional[str], param: str):
+    """--planning KEY=VALUE,... -> PlanningConfig (None when not given)."""
+    if text is None:
+        return None
+    from agent_node.policy.planning import DEFAULT, PlanningError, parse_options
+
+    try:
+        return DEFAULT.with_options(parse_options(text))
+    except PlanningError as e:
+        raise bad(param, str(e)) from None
 
 
 def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:

@@ -79,9 +79,9 @@ def int_list(text: str, param: str, minimum: int = 1) -> list[int]:
 
 
 def planner_list(text: str, param: str = "--planners") -> list[str]:
-    from agent_node.planners import LEARNED, parse_spec
+    from agent_node.planners import LEARNED, parse_spec, split_options, split_specs
 
-    specs = [s.strip() for s in text.split(",") if s.strip()]
+    specs = split_specs(text)
     if not specs:
         raise bad(param, "empty planner list")
     for s in specs:
@@ -90,16 +90,21 @@ def planner_list(text: str, param: str = "--planners") -> list[str]:
         except ValueError as e:
             raise bad(param, str(e)) from None
         if name in LEARNED:
-            check_checkpoint(name, ckpt, param)
+            check_checkpoint(name, ckpt, param, split_options(s)[1])
     return specs
 
 
-def check_checkpoint(name: str, ckpt: str | None, param: str) -> None:
-    """Refuse a learned planner whose checkpoint cannot be loaded, saying why."""
+def check_checkpoint(name: str, ckpt: str | None, param: str,
+                     options: dict[str, str] | None = None) -> None:
+    """Refuse a learned planner whose checkpoint cannot be loaded, or whose planning
+    options do not fit it, saying why."""
     from agent_node.planners.diffusion import resolve_checkpoint
     from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
+    from agent_node.policy.planning import PlanningError
 
     try:
-        load_checkpoint(resolve_checkpoint(name, ckpt))
-    except CheckpointError as e:
+        policy = load_checkpoint(resolve_checkpoint(name, ckpt))
+        policy.planning.with_options(options or {}).check_policy(
+            policy.config.horizon, policy.config.denoise_steps)
+    except (CheckpointError, PlanningError) as e:
         raise bad(param, str(e)) from None

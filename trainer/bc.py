@@ -23,6 +23,7 @@ from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.config import PolicyConfig
 from agent_node.policy.ddpm import DDPM
 from agent_node.policy.encoder import EncoderInput, ObservationEncoder
+from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
 from trainer.expert_data import ExpertData
 
@@ -47,6 +48,9 @@ class BCConfig:
     seed: int = 0
     device: str = "cpu"
     max_minutes: float | None = None
+    # How the checkpoint plans (its evaluations too); None: no block, the paper's setting.
+    planning: PlanningConfig | None = None
+    init: Path | None = None  # start from this checkpoint's encoder and denoiser
 
 
 def lr_at(step: int, cfg: BCConfig) -> float:
@@ -83,7 +87,7 @@ def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:
     from belief_service.episode import run_episode
     from belief_service.scenario import Scenario
 
-    policy = load_checkpoint(ckpt_dir)
+    policy = load_checkpoint(ckpt_dir)  # with the planning block it was saved with
     sc = Scenario(agents=agents)
     traces, times = [], []
     for s in seeds:
@@ -113,6 +117,12 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
 
     encoder = ObservationEncoder(policy_cfg).to(cfg.device)
     denoiser = ConditionalUnet1D.from_config(policy_cfg).to(cfg.device)
+    if cfg.init is not None:  # a warm start: the features of another expert's clone
+        start = load_checkpoint(cfg.init)
+        if start.config != policy_cfg:
+            raise ValueError(f"--init {cfg.init} is not of preset {cfg.preset!r}")
+        encoder.load_state_dict(start.encoder.state_dict())
+        denoiser.load_state_dict(start.denoiser.state_dict())
     ddpm = DDPM.from_config(policy_cfg, cfg.device)
     params = list(encoder.parameters()) + list(denoiser.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -138,7 +148,9 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
         writer.writerow(["step", "wall_s", "lr", "loss", "val_loss", "eval_trace", "best"])
     deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else None
     summary = {"samples": len(data), "episodes": n_ep, "expert": data.config.get("expert"),
-               "preset": cfg.preset, "config": cfg.__dict__ | {"eval_seeds": cfg.eval_seeds}}
+               "preset": cfg.preset,
+               "config": cfg.__dict__ | {"eval_seeds": cfg.eval_seeds, "init": cfg.init and str(
+                   cfg.init), "planning": cfg.planning and cfg.planning.to_dict()}}
     losses: list[float] = []
     try:
         while step < cfg.steps:
@@ -201,13 +213,14 @@ def _checkpoint(out, step, started, best, losses, cfg, policy_cfg, summary, ema_
     training = {**summary, "steps": step, "wall_time_s": time.time() - started,
                 "train_loss": float(np.mean(losses)) if losses else None, "val_loss": vl}
     save_checkpoint(out / "last", encoder=ema_enc, denoiser=ema_den, config=policy_cfg,
-                    training=training)
+                    training=training, planning=cfg.planning)
     ev = evaluate(out / "last", cfg.eval_seeds, cfg.eval_agents) if cfg.eval_seeds else None
     score = ev["trace_mean"] if ev else vl
     if score < best:
         best = score
         save_checkpoint(out / "best", encoder=ema_enc, denoiser=ema_den, config=policy_cfg,
-                        training=training, evaluation={"validation": ev} if ev else {})
+                        training=training, evaluation={"validation": ev} if ev else {},
+                        planning=cfg.planning)
     writer.writerow([step, round(time.time() - started, 1), lr_at(step, cfg),
                      training["train_loss"], vl, ev["trace_mean"] if ev else "", best])
     log.flush()

@@ -326,7 +326,8 @@ class Trainer:
         b = self.base
         return LoadedPolicy(config=b.config, encoder=b.encoder, denoiser=b.denoiser,
                             ft_denoiser=self.ft_denoiser, ft_encoder=self.ft_encoder,
-                            critic=self.critic, version=f"dppo-v{self.iteration}", meta={})
+                            critic=self.critic, version=f"dppo-v{self.iteration}", meta={},
+                            planning=b.planning)
 
     def weights(self) -> dict[str, np.ndarray]:
         mods = {"ft_denoiser": self.ft_denoiser, "critic": self.critic,
@@ -515,7 +516,9 @@ class Trainer:
         kw = {"encoder": self.base.encoder, "denoiser": self.base.denoiser,
               "config": self.base.config, "ft_denoiser": self.ft_denoiser,
               "ft_encoder": self.ft_encoder, "critic": self.critic,
-              "training": self.summary()}
+              "training": self.summary(),
+              # the base's planning settings (the environment it was fine-tuned in), if any
+              "planning": self.base.planning if "planning" in self.base.meta else None}
         evaluation = {}
         if row is not None and "eval_trace" in row:
             evaluation = {"validation": {"seeds": self.cfg.eval_seeds, "agents":

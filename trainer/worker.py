@@ -119,7 +119,8 @@ class Worker:
             ft_enc.load_state_dict(groups["ft_encoder"])
         return LoadedPolicy(config=b.config, encoder=b.encoder, denoiser=b.denoiser,
                             ft_denoiser=ft.eval(), ft_encoder=ft_enc and ft_enc.eval(),
-                            version=f"dppo-v{msg.version}", meta={})
+                            version=f"dppo-v{msg.version}", meta={},
+                            planning=b.planning)  # the scoring is part of the environment
 
     def resend(self) -> None:
         now = time.monotonic()

@@ -1,23 +1,67 @@
-"""Planner registry: a spec on the CLI is NAME[:CHECKPOINT_DIR] (DESIGN.md)."""
+"""Planner registry: a spec on the CLI is NAME[:CHECKPOINT_DIR][@KEY=VALUE,...] (DESIGN.md;
+the options override a learned planner's planning settings, agent_node/policy/planning.py).
+"""
 
 from __future__ import annotations
+
+import re
 
 from agent_node.planners.base import Observation, Plan, Planner
 
 BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random")
-LEARNED = ("diffusion", "diffusion-ft")
+LEARNED = ("diffusion", "diffusion-ft", "aid")
 NAMES = BUILTIN + LEARNED
+_OPTION = re.compile(r"^[a-z_]+=")  # a list item that continues the previous spec's options
+
+
+def split_options(spec: str) -> tuple[str, dict[str, str]]:
+    """'aid:DIR@candidates=16,virtual=mean' -> ('aid:DIR', {...}); checked, not applied."""
+    from agent_node.policy.planning import PlanningError, parse_options
+
+    base, sep, text = spec.strip().rpartition("@")
+    if not sep:
+        return spec.strip(), {}
+    try:
+        options = parse_options(text)
+    except PlanningError as e:
+        raise ValueError(f"planner spec {spec!r}: {e}") from None
+    return base, options
 
 
 def parse_spec(spec: str) -> tuple[str, str | None]:
-    name, sep, ckpt = spec.strip().partition(":")
+    base, options = split_options(spec)
+    name, sep, ckpt = base.partition(":")
     if name not in NAMES:
         raise ValueError(f"unknown planner {name!r} (choose from {', '.join(NAMES)})")
     if sep and not ckpt:
         raise ValueError(f"planner spec {spec!r} has an empty checkpoint path")
     if ckpt and name not in LEARNED:
         raise ValueError(f"planner {name!r} takes no checkpoint (got {spec!r})")
+    if options:
+        if name not in LEARNED:
+            raise ValueError(f"planner {name!r} takes no planning options (got {spec!r})")
+        from agent_node.policy.planning import DEFAULT, PlanningError
+
+        try:  # the field names and values; the checkpoint-dependent checks come at load
+            DEFAULT.with_options(options)
+        except PlanningError as e:
+            raise ValueError(f"planner spec {spec!r}: {e}") from None
     return name, (ckpt or None)
+
+
+def split_specs(text: str) -> list[str]:
+    """A comma-separated list of specs, where 'a@candidates=16,virtual=mean,greedy' keeps
+    'virtual=mean' with its spec: an item starting KEY= continues the one before (planner
+    names never contain '=')."""
+    specs: list[str] = []
+    for item in (s.strip() for s in text.split(",")):
+        if not item:
+            continue
+        if _OPTION.match(item) and specs and "@" in specs[-1]:
+            specs[-1] += "," + item
+        else:
+            specs.append(item)
+    return specs
 
 
 def make_planner(spec: str) -> Planner:
@@ -38,7 +82,8 @@ def make_planner(spec: str) -> Planner:
         return RandomPlanner()
     from agent_node.planners.diffusion import DiffusionPlanner
 
-    return DiffusionPlanner.from_spec(name, ckpt)
+    return DiffusionPlanner.from_spec(name, ckpt, options=split_options(spec)[1])
 
 
-__all__ = ["NAMES", "Observation", "Plan", "Planner", "make_planner", "parse_spec"]
+__all__ = ["NAMES", "Observation", "Plan", "Planner", "make_planner", "parse_spec",
+           "split_options", "split_specs"]

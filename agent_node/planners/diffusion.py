@@ -1,11 +1,13 @@
 """AID's planner: a diffusion policy that samples whole 8-waypoint paths in one shot.
 
-Per decision: build the two-frame observation, encode it once, denoise 5 candidate delta
+Per decision: build the two-frame observation, encode it once, denoise C candidate delta
 sequences (20 DDPM steps), turn them into waypoints clipped to the map and to the remaining
 budget, score each by the predicted covariance trace after measuring at its waypoints (on
 top of the peers' not-yet-executed plans, as the expert it clones does; the reference code
-leaves the peers out here), execute the best one's first T_a = 2 waypoints, and publish an
-intent fitted to all 5 x 8 sampled waypoints.
+leaves the peers out here), execute the best one's first T_a waypoints, and publish an
+intent fitted to all C x 8 sampled waypoints. C, T_a and the virtual values of the scoring
+are the checkpoint's planning settings (agent_node/policy/planning.py; without the block
+the paper's: C = 5, T_a = 2, value 0), overridable per spec.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from belief_service.scenario import Scenario
 # torch warns about Intel-GPU TF32 whenever the oneDNN flag is toggled; it does not apply.
 warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
-BUNDLED = {"diffusion": "diffusion", "diffusion-ft": "diffusion-ft"}
+BUNDLED = {"diffusion": "diffusion", "diffusion-ft": "diffusion-ft", "aid": "aid"}
 
 
 def checkpoint_root() -> Path:
@@ -70,17 +72,42 @@ def cut_to_budget(start: np.ndarray, way: np.ndarray, budget: float) -> np.ndarr
 class DiffusionPlanner:
     needs_roadmap = True
 
-    def __init__(self, policy: LoadedPolicy, name: str = "diffusion", candidates: int = 5,
-                 execute_waypoints: int = 2, virtual: VirtualValue = "zero",
-                 score_with_peers: bool = True):
-        self.policy, self.name = policy, name
-        self.candidates, self.execute_waypoints = candidates, execute_waypoints
-        self.virtual, self.score_with_peers = virtual, score_with_peers
+    def __init__(self, policy: LoadedPolicy, name: str = "diffusion",
+                 candidates: int | None = None, execute_waypoints: int | None = None,
+                 virtual: VirtualValue | None = None, score_with_peers: bool = True,
+                 options: dict[str, str] | None = None):
+        """Plans with the checkpoint's planning settings; `options` (a spec's, as strings)
+        and the keyword arguments given override them, and keep doing so after a swap."""
+        self.name, self.score_with_peers = name, score_with_peers
+        self.overrides = dict(options or {})
+        self.overrides.update({k: str(v) for k, v in (
+            ("candidates", candidates), ("execute_waypoints", execute_waypoints),
+            ("virtual", virtual)) if v is not None})
         self.device = next(policy.denoiser.parameters()).device
+        self._take(policy)
+
+    def _take(self, policy: LoadedPolicy) -> None:
+        planning = policy.planning.with_options(self.overrides)
+        planning.check_policy(policy.config.horizon, policy.config.denoise_steps)
+        self.policy, self.planning = policy, planning
+
+    @property
+    def candidates(self) -> int:
+        return self.planning.candidates
+
+    @property
+    def execute_waypoints(self) -> int:
+        return self.planning.execute_waypoints
+
+    @property
+    def virtual(self) -> VirtualValue:
+        return self.planning.virtual  # type: ignore[return-value]
 
     @classmethod
-    def from_spec(cls, name: str, ckpt: str | None, device: str = "cpu") -> DiffusionPlanner:
-        return cls(shared_policy(resolve_checkpoint(name, ckpt), device), name)
+    def from_spec(cls, name: str, ckpt: str | None, device: str = "cpu",
+                  options: dict[str, str] | None = None) -> DiffusionPlanner:
+        return cls(shared_policy(resolve_checkpoint(name, ckpt), device), name,
+                   options=options)
 
     @property
     def version(self) -> str:
@@ -88,8 +115,9 @@ class DiffusionPlanner:
 
     def swap(self, policy: LoadedPolicy) -> None:
         """Take a new (already validated) checkpoint from the next decision on. The kept
-        frame-(t-1) embedding belongs to the old encoder, so it is dropped."""
-        self.policy = policy
+        frame-(t-1) embedding belongs to the old encoder, so it is dropped. The planning
+        settings come with the checkpoint (the spec's overrides still apply)."""
+        self._take(policy)
         self.previous = {}
         self.roadmap = None  # the attention mask depends on the new config: rebuild
 

@@ -9,6 +9,8 @@ config.json (schema_version 1):
     has_ft_denoiser, has_ft_encoder, has_critic   which tensor groups are present
     training, evaluation   free-form summaries (JSON objects)
     weights_sha256   sha256 of model.safetensors; its first 12 hex digits are the version
+    planning         optional: how this checkpoint plans (planning.PlanningConfig); absent
+                     means the paper's setting (5 candidates, value-0 virtual measurements)
 
 Tensor names carry the module they belong to: `encoder.`, `denoiser.`, and when present
 `ft_denoiser.` (the DPPO-fine-tuned copy, kept apart from the frozen `denoiser.`),
@@ -36,6 +38,8 @@ from .config import PolicyConfig
 from .critic import Critic
 from .ddpm import DDPM
 from .encoder import EncoderInput, ObservationEncoder
+from .planning import DEFAULT as DEFAULT_PLANNING
+from .planning import PlanningConfig, PlanningError, from_meta
 from .unet import ConditionalUnet1D
 
 SCHEMA_VERSION = 1
@@ -64,6 +68,7 @@ class LoadedPolicy:
     ft_encoder: ObservationEncoder | None = None
     critic: Critic | None = None
     path: Path | None = None
+    planning: PlanningConfig = DEFAULT_PLANNING
     ddpm: DDPM = field(init=False)
 
     def __post_init__(self) -> None:
@@ -124,6 +129,7 @@ def save_checkpoint(
     critic: Critic | None = None,
     training: dict[str, Any] | None = None,
     evaluation: dict[str, Any] | None = None,
+    planning: PlanningConfig | None = None,
 ) -> str:
     """Write the checkpoint directory (created if needed); returns the version string."""
     directory = Path(directory)
@@ -151,6 +157,9 @@ def save_checkpoint(
         "evaluation": dict(evaluation or {}),
         "weights_sha256": sha,
     }
+    if planning is not None:  # no block: the paper's setting, as before the block existed
+        planning.check_policy(config.horizon, config.denoise_steps)
+        meta["planning"] = planning.to_dict()
     text = json.dumps(meta, indent=2, sort_keys=True) + "\n"
     _atomic_write(directory / CONFIG_FILE, lambda p: Path(p).write_text(text))
     return sha[:VERSION_CHARS]
@@ -272,6 +281,11 @@ def load_checkpoint(
             f"{meta['weights_sha256']}, the file hashes to {sha} (weights changed or corrupt)"
         )
     try:
+        planning = from_meta(meta)
+        planning.check_policy(cfg.horizon, cfg.denoise_steps)
+    except PlanningError as e:
+        raise CheckpointError(f"bad planning settings in {directory / CONFIG_FILE}: {e}") from e
+    try:
         found = load_file(directory / WEIGHTS_FILE, device="cpu")
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"cannot read {directory / WEIGHTS_FILE}: {e}") from e
@@ -294,4 +308,5 @@ def load_checkpoint(
         version=sha[:VERSION_CHARS],
         meta=meta,
         path=directory,
+        planning=planning,
     )

@@ -1,0 +1,111 @@
+"""How a checkpoint plans: the `planning` block of its config.json.
+
+The diffusion planner samples `candidates` paths, scores each by the predicted covariance
+trace with virtual measurements of value `virtual` ("zero": the paper's code, "mean": the
+posterior mean), executes the best one's first `execute_waypoints` waypoints, and samples
+with `sampler` over `steps` denoising steps (only "ddpm" over all of the checkpoint's
+`denoise_steps` exists today; null means all of them).
+
+A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0),
+so `diffusion` and `diffusion-ft` keep their traces. A bench may override any field with a
+spec suffix, `NAME[:DIR]@key=value[,key=value...]` (keys are the field names), e.g.
+`diffusion-ft@candidates=16,virtual=mean`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+VIRTUAL_MODES = ("zero", "mean")
+SAMPLERS = ("ddpm",)
+
+
+class PlanningError(ValueError):
+    """Invalid planning settings; str(error) names the field and why."""
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    candidates: int = 5
+    virtual: str = "zero"
+    execute_waypoints: int = 2
+    sampler: str = "ddpm"
+    steps: int | None = None  # denoising steps; None: all of the checkpoint's
+
+    def __post_init__(self) -> None:
+        def positive_int(name: str, v: Any) -> None:
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise PlanningError(f"planning {name} must be an integer >= 1, got {v!r}")
+
+        positive_int("candidates", self.candidates)
+        positive_int("execute_waypoints", self.execute_waypoints)
+        if self.steps is not None:
+            positive_int("steps", self.steps)
+        if self.virtual not in VIRTUAL_MODES:
+            raise PlanningError(f"planning virtual must be one of {', '.join(VIRTUAL_MODES)}, "
+                                f"got {self.virtual!r}")
+        if self.sampler not in SAMPLERS:
+            raise PlanningError(f"planning sampler must be one of {', '.join(SAMPLERS)}, "
+                                f"got {self.sampler!r}")
+
+    def check_policy(self, horizon: int, denoise_steps: int) -> None:
+        """The settings that depend on the model: raise PlanningError if they do not fit."""
+        if self.execute_waypoints > horizon:
+            raise PlanningError(f"planning execute_waypoints={self.execute_waypoints} exceeds "
+                                f"the policy's horizon of {horizon} waypoints")
+        if self.sampler == "ddpm" and self.steps not in (None, denoise_steps):
+            raise PlanningError(f"planning steps={self.steps}: sampler 'ddpm' runs all "
+                                f"{denoise_steps} denoising steps of this checkpoint")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> PlanningConfig:
+        if not isinstance(d, dict):
+            raise PlanningError(f"planning must be a JSON object, got {type(d).__name__}")
+        unknown = sorted(set(d) - {f.name for f in fields(cls)})
+        if unknown:
+            raise PlanningError(f"planning has unknown keys {unknown}")
+        return cls(**d)
+
+    def with_options(self, options: dict[str, str]) -> PlanningConfig:
+        """These settings with spec options (strings, as typed) applied."""
+        changes: dict[str, Any] = {}
+        for key, text in options.items():
+            if key not in FIELD_TYPES:
+                raise PlanningError(f"unknown planning option {key!r} "
+                                    f"(choose from {', '.join(FIELD_TYPES)})")
+            if FIELD_TYPES[key] is int:
+                try:
+                    changes[key] = int(text)
+                except ValueError:
+                    raise PlanningError(f"planning option {key}={text!r} is not an "
+                                        "integer") from None
+            else:
+                changes[key] = text
+        return replace(self, **changes)
+
+
+DEFAULT = PlanningConfig()
+FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
+               "steps": int}
+
+
+def from_meta(meta: dict[str, Any]) -> PlanningConfig:
+    """A checkpoint's planning settings; DEFAULT (the paper's) when it has no block."""
+    return PlanningConfig.from_dict(meta["planning"]) if "planning" in meta else DEFAULT
+
+
+def parse_options(text: str) -> dict[str, str]:
+    """'candidates=16,virtual=mean' -> {'candidates': '16', 'virtual': 'mean'}."""
+    options: dict[str, str] = {}
+    for item in text.split(","):
+        key, sep, value = item.strip().partition("=")
+        if not sep or not key or not value:
+            raise PlanningError(f"planning option {item.strip()!r} is not KEY=VALUE")
+        if key in options:
+            raise PlanningError(f"planning option {key!r} given twice")
+        options[key] = value
+    return options

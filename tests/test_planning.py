@@ -1,0 +1,162 @@
+"""A checkpoint's planning settings: config.json round trip, refusal with the reason, spec
+overrides that change the decisions and nothing else, swaps that bring them, any planner as
+an expert."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from agent_node.planners import make_planner, parse_spec, split_options, split_specs
+from agent_node.planners.diffusion import DiffusionPlanner
+from agent_node.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from agent_node.policy.config import PolicyConfig
+from agent_node.policy.encoder import ObservationEncoder
+from agent_node.policy.planning import DEFAULT, PlanningConfig, PlanningError
+from agent_node.policy.unet import ConditionalUnet1D
+from belief_service.episode import run_episode
+from belief_service.scenario import Scenario
+
+SC = Scenario(agents=2, budget=0.5)
+
+
+def tiny(path, planning=None, seed=0):
+    torch.manual_seed(seed)
+    cfg = PolicyConfig.tiny()
+    save_checkpoint(path, encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg, planning=planning)
+    return path
+
+
+def episode(planners, seed=3):
+    return run_episode(SC, seed, planners, "p").record
+
+
+def test_planning_round_trips_through_config_json(tmp_path):
+    want = PlanningConfig(candidates=16, virtual="mean", execute_waypoints=3)
+    tiny(tmp_path / "ck", want)
+    meta = json.loads((tmp_path / "ck" / "config.json").read_text())
+    assert meta["planning"] == {"candidates": 16, "virtual": "mean", "execute_waypoints": 3,
+                                "sampler": "ddpm", "steps": None}
+    assert load_checkpoint(tmp_path / "ck").planning == want
+    # No block: the paper's setting, and no block is written for it.
+    tiny(tmp_path / "old")
+    assert "planning" not in json.loads((tmp_path / "old" / "config.json").read_text())
+    assert load_checkpoint(tmp_path / "old").planning == DEFAULT == PlanningConfig(
+        candidates=5, virtual="zero", execute_waypoints=2)
+
+
+@pytest.mark.parametrize(("block", "reason"), [
+    ({"candidates": 0}, "candidates must be an integer >= 1"),
+    ({"candidates": 2.5}, "candidates must be an integer >= 1"),
+    ({"virtual": "median"}, "virtual must be one of zero, mean"),
+    ({"sampler": "ddim"}, "sampler must be one of ddpm"),
+    ({"steps": 3}, "sampler 'ddpm' runs all 6 denoising steps"),
+    ({"execute_waypoints": 9}, "exceeds the policy's horizon of 8"),
+    ({"candidate": 5}, "unknown keys ['candidate']"),
+])
+def test_invalid_planning_is_refused_with_the_reason(tmp_path, block, reason):
+    tiny(tmp_path / "ck")
+    meta = json.loads((tmp_path / "ck" / "config.json").read_text())
+    meta["planning"] = {**DEFAULT.to_dict(), **block}
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="bad planning settings") as e:
+        load_checkpoint(tmp_path / "ck")
+    assert reason in str(e.value)
+
+
+def test_settings_that_do_not_fit_the_model_are_never_saved(tmp_path):
+    cfg = PolicyConfig.tiny()
+    with pytest.raises(PlanningError, match="steps=3"):
+        save_checkpoint(tmp_path / "w", encoder=ObservationEncoder(cfg),
+                        denoiser=ConditionalUnet1D.from_config(cfg), config=cfg,
+                        planning=PlanningConfig(steps=3))
+    with pytest.raises(PlanningError, match="candidates"):
+        PlanningConfig(candidates=0)
+
+
+def test_spec_grammar():
+    assert split_options("aid:/x/y@candidates=16,virtual=mean") == (
+        "aid:/x/y", {"candidates": "16", "virtual": "mean"})
+    assert parse_spec("diffusion-ft@candidates=16") == ("diffusion-ft", None)
+    assert split_specs("greedy,diffusion-ft@candidates=16,virtual=mean,aid,rigtree") == [
+        "greedy", "diffusion-ft@candidates=16,virtual=mean", "aid", "rigtree"]
+    for bad, why in [("greedy@candidates=3", "takes no planning options"),
+                     ("aid@cand=3", "unknown planning option 'cand'"),
+                     ("aid@candidates=many", "is not an integer"),
+                     ("aid@virtual=median", "virtual must be one of"),
+                     ("aid@candidates=0", "candidates must be an integer >= 1"),
+                     ("aid@candidates", "is not KEY=VALUE")]:
+        with pytest.raises(ValueError, match=why):
+            parse_spec(bad)
+
+
+def test_override_changes_the_decisions_and_nothing_else(tmp_path):
+    ck = tiny(tmp_path / "ck")
+    policy = load_checkpoint(ck)
+    plain = episode([DiffusionPlanner(policy) for _ in range(2)])
+    same = episode([make_planner(f"diffusion:{ck}@candidates=5,virtual=zero")
+                    for _ in range(2)])
+    assert same["paths"] == plain["paths"] and same["final_trace"] == plain["final_trace"]
+    planners = [make_planner(f"diffusion:{ck}@candidates=3,virtual=mean") for _ in range(2)]
+    assert planners[0].policy.version == policy.version  # the same weights
+    other = episode(planners)
+    assert other["paths"] != plain["paths"]
+    assert other["trace_curve"][0] == plain["trace_curve"][0]  # the same world and start
+    # The same settings stored in a checkpoint plan exactly as the override does.
+    ck3 = tiny(tmp_path / "ck3", PlanningConfig(candidates=3, virtual="mean"))
+    stored = episode([make_planner(f"diffusion:{ck3}") for _ in range(2)])
+    assert stored["paths"] == other["paths"]
+
+
+def test_swap_brings_the_planning_settings(tmp_path):
+    planner = make_planner(f"diffusion:{tiny(tmp_path / 'a')}")
+    assert (planner.candidates, planner.virtual) == (5, "zero")
+    planner.swap(load_checkpoint(tiny(tmp_path / "b", PlanningConfig(16, "mean"), seed=1)))
+    assert (planner.candidates, planner.virtual) == (16, "mean")
+    pinned = make_planner(f"diffusion:{tmp_path / 'a'}@candidates=7")
+    pinned.swap(load_checkpoint(tmp_path / "b"))
+    assert (pinned.candidates, pinned.virtual) == (7, "mean")  # the spec's override stays
+
+
+def aid(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "launcher.cli", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_bad_planning_option_is_one_line_naming_it(tmp_path):
+    r = aid("bench", "--planners", "greedy,diffusion-ft@candidates=0", "--seeds", "0")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "--planners" in lines[0] and "candidates" in lines[0]
+    r = aid("bench", "--planners", "diffusion-ft@steps=10", "--seeds", "0")
+    assert r.returncode == 2 and "steps=10" in r.stderr
+
+
+def test_collect_with_greedy_as_the_expert_feeds_bc(tmp_path):
+    data, out = tmp_path / "data", tmp_path / "bc"
+    r = aid("collect", "--expert", "greedy", "--seeds", "1000-1001", "--agents", "2",
+            "--budget", "0.6", "--workers", "1", "--out", str(data))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((data / "config.json").read_text())["expert"] == "greedy"
+    from trainer.expert_data import ExpertData
+
+    d = ExpertData.load(data)
+    assert len(d) == 2 * 2 * 3 and d.actions.shape[1:] == (8, 2)  # 0.6 / 0.2 per decision
+    # A greedy step is 0.2 long: two 0.1 deltas a decision.
+    assert np.allclose(np.linalg.norm(d.actions[0, :2], axis=1), 0.1, atol=1e-6)
+    r = aid("train", "bc", "--data", str(data), "--out", str(out), "--preset", "tiny",
+            "--steps", "2", "--batch", "4", "--eval-every", "2", "--eval-seeds", "100",
+            "--planning", "candidates=3,virtual=mean")
+    assert r.returncode == 0, r.stderr
+    cfg = json.loads((out / "best" / "config.json").read_text())
+    assert cfg["training"]["expert"] == "greedy" and cfg["training"]["samples"] == len(d)
+    assert cfg["planning"]["candidates"] == 3 and cfg["planning"]["virtual"] == "mean"
+    r = aid("train", "bc", "--data", str(data), "--out", str(out), "--preset", "tiny",
+            "--planning", "virtual=median")
+    assert r.returncode == 2 and "--planning" in r.stderr
