@@ -160,3 +160,15 @@ def test_collect_with_greedy_as_the_expert_feeds_bc(tmp_path):
     r = aid("train", "bc", "--data", str(data), "--out", str(out), "--preset", "tiny",
             "--planning", "virtual=median")
     assert r.returncode == 2 and "--planning" in r.stderr
+
+
+def test_dppo_rollouts_plan_in_the_checkpoints_scoring(tmp_path):
+    from trainer.dppo_core import DPPOConfig
+    from trainer.rollout import RolloutPlanner, collect_episode
+
+    policy = load_checkpoint(tiny(tmp_path / "ck", PlanningConfig(candidates=3, virtual="mean")))
+    planner = RolloutPlanner(policy, DPPOConfig())
+    assert (planner.candidates, planner.virtual) == (3, "mean")
+    pay = collect_episode(policy, SC, 5000, DPPOConfig())
+    default = collect_episode(load_checkpoint(tiny(tmp_path / "d")), SC, 5000, DPPOConfig())
+    assert pay["final_trace"] != default["final_trace"]
