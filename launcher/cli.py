@@ -123,6 +123,7 @@ def train_bc_cmd(
     batch: int = typer.Option(256, min=1, help="observations per step"),
     n_noise: int = typer.Option(4, min=1, help="noise draws per observation"),
     lr: float = typer.Option(3e-4, help="peak AdamW learning rate"),
+    warmup: int = typer.Option(500, min=0, help="linear warm-up steps before the cosine"),
     eval_every: int = typer.Option(1000, min=1, help="steps between evaluations"),
     eval_seeds: str = typer.Option("100-115", help="validation seeds (100-199)"),
     device: str = typer.Option("cpu", help="cpu or cuda"),
@@ -158,7 +159,7 @@ def train_bc_cmd(
             raise bad("--init", f"{init} is not a checkpoint of preset {preset!r}")
     torch.set_num_threads(threads)
     cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
-                   eval_every=eval_every, eval_seeds=seed_list, device=device,
+                   warmup=warmup, eval_every=eval_every, eval_seeds=seed_list, device=device,
                    max_minutes=max_minutes, planning=plan_cfg, init=init)
     cols = [TextColumn("bc"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
             TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]

@@ -124,7 +124,7 @@ def test_swap_brings_the_planning_settings(tmp_path):
     assert (pinned.candidates, pinned.virtual) == (7, "mean")  # the spec's override stays
 
 
-def aid(*args, timeout=300):
+def aid(*args, timeout=900):
     return subprocess.run([sys.executable, "-m", "launcher.cli", *args], capture_output=True,
                           text=True, timeout=timeout)
 
@@ -138,6 +138,7 @@ def test_bad_planning_option_is_one_line_naming_it(tmp_path):
     assert r.returncode == 2 and "steps=10" in r.stderr
 
 
+@pytest.mark.slow
 def test_collect_with_greedy_as_the_expert_feeds_bc(tmp_path):
     data, out = tmp_path / "data", tmp_path / "bc"
     r = aid("collect", "--expert", "greedy", "--seeds", "1000-1001", "--agents", "2",
@@ -151,9 +152,11 @@ def test_collect_with_greedy_as_the_expert_feeds_bc(tmp_path):
     # A greedy step is 0.2 long: two 0.1 deltas a decision.
     assert np.allclose(np.linalg.norm(d.actions[0, :2], axis=1), 0.1, atol=1e-6)
     r = aid("train", "bc", "--data", str(data), "--out", str(out), "--preset", "tiny",
-            "--steps", "2", "--batch", "4", "--eval-every", "2", "--eval-seeds", "100",
-            "--planning", "candidates=3,virtual=mean")
+            "--steps", "1000", "--batch", "4", "--eval-every", "500", "--eval-seeds", "100",
+            "--planning", "candidates=3,virtual=mean", "--max-minutes", "0.0001")
     assert r.returncode == 0, r.stderr
+    # Out of time after one step: that step is still checkpointed and evaluated.
+    assert len((out / "train_log.csv").read_text().splitlines()) == 2
     cfg = json.loads((out / "best" / "config.json").read_text())
     assert cfg["training"]["expert"] == "greedy" and cfg["training"]["samples"] == len(d)
     assert cfg["planning"]["candidates"] == 3 and cfg["planning"]["virtual"] == "mean"

@@ -154,8 +154,6 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
     losses: list[float] = []
     try:
         while step < cfg.steps:
-            if deadline is not None and time.time() > deadline:
-                break
             encoder.train()
             denoiser.train()
             idx = rng.choice(train_idx, size=cfg.batch)
@@ -176,7 +174,9 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
             losses.append(loss.item())
             if progress is not None:
                 progress(step, losses[-1])
-            if step % cfg.eval_every == 0 or step == cfg.steps:
+            # Out of time: checkpoint and evaluate what was trained, then stop.
+            out_of_time = deadline is not None and time.time() > deadline
+            if step % cfg.eval_every == 0 or step == cfg.steps or out_of_time:
                 best = _checkpoint(out, step, started, best, losses, cfg, policy_cfg, summary,
                                    ema_enc, ema_den, ddpm, batches, val_idx, writer, log)
                 losses = []
@@ -186,6 +186,8 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
                             "optimizer": opt.state_dict(), "step": step, "best": best,
                             "wall_s": time.time() - started},
                            state_file)
+            if out_of_time:
+                break
     finally:
         log.close()
     summary.update({"steps": step, "best_eval_trace": best,
