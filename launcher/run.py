@@ -33,7 +33,10 @@ from belief_service import bus
 from belief_service.scenario import Scenario
 
 ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto Control.order)
-STARTUP_S = 60.0  # every token must appear within this
+# Every token must appear within STARTUP_S plus STARTUP_PER_CHILD_S per spawned process:
+# 50 agents importing numpy, scipy and zenoh at once take over a minute on 2 cores.
+STARTUP_S = 60.0
+STARTUP_PER_CHILD_S = 2.0
 STOP_GRACE_S = 3.0  # children get this long to exit after the stop message
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
@@ -222,7 +225,8 @@ class Team:
 
     def wait_ready(self) -> None:
         # Agents started by hand on other machines may take longer than spawned ones.
-        timeout = STARTUP_S if self.cfg.spawn is None else self.cfg.timeout
+        timeout = (STARTUP_S + STARTUP_PER_CHILD_S * len(self.children)
+                   if self.cfg.spawn is None else self.cfg.timeout)
         missing = self.alive.wait_for(self.expected(), timeout, self.check_children)
         if missing:
             names = ", ".join(f"{r} {i}" for r, i in sorted(missing))
