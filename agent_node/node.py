@@ -215,7 +215,7 @@ class AgentNode:
         """
         now = time.monotonic()
         me = (distance, self.id)
-        ordered = self.control.lockstep or self.control.order == "sequential"
+        ordered = not self._async()
         out = []
         for j, p in self.peers.items():
             if self._gone(j, p, now):
