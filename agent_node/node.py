@@ -444,7 +444,7 @@ def main(argv=None) -> int:
         parser.error(str(e))
     stop = bus.stop_event(args.parent)
     try:
-        session = bus.open_client(args.connect)
+        session = bus.open_client(args.connect, args.credentials)
     except bus.BusError as e:
         log.error("%s", e)
         return 1

@@ -21,6 +21,7 @@ import time
 
 import zenoh
 
+from belief_service import auth
 from belief_service.stream import HANG_S  # noqa: F401  (one value for every process)
 from intent_proto import keys
 
@@ -57,18 +58,37 @@ def config(mode: str, listen: list[str] | None = None,
     return c
 
 
-def open_client(connect: str) -> zenoh.Session:
-    """A client session of the router at `connect` (e.g. tcp/127.0.0.1:7447)."""
+def open_client(connect: str, credentials=None) -> zenoh.Session:
+    """A client session of the router at `connect` (e.g. tcp/127.0.0.1:7447), as the
+    user of the credential file `credentials` (None: no identity, an --insecure bus)."""
+    c = config("client", connect=[connect])
+    if credentials is not None:
+        try:
+            auth.apply_client(c, auth.load_credential(credentials))
+        except auth.AuthError as e:
+            raise BusError(str(e)) from None
     try:
-        return zenoh.open(config("client", connect=[connect]))
+        return zenoh.open(c)
     except zenoh.ZError as e:
-        raise BusError(f"cannot connect to a zenoh router at {connect}: {first_line(e)}") from None
+        why = first_line(e)
+        if credentials is not None:  # a refused login looks the same as no router
+            why += f" (no router there, or it refused the credential {credentials})"
+        raise BusError(f"cannot connect to a zenoh router at {connect}: {why}") from None
 
 
-def open_router(port: int, host: str = "127.0.0.1") -> zenoh.Session:
-    """A router session listening on tcp/host:port; BusError if the port is busy."""
+def open_router(port: int, host: str = "127.0.0.1", security=None,
+                listen: list[str] = (), connect: list[str] = ()) -> zenoh.Session:
+    """A router session listening on tcp/host:port (and `listen`), joined to the routers
+    at `connect`; with `security` (a directory of belief_service.auth) it authenticates
+    every client and enforces the run's policy. BusError if a port is busy."""
+    c = config("router", listen=[endpoint(port, host), *listen], connect=list(connect))
+    if security is not None:
+        try:
+            auth.apply_router(c, security)
+        except auth.AuthError as e:
+            raise BusError(str(e)) from None
     try:
-        return zenoh.open(config("router", listen=[endpoint(port, host)]))
+        return zenoh.open(c)
     except zenoh.ZError as e:
         raise BusError(first_line(e)) from None
 
@@ -183,6 +203,9 @@ def common_args(parser) -> None:
     parser.add_argument("--team", default="aid", help="team name (key prefix aid/<team>/)")
     parser.add_argument("--connect", default=endpoint(DEFAULT_PORT),
                         help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--credentials", default=None,
+                        help="this process's credential file (mode 0600; the launcher "
+                             "makes one a process) [default: none, an --insecure bus]")
     parser.add_argument("--parent", type=int, default=None,
                         help="exit when this process (the launcher) is gone")
     parser.add_argument("--episode", default=None,
@@ -193,7 +216,8 @@ def common_args(parser) -> None:
 def main(argv=None) -> int:
     """A standalone router, one per machine for multi-machine runs:
 
-        python -m belief_service.bus --listen tcp/0.0.0.0:7447 --connect tcp/OTHER:7447
+        python -m belief_service.bus --security DIR --listen tcp/127.0.0.1:7447 \
+            --listen tls/10.0.0.2:7448 --connect tls/10.0.0.1:7448
     """
     import argparse
 
@@ -204,15 +228,27 @@ def main(argv=None) -> int:
                              f"{endpoint(DEFAULT_PORT)}]")
     parser.add_argument("--connect", action="append", default=[],
                         help="another machine's router to connect to (repeatable)")
+    parser.add_argument("--security", default=None,
+                        help="the run's security directory (python -m belief_service.auth): "
+                             "clients must log in, the policy applies, routers use TLS")
+    parser.add_argument("--insecure", action="store_true",
+                        help="an open bus: anyone who reaches it may publish anything")
     args = parser.parse_args(argv)
+    if (args.security is None) == (not args.insecure):
+        parser.error("give --security DIR, or --insecure for an open bus")
+    if args.insecure:
+        print("router: WARNING --insecure: no authentication, no access control", flush=True)
+    listen = args.listen or [endpoint(DEFAULT_PORT)]
     stop = stop_event()
+    c = config("router", listen=listen, connect=args.connect)
     try:
-        session = zenoh.open(config("router", listen=args.listen or [endpoint(DEFAULT_PORT)],
-                                    connect=args.connect))
-    except zenoh.ZError as e:
-        print(f"router: {first_line(e)}")
+        if args.security is not None:
+            auth.apply_router(c, args.security)
+        session = zenoh.open(c)
+    except (zenoh.ZError, auth.AuthError) as e:
+        print(f"router: {first_line(e)}", flush=True)
         return 2
-    print(f"router listening on {', '.join(args.listen or [endpoint(DEFAULT_PORT)])}", flush=True)
+    print(f"router listening on {', '.join(listen)}", flush=True)
     while not stop.wait(0.5):
         pass
     session.close()

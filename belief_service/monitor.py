@@ -306,7 +306,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s monitor %(message)s")
     stop = bus.stop_event(args.parent)
     try:
-        session = bus.open_client(args.connect)
+        session = bus.open_client(args.connect, args.credentials)
     except bus.BusError as e:
         log.error("%s", e)
         return 1

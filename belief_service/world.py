@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(message)s")
     stop = bus.stop_event(args.parent)
-    session = bus.open_client(args.connect)
+    session = bus.open_client(args.connect, args.credentials)
     world = World(session, args.team, args.episode)
     try:
         while not (stop.wait(0.2) or world.stopped.is_set()):

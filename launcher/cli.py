@@ -338,6 +338,14 @@ def run(
                                           "file"),
     foxglove: Optional[str] = typer.Option(None, help="serve the team live to Foxglove on "
                                            "ws://127.0.0.1:PORT (0 or auto: a free port)"),
+    insecure: bool = typer.Option(False, help="an open bus for debugging: no identities, "
+                                  "no access control (anyone may publish as any agent)"),
+    security: Optional[Path] = typer.Option(None, help="the security directory to use "
+                                            "(python -m belief_service.auth) [default: a "
+                                            "new one in the run directory]"),
+    listen: Optional[list[str]] = typer.Option(None, help="another endpoint for the "
+                                               "router, e.g. tls/10.0.0.1:7448 for the "
+                                               "other machines' routers (repeatable)"),
     scenario_overrides: dict = None,
 ):
     """One episode with every agent a separate process on the zenoh bus."""
@@ -345,7 +353,7 @@ def run(
 
     cfg = parse_run_options(scenario_overrides, agents, planner, planner_for, seed, lockstep,
                             out, port, connect, team, timeout, spawn_agents, order,
-                            order_deadline)
+                            order_deadline, insecure, security, listen)
     cfg.record = record_path(record, "--record") if record is not None else None
     cfg.foxglove = foxglove_port(foxglove, "--foxglove") if foxglove is not None else None
     code = run_command(cfg)
@@ -360,6 +368,7 @@ def swap(
     team: str = typer.Option("aid", help="team name"),
     connect: str = typer.Option("tcp/127.0.0.1:7447", help="router to connect to"),
     timeout: float = typer.Option(30.0, min=0.1, help="seconds to wait for the agent"),
+    credentials: Optional[Path] = typer.Option(None, help="the operator credential (RUN_DIR/security/operator.json)"),
 ):
     """Swap one running agent's checkpoint; it validates it or refuses and keeps the old."""
     from intent_proto import keys
@@ -370,11 +379,14 @@ def swap(
     except ValueError as e:
         raise bad("--team", str(e)) from None
     try:
-        reply = request_swap(connect, team, agent, str(checkpoint.resolve()), timeout)
+        reply = request_swap(connect, team, agent, str(checkpoint.resolve()), timeout,
+                             credentials)
     except Exception as e:  # zenoh cannot connect: say where
         raise bad("--connect", f"cannot reach {connect}: {e}") from None
     if reply is None:
-        typer.echo(f"aid: error: agent {agent} of team {team!r} did not answer", err=True)
+        typer.echo(f"aid: error: agent {agent} of team {team!r} did not answer"
+                   + ("" if credentials else " (a secure run answers only its operator "
+                      "credential: --credentials RUN_DIR/security/operator.json)"), err=True)
         sys.exit(1)
     if not reply.ok:
         typer.echo(f"refused: {reply.reason} (agent {agent} keeps version {reply.version})")
@@ -424,6 +436,7 @@ def spy(
     duration: Optional[float] = typer.Option(None, help="stop after this many seconds"),
     interval: float = typer.Option(1.0, help="seconds between summaries and refreshes"),
     stats: bool = typer.Option(False, "--stats", help="read every agent's stats queryable"),
+    credentials: Optional[Path] = typer.Option(None, help="a credential file: the run's read-only RUN_DIR/security/spy.json"),
 ):
     """Watch the bus: per key the type, rate, bandwidth and latest message, and who is alive."""
     import json
@@ -447,7 +460,7 @@ def spy(
         raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
     try:
         if stats:
-            rows = spy_mod.stats(connect, team or "aid")
+            rows = spy_mod.stats(connect, team or "aid", credentials=credentials)
             if json_out:
                 for r in rows:
                     typer.echo(json.dumps(r))
@@ -463,7 +476,8 @@ def spy(
             spy_mod.check_keyexpr(keyexpr)
         except ValueError as e:
             raise bad("KEYEXPR", str(e)) from None
-        spy_mod.watch(connect, keyexpr, team, duration, echo, json_out, interval)
+        spy_mod.watch(connect, keyexpr, team, duration, echo, json_out, interval,
+                      credentials=credentials)
     except BusError as e:
         raise bad("--connect", str(e)) from None
 
@@ -511,7 +525,8 @@ def check_team_option(team: str) -> str:
         raise bad("--team", str(e)) from None
 
 
-def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False) -> dict:
+def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False,
+                   credentials=None) -> dict:
     """`aid record` and `aid view`: the recorder in this process, until Ctrl-C."""
     import json as json_mod
     import threading
@@ -530,7 +545,8 @@ def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False
         signal.signal(signal.SIGINT, lambda *_: stop.set())
         done = serve(connect, team, out, live_port, hz, duration, until_stop, stop=stop,
                      on_ready=lambda info: typer.echo(json_mod.dumps({"event": "ready",
-                                                                      **info})))
+                                                                      **info})),
+                     credentials=credentials)
     except StartError as e:
         raise bad(e.param, str(e)) from None
     typer.echo(json_mod.dumps({"event": "done", **done}))
@@ -549,11 +565,13 @@ def record(
                                            "on ws://127.0.0.1:PORT"),
     hz: float = typer.Option(4.0, help="at most this many drawings of the derived channels "
                              "a second"),
+    credentials: Optional[Path] = typer.Option(None, help="a credential file (the run's "
+                                               "read-only RUN_DIR/security/spy.json)"),
 ):
     """Record a team from the router to MCAP: every bus message and the derived channels."""
     port = foxglove_port(foxglove, "--foxglove") if foxglove is not None else None
     serve_recorder(check_connect(connect), check_team_option(team), record_path(out, "--out"),
-                   port, hz, duration, until_stop)
+                   port, hz, duration, until_stop, credentials)
 
 
 @app.command()
@@ -563,10 +581,12 @@ def view(
     port: str = typer.Option("8765", help="Foxglove WebSocket port on 127.0.0.1 (0: any)"),
     duration: Optional[float] = typer.Option(None, help="stop after this many seconds"),
     hz: float = typer.Option(4.0, help="at most this many drawings a second"),
+    credentials: Optional[Path] = typer.Option(None, help="a credential file (the run's "
+                                               "read-only RUN_DIR/security/spy.json)"),
 ):
     """Serve a team live to Foxglove (ws://127.0.0.1:PORT): scene, GP grids, score."""
     serve_recorder(check_connect(connect), check_team_option(team), None,
-                   foxglove_port(port, "--port"), hz, duration)
+                   foxglove_port(port, "--port"), hz, duration, credentials=credentials)
 
 
 @app.command()

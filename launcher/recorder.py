@@ -169,14 +169,15 @@ class StartError(RuntimeError):
 
 def serve(connect: str, team: str, out: Path | None = None, live_port: int | None = None,
           hz: float = DEFAULT_HZ, duration: float | None = None, exit_on_stop: bool = False,
-          stop: threading.Event | None = None, on_ready=None, command=None) -> dict:
+          stop: threading.Event | None = None, on_ready=None, command=None,
+          credentials=None) -> dict:
     """Record and/or serve one team until `stop` (or the duration, or the team's stop);
     returns {out, messages, foxglove, counters}. StartError if it cannot start."""
     from belief_service import bus
 
     stop = stop or threading.Event()
     try:
-        session = bus.open_client(connect)
+        session = bus.open_client(connect, credentials)
     except bus.BusError as e:
         raise StartError("--connect", str(e)) from None
     try:
@@ -225,7 +226,8 @@ def main(argv=None) -> int:
     try:
         done = serve(args.connect, args.team, args.out, args.foxglove, args.hz, args.duration,
                      args.exit_on_stop, stop,
-                     lambda info: print(json.dumps({"event": "ready", **info}), flush=True))
+                     lambda info: print(json.dumps({"event": "ready", **info}), flush=True),
+                     credentials=args.credentials)
     except StartError as e:
         log.error("%s: %s", e.param, e)
         return 1

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import intent_proto as ip
-from belief_service import bus
+from belief_service import auth, bus
 from belief_service.scenario import Scenario
 
 ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto Control.order)
@@ -59,6 +59,9 @@ class RunConfig:
     live: bool = True  # rich live progress
     record: Path | None = None  # MCAP file: a recorder child records the team (issue 16)
     foxglove: int | None = None  # port: the recorder child serves Foxglove there (0: any)
+    insecure: bool = False  # an open bus: no identities, no access control (issue 15)
+    security: Path | None = None  # a security directory to use (default: one made per run)
+    listen: list[str] = field(default_factory=list)  # more router endpoints (tls/ for hosts)
     command: list[str] = field(default_factory=lambda: list(sys.argv))
 
 
@@ -94,6 +97,33 @@ class Team:
         self.episode = f"{cfg.team}-s{cfg.seed}-{int(time.time() * 1000)}"
         self.entities = []
         self.alive = self.control = self.token = None
+        self.security: Path | None = None
+
+    def credential(self, user: str) -> Path | None:
+        """The credential file of one process of the run (None on an --insecure bus)."""
+        return None if self.security is None else self.security / f"{user}.json"
+
+    def make_security(self) -> None:
+        """The run's identities: the given directory (made for this team, by hand or by
+        an earlier run) or a new one in the run directory, with TLS for tls/ endpoints."""
+        cfg = self.cfg
+        if cfg.insecure:
+            return
+        if cfg.connect and cfg.security is None:
+            raise auth.AuthError("joining a router (--connect) needs the security directory "
+                                 "it was started with (its users and policy): give "
+                                 "--security DIR, or --insecure for an open bus")
+        if cfg.security is not None:
+            m = auth.meta(cfg.security)
+            if m.get("team") != cfg.team or m.get("agents", 0) < self.n:
+                raise auth.AuthError(f"{cfg.security} was made for team {m.get('team')!r} "
+                                     f"with {m.get('agents')} agents, not team {cfg.team!r} "
+                                     f"with {self.n}")
+            self.security = Path(cfg.security)
+            return
+        hosts = [e.split("/", 1)[1].rsplit(":", 1)[0].strip("[]") for e in cfg.listen
+                 if e.startswith("tls/")]
+        self.security = auth.make(self.run_dir / "security", cfg.team, self.n, hosts=hosts)
 
     # --- bus ---------------------------------------------------------------------------------
 
@@ -101,12 +131,13 @@ class Team:
         """Start the router (or join --connect) before anything else: a busy port fails
         here, with nothing spawned yet."""
         cfg = self.cfg
+        self.make_security()
         if cfg.connect:
-            self.session = bus.open_client(cfg.connect)
+            self.session = bus.open_client(cfg.connect, self.credential("launcher"))
             self.endpoint = cfg.connect
         else:
             port = cfg.port or bus.free_port()
-            self.session = bus.open_router(port)
+            self.session = bus.open_router(port, security=self.security, listen=cfg.listen)
             self.endpoint = bus.endpoint(port)
         self.claim_team()
         self.alive = bus.Liveliness(self.session, cfg.team)
@@ -183,7 +214,9 @@ class Team:
             "order": "lockstep" if cfg.lockstep else cfg.order,
             "order_deadline": cfg.order_deadline,
             "planners": cfg.planners, "team": cfg.team, "endpoint": self.endpoint,
-            "episode": self.episode, "command": cfg.command}, indent=2))
+            "episode": self.episode, "command": cfg.command,
+            "security": "insecure" if self.security is None else str(self.security)},
+            indent=2))
         if cfg.record is not None or cfg.foxglove is not None:  # first: it hears everything
             self._spawn("recorder", "launcher.recorder", [
                 "--exit-on-stop",
@@ -199,8 +232,10 @@ class Team:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **{v: "1" for v in THREAD_VARS}}
         log = self.run_dir / "logs" / f"{name}.log"
         # --episode: the children accept control for this episode only.
+        cred = self.credential(name)  # each child gets its own identity, by file
         cmd = [sys.executable, "-m", module, "--team", self.cfg.team, "--connect",
-               self.endpoint, "--parent", str(os.getpid()), "--episode", self.episode, *args]
+               self.endpoint, "--parent", str(os.getpid()), "--episode", self.episode,
+               *(["--credentials", str(cred)] if cred is not None else []), *args]
         with open(log, "w") as f:
             # A new session each: its own process group, killed as one; Ctrl-C on the
             # terminal reaches only the launcher, which stops them in order.
@@ -450,7 +485,15 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
     old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
+        if cfg.insecure:
+            console.print("[bold red]WARNING: --insecure: an open bus. Any process that "
+                          "reaches the router may publish as any agent, stop the episode "
+                          "or read the ground truth.[/]")
         team.open()
+        if team.security is not None:
+            console.print(f"read-only: aid spy --connect {team.endpoint} --credentials "
+                          f"{team.credential('spy')}  (aid swap: --credentials "
+                          f"{team.credential('operator')})")
         team.spawn()
         team.wait_ready()
         if cfg.foxglove is not None:  # where to point Foxglove (the port may be any)
@@ -494,7 +537,8 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
 def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, seed: int,
                       lockstep: bool, out, port: str, connect, team: str, timeout: float,
                       spawn_agents: str | None = None, order: str = "sequential",
-                      order_deadline: float = 2.0) -> RunConfig:
+                      order_deadline: float = 2.0, insecure: bool = False,
+                      security: Path | None = None, listen=None) -> RunConfig:
     """CLI values -> RunConfig; a bad value is a BadParameter naming its flag."""
     from launcher.options import bad, make_scenario, planner_list
 
@@ -541,10 +585,21 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
         raise bad("--order", f"{order!r} is not one of {', '.join(ORDERS)}")
     if not 0.0 < order_deadline <= 600.0:
         raise bad("--order-deadline", f"{order_deadline} is not in (0, 600] seconds")
+    if insecure and security is not None:
+        raise bad("--insecure", "an open bus has no security directory: drop --security")
+    if security is not None and not (Path(security) / auth.META).exists():
+        raise bad("--security", f"{security} is not a security directory (make one with "
+                  "python -m belief_service.auth)")
+    for e in listen or []:
+        if not e.startswith(("tcp/", "tls/")):
+            raise bad("--listen", f"{e!r} is not an endpoint like tls/HOST:PORT")
+    if connect is not None and listen:
+        raise bad("--listen", "only the launcher's own router listens: drop --connect")
     return RunConfig(scenario=scenario, planners=planners, seed=seed, lockstep=lockstep,
                      order=order, order_deadline=order_deadline, out=out, port=port_n,
                      connect=connect, team=team, timeout=timeout,
-                     spawn=spawn)
+                     spawn=spawn, insecure=insecure, security=security,
+                     listen=list(listen or []))
 
 
 def run_command(cfg: RunConfig) -> int:
@@ -559,6 +614,8 @@ def run_command(cfg: RunConfig) -> int:
         summary = run(cfg)
     except TeamBusy as e:
         raise bad("--team", str(e)) from None
+    except auth.AuthError as e:
+        raise bad("--security", str(e)) from None
     except bus.BusError as e:
         if cfg.connect:
             raise bad("--connect", str(e)) from None

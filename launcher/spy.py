@@ -203,11 +203,12 @@ def short_token(token: str) -> str:
 # --- on the bus --------------------------------------------------------------------------------
 
 
-def open_session(connect: str):
-    """A client session of the router at `connect` (scouting off, as every bus process)."""
+def open_session(connect: str, credentials=None):
+    """A client session of the router at `connect` (scouting off, as every bus process),
+    as the user of the credential file (the run's spy.json: read-only)."""
     from belief_service import bus
 
-    return bus.open_client(connect)
+    return bus.open_client(connect, credentials)
 
 
 def check_keyexpr(keyexpr: str) -> str:
@@ -222,7 +223,8 @@ def check_keyexpr(keyexpr: str) -> str:
 
 
 def watch(connect: str, keyexpr: str, team: str | None, duration: float | None,
-          echo: bool, as_json: bool, interval: float = 1.0, out=None, console=None) -> Spy:
+          echo: bool, as_json: bool, interval: float = 1.0, out=None, console=None,
+          credentials=None) -> Spy:
     """Subscribe to `keyexpr` and the liveliness tokens and show them until `duration`
     (None: until Ctrl-C). Callbacks only queue events; this thread does all the printing."""
     import zenoh
@@ -232,7 +234,7 @@ def watch(connect: str, keyexpr: str, team: str | None, duration: float | None,
     out = out or (lambda line: print(line, flush=True))  # flushed: readers follow live
     spy = Spy(keyexpr)
     events: queue.Queue = queue.Queue()
-    session = open_session(connect)
+    session = open_session(connect, credentials)
     alive_key = ip.keys.alive_wildcard(team) if team else f"{ip.keys.ROOT}/*/alive/**"
 
     def on_sample(sample) -> None:
@@ -303,11 +305,11 @@ def echo_line(ev: dict) -> str:
 # --- the stats queryables ----------------------------------------------------------------------
 
 
-def stats(connect: str, team: str, timeout: float = 2.0) -> list[dict]:
+def stats(connect: str, team: str, timeout: float = 2.0, credentials=None) -> list[dict]:
     """Every agent's stats queryable: [{agent, key, counters}] or [{key, malformed...}]."""
     import zenoh
 
-    session = open_session(connect)
+    session = open_session(connect, credentials)
     rows = []
     # Every reply, not the latest per key: a replier may answer on the query's wildcard key.
     every = zenoh.ConsolidationMode.NONE

@@ -7,9 +7,10 @@ from belief_service import bus
 
 
 def request_swap(connect: str, team: str, agent: int, checkpoint: str,
-                 timeout: float = 30.0) -> ip.SwapReply | None:
-    """Send the request to the agent's swap queryable; None if no agent answered."""
-    session = bus.open_client(connect)
+                 timeout: float = 30.0, credentials=None) -> ip.SwapReply | None:
+    """Send the request to the agent's swap queryable; None if no agent answered (or the
+    router refused the query: only the run's operator credential may swap)."""
+    session = bus.open_client(connect, credentials)
     try:
         payload = ip.encode(ip.SwapRequest(checkpoint=checkpoint))
         for reply in session.get(ip.keys.swap(team, agent), payload=payload, timeout=timeout):

@@ -175,6 +175,8 @@ def main(argv=None) -> int:
     ap.add_argument("--init", required=True, help="the pretrained checkpoint being fine-tuned")
     ap.add_argument("--name", default=None, help="worker name [default: <host>-<pid>]")
     ap.add_argument("--parent", type=int, default=None, help="exit when this process is gone")
+    ap.add_argument("--credentials", default=None,
+                    help="this worker's credential file (mode 0600) [default: none]")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--resend", type=float, default=5.0, help="seconds before a resend")
     args = ap.parse_args(argv)
@@ -188,7 +190,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     stop = bus.stop_event(args.parent)
     base = load_checkpoint(args.init)
-    session = bus.open_client(args.connect)
+    session = bus.open_client(args.connect, args.credentials)
     worker = Worker(session, args.run, name, base)
 
     def heartbeat():
