@@ -298,15 +298,16 @@ def apply_router(config, directory: str | Path) -> None:
     """A router of the run: the dictionary, the policy, its own identity towards other
     routers, and (where the directory has them) the TLS certificates, mutual."""
     d = Path(directory)
-    for name in (USERS, ACL, "router.json"):
+    for name in (USERS, ACL):
         if not (d / name).exists():
             raise AuthError(f"{d} is not a security directory (no {name}); make one with "
                             f"python -m belief_service.auth")
     _check_private(d / USERS)
-    cred = load_credential(d / "router.json")
     config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(d / USERS)))
-    config.insert_json5("transport/auth/usrpwd/user", json.dumps(cred.user))
-    config.insert_json5("transport/auth/usrpwd/password", json.dumps(cred.password))
+    if (d / "router.json").exists():  # its login at the other routers (a team's run)
+        cred = load_credential(d / "router.json")
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(cred.user))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(cred.password))
     config.insert_json5("access_control", (d / ACL).read_text())
     tls = d / TLS
     if (tls / "router.pem").exists():

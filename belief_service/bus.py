@@ -71,8 +71,10 @@ def open_client(connect: str, credentials=None) -> zenoh.Session:
         return zenoh.open(c)
     except zenoh.ZError as e:
         why = first_line(e)
-        if credentials is not None:  # a refused login looks the same as no router
-            why += f" (no router there, or it refused the credential {credentials})"
+        # A refused login looks the same as no router.
+        why += (f" (no router there, or it refused the credential {credentials})"
+                if credentials is not None else
+                " (no router there, or it wants a login: --credentials FILE)")
         raise BusError(f"cannot connect to a zenoh router at {connect}: {why}") from None
 
 

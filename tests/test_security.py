@@ -1,0 +1,268 @@
+"""Identities and access control on the bus (issue 15): every attack of the issue against
+the default configuration, with real processes, on loopback, free ports.
+
+One secure lockstep run carries most cases (each is tried once every process is up, before
+the start): the episode must still equal the engine exactly, so nothing forged got in.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_bus import ROOT, engine_record
+
+import intent_proto as ip
+from belief_service import auth, bus
+
+pytestmark = pytest.mark.slow
+
+# A client in its own process: log in with a credential file (or none), put PAYLOAD (hex)
+# on each KEY, then ask QUERY; prints one JSON line {connected, replies} or the error.
+CLIENT = r"""
+import json, sys, time
+from belief_service import bus
+endpoint, cred, puts, query = sys.argv[1], sys.argv[2] or None, json.loads(sys.argv[3]), sys.argv[4]
+try:
+    s = bus.open_client(endpoint, cred)
+except bus.BusError as e:
+    print(json.dumps({"connected": False, "error": str(e)})); sys.exit(0)
+for key, payload in puts:
+    s.put(key, bytes.fromhex(payload))
+replies = []
+if query:
+    for r in s.get(query, timeout=2.0):
+        replies.append("ok" if r.ok is not None else "err")
+time.sleep(0.3)  # let the puts leave before the session closes
+s.close()
+print(json.dumps({"connected": True, "replies": replies}))
+"""
+
+
+def client(endpoint: str, cred, puts=(), query: str = "") -> dict:
+    r = subprocess.run([sys.executable, "-c", CLIENT, endpoint, str(cred or ""),
+                        json.dumps([(k, p.hex()) for k, p in puts]), query], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+class Listener:
+    """A session that hears everything under a key expression (as the read-only spy)."""
+
+    def __init__(self, endpoint: str, cred, keyexpr: str):
+        self.session = bus.open_client(endpoint, cred)
+        self.got: list[tuple[str, bytes]] = []
+        self.lock = threading.Lock()
+        self.sub = self.session.declare_subscriber(keyexpr, self._on)
+
+    def _on(self, sample) -> None:
+        with self.lock:
+            self.got.append((str(sample.key_expr), bus.payload_bytes(sample)))
+
+    def wait_for(self, key: str, timeout: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not any(k == key for k, _ in self.keys()):
+            assert time.monotonic() < deadline, f"{key} never arrived"
+            time.sleep(0.02)
+
+    def keys(self):
+        with self.lock:
+            return list(self.got)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+def test_every_attack_fails_against_the_default_configuration(tmp_path):
+    from rich.console import Console
+
+    from belief_service.scenario import Scenario
+    from launcher.run import RunConfig, run
+
+    team, seed, budget = f"sec{bus.free_port()}", 0, 0.6
+    cfg = RunConfig(scenario=Scenario(agents=3, budget=budget),
+                    planners={i: "rigtree" for i in range(3)}, seed=seed, lockstep=True,
+                    out=tmp_path / "run", port=0, team=team, timeout=300, live=False)
+    seen: dict = {}
+
+    def before_start(t):
+        sec, ep = t.security, t.endpoint
+        seen["security"] = sec
+        # No credential, a wrong password, a credential others may read: no connection.
+        seen["anonymous"] = client(ep, None)
+        wrong = tmp_path / "wrong.json"
+        data = json.loads((sec / "agent-1.json").read_text())
+        auth._write_secret(wrong, json.dumps({**data, "password": data["password"] + "x"}))
+        seen["wrong"] = client(ep, wrong)
+        loose = tmp_path / "loose.json"
+        loose.write_text((sec / "agent-1.json").read_text())
+        os.chmod(loose, 0o644)
+        seen["loose"] = client(ep, loose)
+        # Agent 1's identity forges agent 0's intent (seq 1000: once it made every peer drop
+        # agent 0's real ones), agent 0's measurement, a stop and a score; then one put of
+        # its own as a marker. The spy hears all of aid/<team>/**.
+        spy = Listener(ep, sec / "spy.json", f"aid/{team}/**")
+        try:
+            time.sleep(0.5)  # the subscription has reached the router
+            forged = [
+                (ip.keys.intent(team, 0), ip.encode(ip.Intent(
+                    agent=0, seq=1000, episode=t.episode, mean=np.array([0.5, 0.5]),
+                    cov=np.eye(2) * 0.01, waypoints=np.full((1, 2), 0.5), distance=0.0, stamp=time.time()))),
+                (ip.keys.measurements(team, 0), ip.encode(ip.MeasurementBatch(
+                    agent=0, seq=0, episode=t.episode, points=np.full((1, 2), 0.5),
+                    values=np.ones(1), distance=0.1))),
+                (ip.keys.control(team), ip.encode(ip.Control(
+                    action="stop", episode=t.episode, seed=seed,
+                    scenario=cfg.scenario.model_dump(), agents=3))),
+                (ip.keys.score(team), b"forged score"),
+            ]
+            marker = (ip.keys.intent(team, 1), b"marker")
+            seen["forger"] = client(ep, sec / "agent-1.json", [*forged, marker])
+            spy.wait_for(marker[0])
+            seen["heard"] = [k for k, p in spy.keys() if p in {f[1] for f in forged}]
+            seen["marker"] = [k for k, p in spy.keys() if p == b"marker"]
+        finally:
+            spy.close()
+        # The truth: an agent is answered (an error: no episode yet), the spy is not.
+        measure = ip.keys.world_measure(team)
+        seen["truth_agent"] = client(ep, sec / "agent-2.json", query=measure)
+        seen["truth_spy"] = client(ep, sec / "spy.json", query=measure)
+        seen["truth_operator"] = client(ep, sec / "operator.json", query=measure)
+        # aid swap: without the operator credential nobody answers; with it the agent does
+        # (and refuses a checkpoint that is not there, keeping its planner).
+        swap = [sys.executable, "-m", "launcher.cli", "swap", "--connect", ep, "--team", team,
+                "--agent", "0", "--checkpoint", str(tmp_path / "nothing"), "--timeout", "3"]
+        seen["swap_none"] = subprocess.run(swap, cwd=ROOT, capture_output=True, text=True,
+                                           timeout=120)
+        seen["swap_spy"] = subprocess.run([*swap, "--credentials", str(sec / "spy.json")],
+                                          cwd=ROOT, capture_output=True, text=True,
+                                          timeout=120)
+        seen["swap_op"] = subprocess.run([*swap, "--credentials", str(sec / "operator.json")],
+                                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+    summary = run(cfg, console=Console(quiet=True), before_start=before_start)
+    sec = seen["security"]
+    assert sec == tmp_path / "run" / "security"
+    for name in ("users.txt", "agent-0.json", "spy.json", "operator.json", "world.json"):
+        assert (sec / name).stat().st_mode & 0o777 == 0o600, name
+    for case in ("anonymous", "wrong", "loose"):
+        assert seen[case]["connected"] is False, (case, seen[case])
+    assert "readable by others" in seen["loose"]["error"]
+    assert seen["forger"]["connected"]
+    assert seen["marker"] == [ip.keys.intent(team, 1)]  # its own key goes through
+    assert seen["heard"] == []  # none of the forgeries reached anyone
+    assert seen["truth_agent"]["replies"] == ["err"]  # answered: "no episode started"
+    assert seen["truth_spy"]["replies"] == [] and seen["truth_operator"]["replies"] == []
+    assert seen["swap_none"].returncode == 2 and "--credentials" in seen["swap_none"].stderr
+    assert seen["swap_spy"].returncode == 1 and "did not answer" in seen["swap_spy"].stderr
+    assert seen["swap_op"].returncode == 1 and "refused" in seen["swap_op"].stdout, \
+        seen["swap_op"]
+    # The episode itself is the engine's, and no agent saw anything to reject.
+    record = json.loads((tmp_path / "run" / "record.jsonl").read_text().splitlines()[0])
+    engine = engine_record(seed, 3, budget)
+    assert record["final_trace"] == engine["final_trace"]
+    assert record["complete"] and summary["complete"]
+    stats = json.loads((tmp_path / "run" / "stats.json").read_text())
+    for i in ("0", "1", "2"):  # the only thing rejected: the marker (not msgpack), by peers
+        bad = {k: v for k, v in stats[i].items() if k.startswith("rejected.")}
+        assert bad == ({} if i == "1" else {"rejected.not_msgpack": 1}), (i, bad)
+        assert stats[i].get("gaps", 0) == 0 and stats[i].get("duplicates", 0) == 0
+    assert stats["0"]["swaps.refused"] == 1  # the operator's request, and only it
+
+
+def test_a_worker_cannot_put_on_another_workers_rollout_key(tmp_path):
+    sec = auth.make(tmp_path / "sec", run="r1", workers=2)
+    port = bus.free_port()
+    router = bus.open_router(port, security=sec)
+    heard: list[str] = []
+    sub = router.declare_subscriber(ip.keys.rollout_wildcard("r1"),
+                                    lambda s: heard.append(str(s.key_expr)))
+    try:
+        own, other = ip.keys.rollout("r1", auth.worker_name(0, 3)), ip.keys.rollout("r1", "w1-g0")
+        policy = ip.keys.policy("r1")
+        r = client(bus.endpoint(port), sec / "worker-0.json",
+                   [(other, b"x"), (policy, b"x"), (ip.keys.ack("r1", "w1-g0"), b"x"),
+                    (own, b"x")])
+        assert r["connected"]
+        deadline = time.monotonic() + 10
+        while own not in heard:
+            assert time.monotonic() < deadline, heard
+            time.sleep(0.02)
+        assert heard == [own]
+    finally:
+        sub.undeclare()
+        router.close()
+
+
+def test_insecure_is_loud_and_joining_needs_the_security_directory(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "launcher.cli", "run", "--connect",
+                        "tcp/127.0.0.1:1", "--budget", "0.6", "--out", str(tmp_path / "r")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--security" in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, "-m", "launcher.cli", "run", "--insecure", "--port",
+                        "auto", "--agents", "2", "--budget", "0.3", "--out",
+                        str(tmp_path / "open")], cwd=ROOT, capture_output=True, text=True,
+                       timeout=180)
+    assert r.returncode == 0, r.stderr
+    assert "WARNING: --insecure" in r.stdout
+    assert not (tmp_path / "open" / "security").exists()
+    assert json.loads((tmp_path / "open" / "scenario.json").read_text())["security"] == \
+        "insecure"
+
+
+def test_a_security_directory_refuses_what_it_was_not_made_for(tmp_path):
+    sec = auth.make(tmp_path / "sec", team="a", agents=2)
+    with pytest.raises(auth.AuthError, match="readable by others"):
+        os.chmod(sec / "agent-0.json", 0o640)
+        auth.load_credential(sec / "agent-0.json")
+    r = subprocess.run([sys.executable, "-m", "launcher.cli", "run", "--security", str(sec),
+                        "--team", "b", "--port", "auto", "--budget", "0.3", "--out",
+                        str(tmp_path / "r")], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "--security" in r.stderr and "'a'" in r.stderr, r.stderr
+    assert not (tmp_path / "r" / "logs").exists()
+    with pytest.raises(auth.AuthError, match="a team, a training run"):
+        auth.make(tmp_path / "none")
+
+
+def test_tls_between_routers_needs_the_run_ca(tmp_path):
+    """Two routers of one run join over mutual TLS; a router with another run's certificate
+    (a stranger) cannot join, and the policy still holds across the link."""
+    sec = auth.make(tmp_path / "sec", team="m", agents=3, hosts=["127.0.0.1"])
+    other = auth.make(tmp_path / "other", team="m", agents=3, hosts=["127.0.0.1"])
+    pa, pb, pt = bus.free_port(), bus.free_port(), bus.free_port()
+    tls = f"tls/127.0.0.1:{pt}"
+    a = bus.open_router(pa, security=sec, listen=[tls])
+    b = bus.open_router(pb, security=sec, connect=[tls])
+    stranger = bus.open_router(bus.free_port(), security=other, connect=[tls])
+    try:
+        deadline = time.monotonic() + 10
+        while len(list(a.info.routers_zid())) < 1:
+            assert time.monotonic() < deadline, "the routers never joined"
+            time.sleep(0.05)
+        time.sleep(1.0)  # the stranger had as long
+        assert list(a.info.routers_zid()) == [b.info.zid()]
+        assert list(stranger.info.routers_zid()) == []
+        spy = Listener(bus.endpoint(pa), sec / "spy.json", "aid/m/**")
+        try:
+            time.sleep(0.5)
+            own = ip.keys.odom("m", 2)
+            r = client(bus.endpoint(pb), sec / "agent-2.json",
+                       [(ip.keys.odom("m", 0), b"forged"), (own, b"own")])
+            assert r["connected"]
+            spy.wait_for(own)
+            assert [k for k, _ in spy.keys()] == [own]
+        finally:
+            spy.close()
+    finally:
+        for s in (stranger, b, a):
+            s.close()
