@@ -64,10 +64,15 @@ def worker_user(slot: int) -> str:
     return f"worker-{keys.check_id(slot, 'worker slot')}"
 
 
-def worker_name(slot: int, generation: int = 0) -> str:
-    """A spawned worker's name: its slot's user may put only on names of that slot (a
-    respawned worker takes the next generation, so its sequence numbers start afresh)."""
-    return f"w{keys.check_id(slot, 'worker slot')}-g{generation}"
+# Slots beyond the spawned workers, for workers started by hand on other machines.
+HAND_SLOTS = 8
+
+
+def worker_name(slot: int) -> str:
+    """A new worker name of a slot (w<slot>-<random>): the slot's user may put only on
+    names of its slot, and every process gets a fresh one (a name's sequence numbers are
+    its own)."""
+    return f"w{keys.check_id(slot, 'worker slot')}-{secrets.token_hex(4)}"
 
 
 # --- the policy ------------------------------------------------------------------------------
@@ -102,10 +107,13 @@ def _hear(p: _Policy, users: list[str], prefix: str, name: str) -> None:
                                    "liveliness_token", "reply"], ["egress"], [f"{prefix}/**"])
 
 
-def _serve(p: _Policy, users: list[str], name: str, key_exprs: list[str]) -> None:
-    """Declare a queryable on key_exprs, be asked there and answer there."""
-    p.allow(users, f"{name}.decl", ["declare_queryable", "reply"], ["ingress"], key_exprs)
-    p.allow(users, f"{name}.asked", ["query"], ["egress"], key_exprs)
+def _serve(p: _Policy, users: list[str], name: str, own: list[str],
+           asked: list[str] | None = None) -> None:
+    """Declare a queryable on `own` keys and answer there; be asked there, or by the
+    wildcard queries `asked` that include them (a query keeps its key expression on the
+    way to each queryable; who may ask at all is the askers' ingress rule)."""
+    p.allow(users, f"{name}.decl", ["declare_queryable", "reply"], ["ingress"], own)
+    p.allow(users, f"{name}.asked", ["query"], ["egress"], asked or own)
 
 
 def _ask(p: _Policy, users: list[str], name: str, key_exprs: list[str]) -> None:
@@ -126,7 +134,8 @@ def team_policy(p: _Policy, team: str, agents: int) -> None:
         p.allow([a], f"{a}.say", ["put"], ["ingress"],
                 [f"{base}/odom", f"{base}/measurements", f"{base}/intent"])
         p.allow([a], f"{a}.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/agent/{i}"])
-        _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap"])
+        _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap"],
+               [f"{t}/agent/*/stats", f"{t}/agent/*/swap"])
     _ask(p, [agent_user(i) for i in range(agents)], "measure", [f"{t}/world/measure"])
     _serve(p, ["world"], "world.serve", [f"{t}/world/measure"])
     p.allow(["world"], "world.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/world/0"])

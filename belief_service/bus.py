@@ -27,6 +27,11 @@ from intent_proto import keys
 
 DEFAULT_PORT = 7447
 LEASE_MS = 2000
+# A router joined to other machines' routers (tls/ links) announces a longer lease, so a
+# short partition (a few seconds) delays the traffic between them instead of cutting the
+# link, which would take every token of the other side with it. Its own clients still
+# announce 2 s, so it notices a dead local process as fast as before.
+ROUTER_LINK_LEASE_MS = 10_000
 # Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
 # load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
 HEARTBEAT_S = 0.25
@@ -48,13 +53,18 @@ def endpoint(port: int, host: str = "127.0.0.1") -> str:
 
 def config(mode: str, listen: list[str] | None = None,
            connect: list[str] | None = None) -> zenoh.Config:
-    """A zenoh config with scouting off, explicit endpoints and a 2 s lease."""
+    """A zenoh config with scouting off, explicit endpoints and a 2 s lease (a router with
+    tls/ links to other routers: ROUTER_LINK_LEASE_MS)."""
+    lease = LEASE_MS
+    if mode == "router" and any(e.startswith("tls/") for e in [*(listen or []),
+                                                               *(connect or [])]):
+        lease = ROUTER_LINK_LEASE_MS
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("listen/endpoints", json.dumps(listen or []))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    c.insert_json5("transport/link/tx/lease", str(lease))
     return c
 
 

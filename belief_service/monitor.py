@@ -131,7 +131,8 @@ class Monitor:
         """Mark dead/hung agents, apply every batch that is safe; True when it is over."""
         for j, why in self.stream.mark_gone():
             log.warning("agent %d %s at distance %.3f", j, "died (liveliness token gone)"
-                        if why == "dead" else f"hung (no odometry for {HANG_S:.0f} s)",
+                        if why == "dead" else f"hung (no odometry for {HANG_S:.0f} s)"
+                        if why == "hung" else "is back (its odometry came again)",
                         self.agents[j].distance)
         while self.heap:
             key, seq, post, points, values = self.heap[0]
@@ -216,6 +217,7 @@ class Monitor:
             "stuck_agents": self.stuck,
             "dead_agents": sorted(j for j, v in self.agents.items() if v.dead),
             "hung_agents": sorted(j for j, v in self.agents.items() if v.hung and not v.dead),
+            "silences": self.stream.silences,  # [agent, distance, seconds]: silent, then back
             "episode": ctl.episode,
             "lockstep": ctl.lockstep,
             "order": "lockstep" if ctl.lockstep else ctl.order,

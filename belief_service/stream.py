@@ -196,8 +196,9 @@ class Peer:
     odom_done: bool = False
     last_odom: float = field(default_factory=time.monotonic)  # arrival of the latest odom
     last_progress: float = 0.0  # monotonic time its latest batch or intent was taken
-    dead: bool = False  # sticky marks, set by TeamStream.mark_gone
-    hung: bool = False
+    dead: bool = False  # sticky mark, set by TeamStream.mark_gone
+    hung: bool = False  # set by mark_gone; cleared when its odometry comes back
+    hung_since: float = 0.0  # monotonic arrival of its last odometry before the silence
 
     @property
     def finished(self) -> bool:
@@ -248,6 +249,9 @@ class TeamStream:
         # second): zenoh delivers in order, so meanwhile a peer's odometry waits behind the
         # flood, or the router drops it for us. Silence then says nothing about the peer.
         self.flooded = -math.inf
+        # [agent, distance, seconds]: peers that went silent past HANG_S and came back (a
+        # partition between machines); receiver time, so no clock is assumed shared.
+        self.silences: list[list] = []
         self._window, self._in_window = -math.inf, 0
 
     # --- zenoh's threads: queue only ---------------------------------------------------------
@@ -515,8 +519,9 @@ class TeamStream:
         return "hung" if quiet > HANG_S else None
 
     def mark_gone(self, now: float | None = None) -> list[tuple[int, str]]:
-        """Mark unfinished peers dead or hung for good (the monitor's record); returns
-        the newly marked (id, "dead" | "hung")."""
+        """Mark unfinished peers dead (for good) or hung (until their odometry comes back,
+        as after a partition between machines: the silence goes into `silences`); returns
+        the newly marked (id, "dead" | "hung" | "back")."""
         marked = []
         for j, p in self.peers.items():
             if p.done or p.dead:
@@ -524,5 +529,11 @@ class TeamStream:
             why = self.gone(j, now)
             if why == "dead" or (why == "hung" and not p.hung):
                 setattr(p, why, True)
+                p.hung_since = self.heard(j)
                 marked.append((j, why))
+            elif why is None and p.hung:
+                p.hung = False
+                self.silences.append([j, round(p.distance, 6),
+                                      round(self.heard(j) - p.hung_since, 3)])
+                marked.append((j, "back"))
         return marked

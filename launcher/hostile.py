@@ -159,7 +159,8 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
 
     cfg = RunConfig(scenario=Scenario(agents=3, budget=budget),
                     planners={i: "rigtree" for i in range(3)}, seed=seed, lockstep=True,
-                    out=out, port=0, team=team, timeout=timeout, live=False)
+                    out=out, port=0, team=team, timeout=timeout, live=False,
+                    insecure=True)  # an open bus: the attacker may say anything anywhere
     state: dict = {}
 
     def before_start(t):

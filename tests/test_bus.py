@@ -73,16 +73,18 @@ def agent_pid(launcher: int, agent: int, timeout=30.0) -> int:
     raise AssertionError(f"agent {agent} never started")
 
 
-def when_moved(port: int, team: str, agent: int, action, timeout=60.0) -> threading.Thread:
-    """Run `action()` as soon as `agent` reports a first move on its odometry."""
+def when_moved(port: int, team: str, agent: int, action, timeout=60.0,
+               credentials: Path | None = None) -> threading.Thread:
+    """Run `action()` as soon as `agent` reports a first move on its odometry (heard as
+    the user of `credentials`: the run's RUN_DIR/security/spy.json)."""
     def watch():
         deadline = time.monotonic() + timeout
         session = None
         while session is None and time.monotonic() < deadline:
             try:
-                session = bus.open_client(bus.endpoint(port))
+                session = bus.open_client(bus.endpoint(port), credentials)
             except bus.BusError:
-                time.sleep(0.1)  # the launcher's router is not up yet
+                time.sleep(0.1)  # the launcher's router (or its credentials) not there yet
         moved = threading.Event()
 
         def on_odom(sample):
@@ -181,7 +183,7 @@ def test_killed_agent_leaves_the_team_finishing(tmp_path):
     """The others finish, but the run is not complete: it says who and why, exit 1."""
     proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "4", "--budget", "3.0")
     victim = agent_pid(proc.pid, 1)
-    when_moved(port, f"t{port}", 1, lambda: os.kill(victim, signal.SIGKILL))
+    when_moved(port, f"t{port}", 1, lambda: os.kill(victim, signal.SIGKILL), credentials=out / "security" / "spy.json")
     rc, stdout, err = finish(proc)
     assert rc == 1, err
     rec = record_of(out)
@@ -205,7 +207,7 @@ def test_stopped_agent_is_left_behind_within_seconds(tmp_path):
         os.kill(victim, signal.SIGSTOP)
         stopped_at.append(time.monotonic())
 
-    when_moved(port, f"t{port}", 2, freeze)
+    when_moved(port, f"t{port}", 2, freeze, credentials=out / "security" / "spy.json")
     rc, _, err = finish(proc)
     assert rc == 1, err
     rec = record_of(out)

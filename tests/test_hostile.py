@@ -1,6 +1,8 @@
 """Hostile traffic against a real team: real processes, loopback zenoh, free ports.
 
-The attacker is another client of the launcher's router (launcher/hostile.py). Every case
+The attacker is another client of the launcher's router (launcher/hostile.py), on an
+--insecure bus: under the default access control most of these messages never reach the team
+(tests/test_security.py); the defences tested here are the layer below it. Every case
 of issue 12 is here: floods of another episode, forged sequence numbers, oversize payloads,
 stray control, a second launch on a live team, a killed launcher.
 """
@@ -54,7 +56,8 @@ def test_killed_launcher_leaves_an_incomplete_record(tmp_path):
     """The launcher hosts the router: killing it must not leave a record that says the
     episode completed."""
     proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "1", "--budget", "30")
-    mover = when_moved(port, f"t{port}", 1, lambda: os.kill(proc.pid, signal.SIGKILL))
+    mover = when_moved(port, f"t{port}", 1, lambda: os.kill(proc.pid, signal.SIGKILL),
+                       credentials=out / "security" / "spy.json")
     mover.join(timeout=90)
     proc.wait(timeout=30)
     deadline = time.monotonic() + 30
@@ -78,13 +81,15 @@ def test_second_launch_on_a_live_team_is_refused(tmp_path):
             time.sleep(0.05)
         second = subprocess.run(
             [sys.executable, "-m", "launcher.cli", "run", "--connect", bus.endpoint(port),
-             "--team", team, "--budget", "0.6", "--out", str(tmp_path / "second")],
+             "--team", team, "--budget", "0.6", "--out", str(tmp_path / "second"),
+             "--security", str(out / "security")],  # the router's users: it may log in
             cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert second.returncode == 2, second.stderr
         assert "--team" in second.stderr and len(second.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "second" / "logs").exists()  # nothing was spawned
         hand = subprocess.Popen([sys.executable, "-m", "agent_node", "--id", "2", "--team",
-                                 team, "--connect", bus.endpoint(port)], cwd=ROOT,
+                                 team, "--connect", bus.endpoint(port), "--credentials",
+                                 str(out / "security" / "agent-2.json")], cwd=ROOT,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         rc, _, err = finish(proc, timeout=120)
         assert rc == 0, err

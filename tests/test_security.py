@@ -187,7 +187,7 @@ def test_a_worker_cannot_put_on_another_workers_rollout_key(tmp_path):
     sub = router.declare_subscriber(ip.keys.rollout_wildcard("r1"),
                                     lambda s: heard.append(str(s.key_expr)))
     try:
-        own, other = ip.keys.rollout("r1", auth.worker_name(0, 3)), ip.keys.rollout("r1", "w1-g0")
+        own, other = ip.keys.rollout("r1", auth.worker_name(0)), ip.keys.rollout("r1", "w1-g0")
         policy = ip.keys.policy("r1")
         r = client(bus.endpoint(port), sec / "worker-0.json",
                    [(other, b"x"), (policy, b"x"), (ip.keys.ack("r1", "w1-g0"), b"x"),

@@ -192,7 +192,8 @@ def test_spy_beside_a_three_agent_run(tmp_path):
     def before_start(t):  # every process is up: the spy joins, then the garbage comes
         proc = subprocess.Popen(
             [sys.executable, "-m", "launcher.cli", "spy", "--connect", endpoint, "--json",
-             "--duration", "90", "--interval", "0.25"],
+             "--duration", "90", "--interval", "0.25", "--credentials",
+             str(t.credential("spy"))],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         spied["proc"], spied["lines"] = proc, Lines(proc)
         spied["lines"].wait_for(lambda e: e["event"] == "ready", 60)
@@ -205,7 +206,8 @@ def test_spy_beside_a_three_agent_run(tmp_path):
     def before_stop(t):  # the episode is over, the agents linger: stats, and more garbage
         inject(t.session)
         r = subprocess.run([sys.executable, "-m", "launcher.cli", "spy", "--stats", "--team",
-                            team, "--connect", endpoint, "--json"], cwd=ROOT,
+                            team, "--connect", endpoint, "--json", "--credentials",
+                            str(t.credential("spy"))], cwd=ROOT,
                            capture_output=True, text=True, timeout=60)
         spied["stats"] = r
 

@@ -48,12 +48,14 @@ def test_swap_during_a_run_and_refusal_of_a_corrupt_checkpoint(tmp_path):
     replies = {}
 
     def before_start(t):
-        replies["ok"] = request_swap(endpoint, team, 0, str(b))
-        replies["corrupt"] = request_swap(endpoint, team, 1, str(bad))
-        replies["greedy"] = request_swap(endpoint, team, 2, str(b))
+        op = t.credential("operator")  # only the operator may swap (issue 15)
+        replies["ok"] = request_swap(endpoint, team, 0, str(b), credentials=op)
+        replies["corrupt"] = request_swap(endpoint, team, 1, str(bad), credentials=op)
+        replies["greedy"] = request_swap(endpoint, team, 2, str(b), credentials=op)
         replies["cli"] = subprocess.run(
             [sys.executable, "-m", "launcher.cli", "swap", "--team", team, "--agent", "1",
-             "--checkpoint", str(tmp_path / "missing"), "--connect", endpoint],
+             "--checkpoint", str(tmp_path / "missing"), "--connect", endpoint,
+             "--credentials", str(op)],
             cwd=ROOT, capture_output=True, text=True, timeout=60)
 
     summary = run(cfg, before_start=before_start)

@@ -45,7 +45,7 @@ import torch
 import intent_proto as ip
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint, save_checkpoint
 from agent_node.policy.critic import Critic
-from belief_service import bus
+from belief_service import auth, bus
 from belief_service.scenario import DPPO_SEEDS, Scenario
 from trainer.dppo_core import DPPOConfig, Learner
 from trainer.rollout import batch_from_payloads, check_payload, evaluate
@@ -353,11 +353,17 @@ class Trainer:
     # ---- processes ----
     def open_bus(self) -> None:
         c = self.cfg
-        if c.connect:
+        self.security = None
+        if c.connect:  # another's router: its own policy applies (no login of ours there)
             self.session, self.endpoint = bus.open_client(c.connect), c.connect
         else:
+            # Our router: a user a worker slot (and spare slots for workers started by
+            # hand), each allowed to put only on its own rollout key (issue 15).
+            self.security = auth.make(c.out / "security", run=self.run,
+                                      workers=c.workers + auth.HAND_SLOTS)
             port = c.port or bus.free_port()
-            self.session, self.endpoint = bus.open_router(port), bus.endpoint(port)
+            self.session = bus.open_router(port, security=self.security)
+            self.endpoint = bus.endpoint(port)
         self.bus_opened = time.monotonic()
         self.inbox = Inbox(self.session, self.run, self.base.config.ft_steps)
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
@@ -370,6 +376,9 @@ class Trainer:
         cmd = [sys.executable, "-m", "trainer.worker", "--connect", self.endpoint, "--run",
                self.run, "--init", str(Path(self.cfg.init).resolve()), "--parent",
                str(os.getpid())]
+        if self.security is not None:  # its slot's login, and a name the slot may use
+            cmd += ["--credentials", str(self.security / f"{auth.worker_user(slot)}.json"),
+                    "--name", auth.worker_name(slot)]
         with open(logs / f"worker-{slot}.log", "a") as f:
             proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env=env, start_new_session=True)
