@@ -135,7 +135,9 @@ class AgentNode:
         peer.intent = Intent(np.array(msg.mean), np.array(msg.cov), np.array(msg.waypoints),
                              msg.distance)
         self.counters.count("fused")
-        self.latencies.append(max(time.time() - msg.stamp, 0.0))
+        # Sender's wall clock to ours: a latency only where the clocks agree (one host, or
+        # NTP between hosts); kept signed, so that a skew shows instead of reading as 0.
+        self.latencies.append(time.time() - msg.stamp)
 
     def _on_stats(self, query) -> None:
         reply = ip.Stats(agent=self.id, counters=self.counters.snapshot())
@@ -172,7 +174,11 @@ class AgentNode:
             return ip.SwapReply(ok=False, version=self.version(),
                                 reason=f"{type(e).__name__}: {e}"[:1000])
         with self.cv:  # the planner reads its policy once per decision
-            self.planner.swap(policy)
+            try:
+                self.planner.swap(policy)
+            except Exception as e:  # a checkpoint this planner cannot take: refuse
+                return ip.SwapReply(ok=False, version=self.version(),
+                                    reason=f"planner refused it: {type(e).__name__}: {e}"[:1000])
         return ip.SwapReply(ok=True, version=policy.version)
 
     def _heartbeat(self) -> None:
@@ -272,15 +278,16 @@ class AgentNode:
         """Peers' latest intents in id order (the engine's dict order: first decisions
         happen in id order at distance 0). In the async order stale ones expire, but a done
         peer's last intent (empty waypoints) is kept, as the engine keeps it; in the ordered
-        ones an intent stands until the peer's next, as in the engine."""
-        now = time.time()
+        ones an intent stands until the peer's next, as in the engine. Its age is on our
+        clock, from its arrival: the sender's may be another machine's, set otherwise."""
+        now = time.monotonic()
         out = {}
         for j in sorted(self.peers):
             p = self.peers[j]
             if p.intent is None:
                 continue
             if (self._async() and not (p.done or p.odom_done)
-                    and now - p.intent_stamp > INTENT_TTL_S):
+                    and now - p.intent_arrived > INTENT_TTL_S):
                 continue
             out[j] = p.intent
         return out

@@ -191,7 +191,8 @@ class Peer:
     done: bool = False  # from the latest held batch, by the engine's own test
     intent: Any = None  # the latest intent (whatever the owner's on_intent keeps)
     intent_seq: int = -1
-    intent_stamp: float = 0.0
+    intent_stamp: float = 0.0  # the sender's wall clock: for latency on one host only
+    intent_arrived: float = 0.0  # our monotonic clock when it arrived: for its age
     odom_distance: float = 0.0
     odom_done: bool = False
     last_odom: float = field(default_factory=time.monotonic)  # arrival of the latest odom
@@ -460,7 +461,7 @@ class TeamStream:
         elif kind == "measurements":
             self._take_batch(sender, peer, msg)
         else:
-            self._take_intent(sender, peer, msg)
+            self._take_intent(sender, peer, msg, arrived)
 
     def _take_batch(self, sender: int, peer: Peer, msg: ip.MeasurementBatch) -> None:
         if msg.seq < peer.batches:
@@ -484,7 +485,8 @@ class TeamStream:
         peer.distance, peer.batches = msg.distance, msg.seq + 1
         self._hooks[2](sender, peer, msg, decided_at)
 
-    def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent) -> None:
+    def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent,
+                     arrived: float | None = None) -> None:
         if msg.seq <= peer.intent_seq:
             self.counters.count("duplicates")
             return
@@ -498,6 +500,7 @@ class TeamStream:
             self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
         peer.last_progress = time.monotonic()
         peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
+        peer.intent_arrived = time.monotonic() if arrived is None else arrived
         self._hooks[3](sender, peer, msg)
 
     # --- liveness ----------------------------------------------------------------------------

@@ -61,13 +61,19 @@ class Recorder:
     """Queue in, MCAP and Foxglove out. `put` is called from zenoh's threads; `run` on one."""
 
     def __init__(self, team: str, out: Path | None = None, live_port: int | None = None,
-                 hz: float = DEFAULT_HZ, exit_on_stop: bool = False):
+                 hz: float = DEFAULT_HZ, exit_on_stop: bool = False,
+                 episode: str | None = None):
+        from belief_service.stream import ControlGate
         from launcher.mcap_io import McapSink
 
         self.team, self.hz, self.exit_on_stop = team, hz, exit_on_stop
         self.control_key = ip.keys.control(team)
         self.queue: queue.Queue = queue.Queue()
         self.counters = ip.RejectCounter()
+        # A recorder the launcher started takes control as every process of the team does:
+        # its episode's start and stop only. By hand it follows each new start. Either way
+        # only the stop of the episode it follows ends an --exit-on-stop recording.
+        self.gate = ControlGate(self.counters, episode) if episode is not None else None
         self.view = derived.TeamView()
         # The server first: a busy port fails before a file is created.
         self.live = LiveSink(live_port) if live_port is not None else None
@@ -95,11 +101,25 @@ class Recorder:
             self.counters.reject("invalid")
         if self.file is not None:
             self.file.raw(key, payload, log_ns, msg)
-        if msg is not None:
+        if isinstance(msg, ip.Control):  # recorded whatever it says, obeyed only if ours
+            if key == self.control_key:
+                self._control(msg)
+        elif msg is not None:
             self.view.take(msg)
-            if (key == self.control_key and isinstance(msg, ip.Control)
-                    and msg.action == "stop"):
-                self.team_stopped = True
+
+    def _control(self, msg: ip.Control) -> None:
+        if self.gate is not None:
+            action = self.gate.take(msg)  # a refusal is counted there
+            if action == "start":
+                self.gate.latch(msg)
+                self.view.take(msg)
+            self.team_stopped |= action == "stop"
+        elif msg.action == "start":
+            self.view.take(msg)
+        elif self.view.control is not None and msg.episode == self.view.control.episode:
+            self.team_stopped = True
+        else:
+            self.counters.reject("stray_stop")
 
     def draw(self, now_ns: int, force: bool = False) -> None:
         """The derived channels, if something changed (and not more often than hz)."""
@@ -170,7 +190,7 @@ class StartError(RuntimeError):
 def serve(connect: str, team: str, out: Path | None = None, live_port: int | None = None,
           hz: float = DEFAULT_HZ, duration: float | None = None, exit_on_stop: bool = False,
           stop: threading.Event | None = None, on_ready=None, command=None,
-          credentials=None) -> dict:
+          credentials=None, episode: str | None = None) -> dict:
     """Record and/or serve one team until `stop` (or the duration, or the team's stop);
     returns {out, messages, foxglove, counters}. StartError if it cannot start."""
     from belief_service import bus
@@ -181,7 +201,7 @@ def serve(connect: str, team: str, out: Path | None = None, live_port: int | Non
     except bus.BusError as e:
         raise StartError("--connect", str(e)) from None
     try:
-        rec = Recorder(team, out, live_port, hz, exit_on_stop)
+        rec = Recorder(team, out, live_port, hz, exit_on_stop, episode)
     except OSError as e:
         session.close()
         raise StartError("--out", f"cannot write {out}: {e}") from None
@@ -227,7 +247,7 @@ def main(argv=None) -> int:
         done = serve(args.connect, args.team, args.out, args.foxglove, args.hz, args.duration,
                      args.exit_on_stop, stop,
                      lambda info: print(json.dumps({"event": "ready", **info}), flush=True),
-                     credentials=args.credentials)
+                     credentials=args.credentials, episode=args.episode)
     except StartError as e:
         log.error("%s: %s", e.param, e)
         return 1

@@ -139,7 +139,8 @@ def test_agent_started_by_hand_joins_the_team(tmp_path):
         assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.05)
     hand = subprocess.Popen([sys.executable, "-m", "agent_node", "--id", "2", "--team",
-                             f"t{port}", "--connect", bus.endpoint(port)], cwd=ROOT,
+                             f"t{port}", "--connect", bus.endpoint(port), "--credentials",
+                             str(out / "security" / "agent-2.json")], cwd=ROOT,
                             env={**os.environ, "OMP_NUM_THREADS": "1",
                                  "OPENBLAS_NUM_THREADS": "1"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

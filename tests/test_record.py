@@ -371,3 +371,33 @@ def test_replay_reproduces_the_run(recorded, tmp_path):
             assert all(p in it for p in got[key]) and len(got[key]) >= 0.9 * len(sent[key])
         else:  # BLOCK: every payload, byte for byte, in order
             assert got[key] == sent[key], key
+
+
+def test_a_stray_stop_does_not_end_a_launched_recording():
+    """Issue 12: the recorder takes control as the team does. A stop naming another
+    episode, or a second start, is counted and ignored; its own episode's stop ends it."""
+    from belief_service.scenario import Scenario
+    from launcher.recorder import Recorder
+
+    def control(action, episode):
+        return ip.encode(ip.Control(action=action, episode=episode, seed=0, agents=2,
+                                    scenario=Scenario(agents=2).model_dump()))
+
+    key = ip.keys.control("t")
+    launched = Recorder("t", exit_on_stop=True, episode="e1")
+    by_hand = Recorder("t", exit_on_stop=True)
+    for rec in (launched, by_hand):
+        rec._take(key, control("start", "e1"), 1)
+        rec._take(key, control("stop", "e9"), 2)
+        assert not rec.team_stopped
+    launched._take(key, control("start", "e2"), 3)
+    assert launched.view.control.episode == "e1"
+    launched._take(key, control("stop", "e1"), 4)
+    assert launched.team_stopped
+    counts = launched.counters.snapshot()
+    assert counts["rejected.stray_stop"] == 1 and counts["rejected.second_start"] == 1
+    by_hand._take(key, control("start", "e2"), 3)  # by hand it follows the next episode
+    by_hand._take(key, control("stop", "e1"), 4)
+    assert not by_hand.team_stopped
+    by_hand._take(key, control("stop", "e2"), 5)
+    assert by_hand.team_stopped
