@@ -358,7 +358,8 @@ def main(argv=None) -> int:
         make(args.directory, args.team, args.agents, args.run, args.workers, args.host)
     except (AuthError, ValueError) as e:
         ap.error(str(e))
-    print(f"security directory {args.directory}: users {', '.join(sorted(p.stem for p in args.directory.glob('*.json') if p.name not in (ACL, META)))}")
+    users = sorted(p.stem for p in args.directory.glob("*.json") if p.name not in (ACL, META))
+    print(f"security directory {args.directory}: users {', '.join(users)}")
     return 0
 
 

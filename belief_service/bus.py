@@ -32,6 +32,13 @@ LEASE_MS = 2000
 # link, which would take every token of the other side with it. Its own clients still
 # announce 2 s, so it notices a dead local process as fast as before.
 ROUTER_LINK_LEASE_MS = 10_000
+# zenoh's own cap on a message it takes in (transport/link/rx/max_message_size), so that an
+# oversize payload is dropped on arrival instead of being reassembled and delivered to every
+# subscriber (a 50 MB one once reached them all before the codec refused it). Measured on
+# 1.10: a router with the cap delivers nothing over it. The team's messages are capped at
+# 64 KiB by the codec; training carries rollouts and weights of up to 64 MiB.
+TEAM_MAX_MESSAGE = 1 << 20
+TRAIN_MAX_MESSAGE = (64 << 20) + (1 << 20)
 # Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
 # load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
 HEARTBEAT_S = 0.25
@@ -51,8 +58,8 @@ def endpoint(port: int, host: str = "127.0.0.1") -> str:
     return f"tcp/{host}:{port}"
 
 
-def config(mode: str, listen: list[str] | None = None,
-           connect: list[str] | None = None) -> zenoh.Config:
+def config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
+           max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Config:
     """A zenoh config with scouting off, explicit endpoints and a 2 s lease (a router with
     tls/ links to other routers: ROUTER_LINK_LEASE_MS)."""
     lease = LEASE_MS
@@ -65,13 +72,15 @@ def config(mode: str, listen: list[str] | None = None,
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("transport/link/tx/lease", str(lease))
+    c.insert_json5("transport/link/rx/max_message_size", str(max_message))
     return c
 
 
-def open_client(connect: str, credentials=None) -> zenoh.Session:
+def open_client(connect: str, credentials=None,
+                max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Session:
     """A client session of the router at `connect` (e.g. tcp/127.0.0.1:7447), as the
     user of the credential file `credentials` (None: no identity, an --insecure bus)."""
-    c = config("client", connect=[connect])
+    c = config("client", connect=[connect], max_message=max_message)
     if credentials is not None:
         try:
             auth.apply_client(c, auth.load_credential(credentials))
@@ -89,11 +98,13 @@ def open_client(connect: str, credentials=None) -> zenoh.Session:
 
 
 def open_router(port: int, host: str = "127.0.0.1", security=None,
-                listen: list[str] = (), connect: list[str] = ()) -> zenoh.Session:
+                listen: list[str] = (), connect: list[str] = (),
+                max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Session:
     """A router session listening on tcp/host:port (and `listen`), joined to the routers
     at `connect`; with `security` (a directory of belief_service.auth) it authenticates
     every client and enforces the run's policy. BusError if a port is busy."""
-    c = config("router", listen=[endpoint(port, host), *listen], connect=list(connect))
+    c = config("router", listen=[endpoint(port, host), *listen], connect=list(connect),
+               max_message=max_message)
     if security is not None:
         try:
             auth.apply_router(c, security)

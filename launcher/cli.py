@@ -368,7 +368,8 @@ def swap(
     team: str = typer.Option("aid", help="team name"),
     connect: str = typer.Option("tcp/127.0.0.1:7447", help="router to connect to"),
     timeout: float = typer.Option(30.0, min=0.1, help="seconds to wait for the agent"),
-    credentials: Optional[Path] = typer.Option(None, help="the operator credential (RUN_DIR/security/operator.json)"),
+    credentials: Optional[Path] = typer.Option(
+        None, help="the operator credential (RUN_DIR/security/operator.json)"),
 ):
     """Swap one running agent's checkpoint; it validates it or refuses and keeps the old."""
     from intent_proto import keys
@@ -436,7 +437,8 @@ def spy(
     duration: Optional[float] = typer.Option(None, help="stop after this many seconds"),
     interval: float = typer.Option(1.0, help="seconds between summaries and refreshes"),
     stats: bool = typer.Option(False, "--stats", help="read every agent's stats queryable"),
-    credentials: Optional[Path] = typer.Option(None, help="a credential file: the run's read-only RUN_DIR/security/spy.json"),
+    credentials: Optional[Path] = typer.Option(
+        None, help="a credential file: the run's read-only RUN_DIR/security/spy.json"),
 ):
     """Watch the bus: per key the type, rate, bandwidth and latest message, and who is alive."""
     import json

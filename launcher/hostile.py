@@ -138,6 +138,8 @@ class Attacker:
         for (attack, agent), n in self.sent.items():
             if attack == "episode_odom" and not odom:
                 continue
+            if attack == "huge":  # over zenoh's max message size: the router drops it
+                continue
             if attack in CONTROL_ATTACKS or agent != hearer:
                 want[COUNTER[attack]] += n
         return want

@@ -208,7 +208,8 @@ def open_session(connect: str, credentials=None):
     as the user of the credential file (the run's spy.json: read-only)."""
     from belief_service import bus
 
-    return bus.open_client(connect, credentials)
+    # It may watch training keys too: their rollouts and weights are that large.
+    return bus.open_client(connect, credentials, max_message=bus.TRAIN_MAX_MESSAGE)
 
 
 def check_keyexpr(keyexpr: str) -> str:

@@ -34,8 +34,9 @@ try:
     s = bus.open_client(endpoint, cred)
 except bus.BusError as e:
     print(json.dumps({"connected": False, "error": str(e)})); sys.exit(0)
-for key, payload in puts:
-    s.put(key, bytes.fromhex(payload))
+for key, payload in puts:  # hex, or zeros:N for a payload too large for a command line
+    n = payload.partition("zeros:")[2]
+    s.put(key, bytes(int(n)) if n else bytes.fromhex(payload))
 replies = []
 if query:
     for r in s.get(query, timeout=2.0):
@@ -48,7 +49,8 @@ print(json.dumps({"connected": True, "replies": replies}))
 
 def client(endpoint: str, cred, puts=(), query: str = "") -> dict:
     r = subprocess.run([sys.executable, "-c", CLIENT, endpoint, str(cred or ""),
-                        json.dumps([(k, p.hex()) for k, p in puts]), query], cwd=ROOT,
+                        json.dumps([(k, p if isinstance(p, str) else p.hex())
+                                    for k, p in puts]), query], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])
@@ -266,3 +268,26 @@ def test_tls_between_routers_needs_the_run_ca(tmp_path):
     finally:
         for s in (stranger, b, a):
             s.close()
+
+
+def test_an_oversize_payload_is_dropped_by_the_router_before_delivery(tmp_path):
+    """Issue 12: zenoh's own cap (transport/link/rx/max_message_size): a 5 MB put never
+    reaches a subscriber (it used to be delivered to all, then refused by the codec), and
+    the next small one still does."""
+    sec = auth.make(tmp_path / "sec", team="big", agents=2)
+    port = bus.free_port()
+    router = bus.open_router(port, security=sec)
+    try:
+        spy = Listener(bus.endpoint(port), sec / "spy.json", "aid/big/**")
+        try:
+            time.sleep(0.5)
+            key = ip.keys.intent("big", 0)
+            r = client(bus.endpoint(port), sec / "agent-0.json",
+                       [(key, "zeros:5000000"), (key, b"after")])
+            assert r["connected"]
+            spy.wait_for(key)
+            assert [p for _, p in spy.keys()] == [b"after"]
+        finally:
+            spy.close()
+    finally:
+        router.close()

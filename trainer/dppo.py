@@ -355,14 +355,16 @@ class Trainer:
         c = self.cfg
         self.security = None
         if c.connect:  # another's router: its own policy applies (no login of ours there)
-            self.session, self.endpoint = bus.open_client(c.connect), c.connect
+            self.session = bus.open_client(c.connect, max_message=bus.TRAIN_MAX_MESSAGE)
+            self.endpoint = c.connect
         else:
             # Our router: a user a worker slot (and spare slots for workers started by
             # hand), each allowed to put only on its own rollout key (issue 15).
             self.security = auth.make(c.out / "security", run=self.run,
                                       workers=c.workers + auth.HAND_SLOTS)
             port = c.port or bus.free_port()
-            self.session = bus.open_router(port, security=self.security)
+            self.session = bus.open_router(port, security=self.security,
+                                           max_message=bus.TRAIN_MAX_MESSAGE)
             self.endpoint = bus.endpoint(port)
         self.bus_opened = time.monotonic()
         self.inbox = Inbox(self.session, self.run, self.base.config.ft_steps)

@@ -190,7 +190,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     stop = bus.stop_event(args.parent)
     base = load_checkpoint(args.init)
-    session = bus.open_client(args.connect, args.credentials)
+    session = bus.open_client(args.connect, args.credentials,
+                              max_message=bus.TRAIN_MAX_MESSAGE)
     worker = Worker(session, args.run, name, base)
 
     def heartbeat():
