@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import threading
 
 import intent_proto as ip
@@ -20,6 +21,11 @@ from belief_service.scenario import Scenario
 from belief_service.stream import TeamStream
 
 log = logging.getLogger("world")
+
+# Requests waiting for the world's worker; past this many a request is answered "busy" at
+# once (counted as dropped.measure), so a flood of queries neither grows the world nor
+# holds zenoh's thread. A healthy team has one request in flight per agent.
+MEASURE_QUEUE = 256
 
 
 class World:
@@ -40,6 +46,10 @@ class World:
             session.declare_queryable(ip.keys.world_measure(team), self._on_measure),
         ]
         self.stream.start_worker()
+        self.requests: queue.Queue = queue.Queue(maxsize=MEASURE_QUEUE)
+        self._closed = threading.Event()
+        self._worker = threading.Thread(target=self._serve, daemon=True, name="measure")
+        self._worker.start()
         # Declared last: a present token means the queryable is ready.
         self._token = session.liveliness().declare_token(ip.keys.alive(team, "world", 0))
 
@@ -54,6 +64,28 @@ class World:
         log.info("episode %s: seed %d", msg.episode, msg.seed)
 
     def _on_measure(self, query) -> None:
+        """zenoh's thread: queue only (decoding and the field are the worker's)."""
+        try:
+            self.requests.put_nowait(query)
+        except queue.Full:
+            self.counters.count("dropped.measure")
+            query.reply_err(b"busy: too many measurement requests")
+            query.drop()
+
+    def _serve(self) -> None:
+        while not self._closed.is_set():
+            try:
+                query = self.requests.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self._answer(query)
+            except Exception:  # a reply to a querier already gone: the next one
+                log.exception("measure request")
+            finally:
+                query.drop()  # finalizes the query: the querier's get ends now
+
+    def _answer(self, query) -> None:
         req = ip.safe_decode(bus.payload_bytes(query), ip.MeasureRequest, self.counters)
         env = self.env
         if req is None:
@@ -69,6 +101,8 @@ class World:
         self._token.undeclare()
         for s in self._subs:
             s.undeclare()
+        self._closed.set()
+        self._worker.join(timeout=2.0)
         self.stream.close()
 
 

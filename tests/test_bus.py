@@ -184,7 +184,8 @@ def test_killed_agent_leaves_the_team_finishing(tmp_path):
     """The others finish, but the run is not complete: it says who and why, exit 1."""
     proc, port, out = aid_run(tmp_path, "--agents", "3", "--seed", "4", "--budget", "3.0")
     victim = agent_pid(proc.pid, 1)
-    when_moved(port, f"t{port}", 1, lambda: os.kill(victim, signal.SIGKILL), credentials=out / "security" / "spy.json")
+    when_moved(port, f"t{port}", 1, lambda: os.kill(victim, signal.SIGKILL),
+               credentials=out / "security" / "spy.json")
     rc, stdout, err = finish(proc)
     assert rc == 1, err
     rec = record_of(out)

@@ -13,7 +13,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,7 +117,8 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
             forged = [
                 (ip.keys.intent(team, 0), ip.encode(ip.Intent(
                     agent=0, seq=1000, episode=t.episode, mean=np.array([0.5, 0.5]),
-                    cov=np.eye(2) * 0.01, waypoints=np.full((1, 2), 0.5), distance=0.0, stamp=time.time()))),
+                    cov=np.eye(2) * 0.01, waypoints=np.full((1, 2), 0.5), distance=0.0,
+                    stamp=time.time()))),
                 (ip.keys.measurements(team, 0), ip.encode(ip.MeasurementBatch(
                     agent=0, seq=0, episode=t.episode, points=np.full((1, 2), 0.5),
                     values=np.ones(1), distance=0.1))),
@@ -290,4 +290,47 @@ def test_an_oversize_payload_is_dropped_by_the_router_before_delivery(tmp_path):
         finally:
             spy.close()
     finally:
+        router.close()
+
+
+def test_the_world_answers_off_zenohs_thread_and_refuses_a_flood():
+    """Issue 12: the world's queryable only queues; its worker decodes and measures. A
+    flood of 1,500 large requests at once is answered, the overflow at once with "busy"
+    (counted as dropped.measure), and a request after the flood is answered with values."""
+    from belief_service.scenario import Scenario
+    from belief_service.world import MEASURE_QUEUE, World
+
+    port = bus.free_port()
+    router = bus.open_router(port)  # an open bus: the world's own defences alone
+    client = bus.open_client(bus.endpoint(port))
+    world = World(router, "wf")
+    try:
+        router.put(ip.keys.control("wf"), ip.encode(ip.Control(
+            action="start", episode="e1", seed=0, agents=2,
+            scenario=Scenario(agents=2).model_dump())))
+        deadline = time.monotonic() + 10
+        while world.env is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        key = ip.keys.world_measure("wf")
+        big = ip.encode(ip.MeasureRequest(agent=0, points=np.random.default_rng(0).random(
+            (3500, 2))))
+        pending = [client.get(key, payload=big, timeout=60) for _ in range(1500)]
+        ok = busy = 0
+        for handler in pending:
+            for r in handler:
+                if r.ok is not None:
+                    ok += 1
+                elif r.err.payload.to_bytes().startswith(b"busy"):
+                    busy += 1
+        assert ok + busy == 1500 and ok >= MEASURE_QUEUE and busy > 0, (ok, busy)
+        assert world.counters.snapshot()["dropped.measure"] == busy
+        one = ip.encode(ip.MeasureRequest(agent=1, points=np.full((1, 2), 0.5)))
+        replies = [r for r in client.get(key, payload=one, timeout=10)]
+        assert len(replies) == 1 and replies[0].ok is not None
+        values = ip.decode(replies[0].ok.payload.to_bytes(), ip.MeasureReply).values
+        assert np.allclose(values, world.env.measure(np.full((1, 2), 0.5)))
+    finally:
+        world.close()
+        client.close()
         router.close()
