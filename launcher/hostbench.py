@@ -70,7 +70,7 @@ def ping(connect: str, credentials: str | None, team: str, n: int) -> dict:
             break
         except queue.Empty:
             if time.monotonic() > deadline:
-                raise SystemExit("no echo from host b within 60 s")
+                raise SystemExit("no echo from host b within 60 s") from None
     time.sleep(0.5)
     while not back.empty():
         back.get()
