@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -73,3 +74,31 @@ def test_swap_during_a_run_and_refusal_of_a_corrupt_checkpoint(tmp_path):
     stats = json.loads((tmp_path / "run" / "stats.json").read_text())
     assert stats["0"]["swaps.ok"] == 1
     assert stats["1"]["swaps.refused"] == 2  # the corrupt and the missing checkpoint
+
+
+def test_a_checkpoint_the_planner_cannot_take_is_refused_not_a_crash(tmp_path):
+    """Issue 12: the planner's own check can fail after the checkpoint loaded (here the
+    agent's `execute_waypoints=8` against a new horizon of 4): the agent answers with the
+    reason and keeps the old checkpoint, instead of raising in zenoh's callback."""
+    from agent_node.node import AgentNode
+    from belief_service import bus
+    from launcher.swap import request_swap
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    va = tiny(a, 0)
+    torch.manual_seed(1)
+    cfg = dataclasses.replace(PolicyConfig.tiny(), horizon=4)
+    save_checkpoint(b, encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg)
+    port = bus.free_port()
+    router = bus.open_router(port)
+    node = AgentNode(router, "sw", 0, f"diffusion:{a}@execute_waypoints=8")
+    try:
+        reply = request_swap(bus.endpoint(port), "sw", 0, str(b), timeout=20)
+        assert reply is not None and not reply.ok, reply
+        assert "planner refused it" in reply.reason and "horizon" in reply.reason
+        assert reply.version == va == node.version()
+        assert node.counters.snapshot()["swaps.refused"] == 1
+    finally:
+        node.close()
+        router.close()
