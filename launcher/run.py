@@ -593,6 +593,9 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
     for e in listen or []:
         if not e.startswith(("tcp/", "tls/")):
             raise bad("--listen", f"{e!r} is not an endpoint like tls/HOST:PORT")
+    if insecure and any(e.startswith("tls/") for e in listen or []):
+        raise bad("--listen", "a tls/ endpoint needs the run's certificates: drop --insecure "
+                  "(or listen on tcp/)")
     if connect is not None and listen:
         raise bad("--listen", "only the launcher's own router listens: drop --connect")
     return RunConfig(scenario=scenario, planners=planners, seed=seed, lockstep=lockstep,
