@@ -133,7 +133,8 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
         it = plan.intent
         intents[i] = Intent(it.mean, it.cov, np.zeros((0, 2)) if a.done else rest, it.distance)
         decisions.append({"agent": i, "distance": obs.distance, "seconds": seconds,
-                          "timings": {**plan.info.get("timings", {}), "gp_update": update}})
+                          "timings": {**plan.info.get("timings", {}), "gp_update": update},
+                          "evaluations": plan.info.get("evaluations", {})})
         intent_log.append({"agent": i, "distance": obs.distance, "mean": it.mean.tolist(),
                            "cov": it.cov.tolist(), "waypoints": plan.path.tolist()})
         team = sum(ag.distance for ag in agents)

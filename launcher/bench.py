@@ -98,7 +98,12 @@ def summarize(records: list[dict], baseline: str | None = None, n_boot: int = 10
             for d in r["decisions"]:
                 for k, v in d["timings"].items():
                     parts.setdefault(k, []).append(v)
+        # Network evaluations per decision, by network (0 for planners without one).
+        nets = {k for r in recs for d in r["decisions"] for k in d.get("evaluations", {})}
+        evals = {k: float(np.mean([d.get("evaluations", {}).get(k, 0)
+                                   for r in recs for d in r["decisions"]])) for k in nets}
         row = {"planner": spec, "agents": n, "episodes": len(recs),
+               "evaluations_per_decision": evals,
                "trace_mean": float(tr.mean()), "trace_std": float(tr.std()),
                "time_mean_s": float(wt.mean()), "time_std_s": float(wt.std()),
                "decision_ms_p50": float(np.percentile(dec, 50) * 1e3),

@@ -6,10 +6,18 @@ from rich.console import Console
 from rich.table import Table
 
 
+def net_calls(row: dict) -> str:
+    """Network evaluations per decision, e.g. '1 enc + 5 den' ('-' for none)."""
+    ev = row.get("evaluations_per_decision") or {}
+    short = {"encoder": "enc", "denoiser": "den"}
+    return " + ".join(f"{v:.3g} {short.get(k, k)}" for k, v in sorted(ev.items())) or "-"
+
+
 def print_summary(summary: dict, console: Console | None = None) -> None:
     console = console or Console(width=160)
     table = Table(title="final covariance trace (lower is better) and time per episode")
-    for col in ("planner", "agents", "episodes", "trace", "time (s)", "decision p50/p95 (ms)"):
+    for col in ("planner", "agents", "episodes", "trace", "time (s)", "decision p50/p95 (ms)",
+                "net calls"):
         table.add_column(col)
     base = summary.get("baseline")
     if base:
@@ -19,7 +27,7 @@ def print_summary(summary: dict, console: Console | None = None) -> None:
         cells = [r["planner"], str(r["agents"]), str(r["episodes"]),
                  f"{r['trace_mean']:.1f} +- {r['trace_std']:.1f}",
                  f"{r['time_mean_s']:.3f} +- {r['time_std_s']:.3f}",
-                 f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f}"]
+                 f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f}", net_calls(r)]
         if base:
             v = r.get("vs_baseline")
             if v and v.get("seeds"):
@@ -35,8 +43,9 @@ def print_summary(summary: dict, console: Console | None = None) -> None:
 def markdown_table(summary: dict) -> str:
     """The same table as Markdown, for docs/BENCHMARKS.md."""
     base = summary.get("baseline")
-    head = "| planner | agents | episodes | trace | time (s) | decision p50 / p95 (ms) |"
-    sep = "|---|---|---|---|---|---|"
+    head = ("| planner | agents | episodes | trace | time (s) | decision p50 / p95 (ms) "
+            "| net calls |")
+    sep = "|---|---|---|---|---|---|---|"
     if base:
         head += f" trace - {base} [95% CI] | time ratio |"
         sep += "---|---|"
@@ -45,7 +54,7 @@ def markdown_table(summary: dict) -> str:
         line = (f"| {r['planner']} | {r['agents']} | {r['episodes']} | "
                 f"{r['trace_mean']:.1f} +- {r['trace_std']:.1f} | "
                 f"{r['time_mean_s']:.3f} +- {r['time_std_s']:.3f} | "
-                f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f} |")
+                f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f} | {net_calls(r)} |")
         if base:
             v = r.get("vs_baseline")
             if v and v.get("seeds"):

@@ -42,7 +42,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
     tiny(tmp_path / "ck", want)
     meta = json.loads((tmp_path / "ck" / "config.json").read_text())
     assert meta["planning"] == {"candidates": 16, "virtual": "mean", "execute_waypoints": 3,
-                                "sampler": "ddpm", "steps": None}
+                                "sampler": "ddpm", "steps": None, "eta": 0.0}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -55,8 +55,10 @@ def test_planning_round_trips_through_config_json(tmp_path):
     ({"candidates": 0}, "candidates must be an integer >= 1"),
     ({"candidates": 2.5}, "candidates must be an integer >= 1"),
     ({"virtual": "median"}, "virtual must be one of zero, mean"),
-    ({"sampler": "ddim"}, "sampler must be one of ddpm"),
+    ({"sampler": "ddim2"}, "sampler must be one of ddpm, ddim"),
     ({"steps": 3}, "sampler 'ddpm' runs all 6 denoising steps"),
+    ({"sampler": "ddim", "steps": 7}, "steps=7 exceeds the checkpoint's 6 denoising steps"),
+    ({"sampler": "ddim", "eta": 1.5}, "eta must be a number in [0, 1]"),
     ({"execute_waypoints": 9}, "exceeds the policy's horizon of 8"),
     ({"candidate": 5}, "unknown keys ['candidate']"),
 ])

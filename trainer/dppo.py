@@ -47,7 +47,7 @@ from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint, save_che
 from agent_node.policy.critic import Critic
 from belief_service import bus
 from belief_service.scenario import DPPO_SEEDS, Scenario
-from trainer.dppo_core import DPPOConfig, Learner
+from trainer.dppo_core import DPPOConfig, FineTunedChain, Learner
 from trainer.rollout import batch_from_payloads, check_payload, evaluate
 
 # Batching and step sizes: the reference's (REFERENCE.md), and ours for a 2-core CPU, where
@@ -257,8 +257,11 @@ class Trainer:
         self.ft_encoder = (copy.deepcopy(b.ft_encoder or b.encoder)
                            if cfg.dppo.train_encoder else None)
         self.critic = b.critic if b.critic is not None else self.new_critic()
+        # The fine-tuned steps of the chain the base's planning samples (DDPM or DDIM).
+        self.chain = FineTunedChain.of(b.ddpm, b.planning.sampler, b.planning.steps,
+                                       cfg.dppo.ddim_eta)
         self.learner = Learner(b.ddpm, b.encoder, self.ft_denoiser, self.critic, cfg.dppo,
-                               pc.action_scale, self.ft_encoder)
+                               pc.action_scale, self.ft_encoder, chain=self.chain)
         self.iteration, self.next_seed, self.elapsed = 0, cfg.first_seed, 0.0
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict] = []
@@ -359,7 +362,7 @@ class Trainer:
             port = c.port or bus.free_port()
             self.session, self.endpoint = bus.open_router(port), bus.endpoint(port)
         self.bus_opened = time.monotonic()
-        self.inbox = Inbox(self.session, self.run, self.base.config.ft_steps)
+        self.inbox = Inbox(self.session, self.run, len(self.chain))
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
                                                          congestion_control=bus.BLOCK)
 

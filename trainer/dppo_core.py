@@ -71,6 +71,10 @@ class DPPOConfig:
     # the start state, so the optimal policy is unchanged while the return no longer carries
     # the trace already reached, which the critic would otherwise have to explain.
     reward: str = "terminal"
+    # DDIM chains (a checkpoint planning with sampler "ddim"): the noise scale of the
+    # fine-tuned steps while fine-tuning, DPPO's own setting for DDIM (eta = 1); the bench
+    # keeps sampling with the checkpoint's eta.
+    ddim_eta: float = 1.0
 
     def __post_init__(self) -> None:
         if self.floor_units not in ("model", "raw"):
@@ -87,6 +91,8 @@ class DPPOConfig:
             raise ValueError(f"target_kl must be > 0, got {self.target_kl}")
         if self.std_floor <= 0:
             raise ValueError(f"std_floor must be > 0, got {self.std_floor}")
+        if not 0 <= self.ddim_eta <= 1:
+            raise ValueError(f"ddim_eta must be in [0, 1], got {self.ddim_eta}")
 
     def min_std(self, action_scale: float) -> float:
         """The floor in model units, as DDPM.sample and step_mean_std take it."""
@@ -131,18 +137,50 @@ def element_log_prob(x: Tensor, mean: Tensor, std: Tensor, cfg: DPPOConfig,
     return lp.mean(dim=(-1, -2))
 
 
+@dataclass(frozen=True)
+class FineTunedChain:
+    """The steps DPPO optimises: those of the sampler's chain with k < ft_steps, noisiest
+    first (`ks`), each landing on `k_prevs`; `sampler` "ddpm" (consecutive steps, the
+    DDPM posterior) or "ddim" (the DDIM step with noise `eta`)."""
+
+    sampler: str
+    ks: tuple[int, ...]
+    k_prevs: tuple[int, ...]
+    eta: float = 1.0
+
+    @classmethod
+    def of(cls, ddpm: DDPM, sampler: str = "ddpm", steps: int | None = None,
+           eta: float = 1.0) -> FineTunedChain:
+        ks, k_prevs = ddpm.chain_steps(sampler, steps)
+        n = ddpm.ft_count(sampler, steps)
+        return cls(sampler, tuple(ks[-n:]), tuple(k_prevs[-n:]), eta)
+
+    def __len__(self) -> int:
+        return len(self.ks)
+
+
 def chain_log_prob(ddpm: DDPM, model: ConditionalUnet1D, chains: Tensor, cond: Tensor,
-                   cfg: DPPOConfig, action_scale: float) -> Tensor:
+                   cfg: DPPOConfig, action_scale: float,
+                   chain: FineTunedChain | None = None) -> Tensor:
     """Log-probability of each fine-tuned step of each chain under `model`.
 
     chains (B, K'+1, T, A), cond (B, C) -> (B, K'). One U-Net call over all B*K' steps.
+    chain None: the DDPM chain's last K' steps (k = K'-1 ... 0).
     """
     B, n = chains.shape[0], chains.shape[1] - 1
-    ks = torch.arange(n - 1, -1, -1, device=chains.device).repeat(B)  # k of step i: n-1-i
     x_in = chains[:, :-1].reshape(B * n, *chains.shape[2:])
     x_out = chains[:, 1:].reshape(B * n, *chains.shape[2:])
-    mean, std = ddpm.step_mean_std(model, x_in, ks, cond.repeat_interleave(n, dim=0),
-                                   cfg.min_std(action_scale))
+    cond_n = cond.repeat_interleave(n, dim=0)
+    if chain is None or chain.sampler == "ddpm":
+        ks = torch.arange(n - 1, -1, -1, device=chains.device).repeat(B)  # k of step i: n-1-i
+        mean, std = ddpm.step_mean_std(model, x_in, ks, cond_n, cfg.min_std(action_scale))
+    else:
+        if len(chain) != n:
+            raise ValueError(f"chains cover {n} steps, the fine-tuned chain {len(chain)}")
+        ks = torch.tensor(chain.ks, device=chains.device).repeat(B)
+        k_prevs = torch.tensor(chain.k_prevs, device=chains.device).repeat(B)
+        mean, std = ddpm.ddim_mean_std(model, x_in, ks, k_prevs, cond_n, chain.eta,
+                                       cfg.min_std(action_scale))
     return element_log_prob(x_out, mean, std, cfg, action_scale).view(B, n)
 
 
@@ -224,8 +262,9 @@ class Learner:
     def __init__(self, ddpm: DDPM, encoder: ObservationEncoder, ft_denoiser: ConditionalUnet1D,
                  critic: Critic, cfg: DPPOConfig, action_scale: float,
                  ft_encoder: ObservationEncoder | None = None, device: str = "cpu",
-                 chunk: int = 256):
+                 chunk: int = 256, chain: FineTunedChain | None = None):
         self.ddpm, self.encoder, self.ft_denoiser, self.critic = ddpm, encoder, ft_denoiser, critic
+        self.chain = chain  # None: the DDPM chain's last ft_steps steps
         self.ft_encoder, self.cfg, self.scale, self.device = ft_encoder, cfg, action_scale, device
         self.chunk = chunk  # batch size for the no-grad passes (values, frozen conditions)
         actor = list(ft_denoiser.parameters())
@@ -284,7 +323,8 @@ class Learner:
         with torch.no_grad():
             for mb in first:
                 old_lp[mb] = chain_log_prob(self.ddpm, self.ft_denoiser, chains[mb],
-                                            self.actor_cond(batch, mb, cond), cfg, self.scale)
+                                            self.actor_cond(batch, mb, cond), cfg, self.scale,
+                                            self.chain)
         gap = float("nan")
         if batch.worker_logprobs is not None:
             gap = float((old_lp.cpu() - torch.from_numpy(batch.worker_logprobs)).abs().max())
@@ -301,7 +341,8 @@ class Learner:
             for j, mb in enumerate(order):
                 with torch.set_grad_enabled(learn_actor):
                     new_lp = chain_log_prob(self.ddpm, self.ft_denoiser, chains[mb],
-                                            self.actor_cond(batch, mb, cond), cfg, self.scale)
+                                            self.actor_cond(batch, mb, cond), cfg, self.scale,
+                                            self.chain)
                 a = adv_t[mb]
                 a = (a - a.mean()) / (a.std() + 1e-8) if len(mb) > 1 else a * 0
                 pg, st = ppo_loss(new_lp, old_lp[mb], a, clip, discount)

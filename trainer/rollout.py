@@ -59,10 +59,14 @@ class RolloutPlanner(DiffusionPlanner):
         cond = p.encoder(inp)
         ft_cond = p.ft_encoder(inp) if p.ft_encoder is not None else None
         t1 = time.perf_counter()
+        plan = self.planning
+        eta = self.cfg.ddim_eta  # a DDIM chain explores with DPPO's eta, not the bench's
         out = p.ddpm.sample(p.denoiser, cond, self.candidates, generator=self.generator,
                             ft_model=p.ft_denoiser, ft_cond=ft_cond, return_chain=True,
-                            min_std=self.cfg.min_std(scale))
-        n = p.config.ft_steps
+                            min_std=self.cfg.min_std(scale), sampler=plan.sampler,
+                            steps=plan.steps, eta=eta)
+        self.evaluations = {"encoder": 1 + (p.ft_encoder is not None), "denoiser": len(out.ks)}
+        n = p.ddpm.ft_count(plan.sampler, plan.steps)
         chains = out.chain[0, :, -(n + 1):]  # (C, K'+1, T, A)
         lp = element_log_prob(chains[:, 1:], out.means[0, :, -n:], out.stds[0, :, -n:],
                               self.cfg, scale)  # (C, K')

@@ -1,7 +1,7 @@
 """AID's planner: a diffusion policy that samples whole 8-waypoint paths in one shot.
 
 Per decision: build the two-frame observation, encode it once, denoise C candidate delta
-sequences (20 DDPM steps), turn them into waypoints clipped to the map and to the remaining
+sequences (20 DDPM steps, or S DDIM steps), turn them into waypoints clipped to the map and to the remaining
 budget, score each by the predicted covariance trace after measuring at its waypoints (on
 top of the peers' not-yet-executed plans, as the expert it clones does; the reference code
 leaves the peers out here), execute the best one's first T_a waypoints, and publish an
@@ -33,6 +33,7 @@ from belief_service.scenario import Scenario
 warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
 BUNDLED = {"diffusion": "diffusion", "diffusion-ft": "diffusion-ft", "aid": "aid"}
+ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
 
 
 def checkpoint_root() -> Path:
@@ -84,6 +85,7 @@ class DiffusionPlanner:
             ("candidates", candidates), ("execute_waypoints", execute_waypoints),
             ("virtual", virtual)) if v is not None})
         self.device = next(policy.denoiser.parameters()).device
+        self.evaluations: dict[str, int] = {}  # network calls of the last decision, by net
         self._take(policy)
 
     def _take(self, policy: LoadedPolicy) -> None:
@@ -143,6 +145,13 @@ class DiffusionPlanner:
                 cache[self.candidates] = unet
         return cache[self.candidates]
 
+    def _onednn(self) -> bool:
+        """oneDNN convolutions on CPU only from ONEDNN_MIN_BATCH candidates: below it they
+        are slower than the default kernels (measured 2-2.5x at 5), above it faster (the
+        bundled U-Net at batch 16 / 32 / 64: 12 / 16 / 22 ms against 27 / 44 / 79 ms on one
+        loaded thread). `diffusion` and `diffusion-ft` sample 5, so they keep their traces."""
+        return self.device.type != "cpu" or self.candidates >= ONEDNN_MIN_BATCH
+
     def warm_up(self) -> None:
         """Trace the denoisers for this candidate count now, not at the first decision."""
         self._fast(self.policy.denoiser)
@@ -188,15 +197,19 @@ class DiffusionPlanner:
         ft_cond = (self._condition(p.ft_encoder, "ft_encoder", node, agent)
                    if p.ft_encoder is not None else None)
         t2 = time.perf_counter()
-        with torch.backends.mkldnn.flags(enabled=self.device.type != "cpu"):
+        plan = self.planning
+        with torch.backends.mkldnn.flags(enabled=self._onednn()):
             out = p.ddpm.sample(self._fast(p.denoiser), cond, self.candidates,
                                 shape=(p.denoiser.horizon, p.denoiser.action_dim),
                                 generator=self.generator, ft_cond=ft_cond,
                                 ft_model=None if p.ft_denoiser is None else self._fast(
-                                    p.ft_denoiser))
+                                    p.ft_denoiser),
+                                sampler=plan.sampler, steps=plan.steps, eta=plan.eta)
         deltas = (out.x0[0] * p.config.action_scale).double().cpu().numpy()
         t3 = time.perf_counter()
         way = np.clip(obs.position + np.cumsum(deltas, axis=1), 0.0, 1.0)
+        # Network evaluations: one batched U-Net call (all candidates) per denoising step.
+        self.evaluations = {"encoder": 1 + (p.ft_encoder is not None), "denoiser": len(out.ks)}
         return way, {"observation": t1 - t0, "encoder": t2 - t1, "denoise": t3 - t2}
 
     def plan(self, obs: Observation) -> Plan:
@@ -216,4 +229,5 @@ class DiffusionPlanner:
         return Plan(path=path, execute=execute,
                     intent=fit_intent(way.reshape(-1, 2), path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
-                          "timings": timings, "version": self.policy.version})
+                          "timings": timings, "version": self.policy.version,
+                          "evaluations": self.evaluations})

@@ -11,6 +11,14 @@ Conventions (the same as diffusers' DDPMScheduler with K train = K inference ste
   i >= K - ft_steps; the frozen model runs k >= ft_steps.
 - x0 predictions are clamped to [-clip_sample, clip_sample]; the posterior variance is
   "fixed_small" (beta_tilde), clipped at 1e-20.
+
+Few-step sampling (DDIM, Song et al. 2021) runs the same model on a subsequence of the
+steps, `ddim_steps(S)`: S step indices from K-1 down to 0, evenly spaced ("trailing", so
+the first call sees pure noise). A DDIM step maps x_k to x_{k'} (k' the next index, -1
+after k = 0, where alpha_bar is 1) with noise sigma = eta * sqrt(beta_tilde(k, k')); with
+eta = 1 and all K steps it is the DDPM step above (the same mean and std), with eta = 0 it
+is deterministic. The DDPM path is kept as it was, so `diffusion` and `diffusion-ft` keep
+their traces bit for bit.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -60,11 +69,14 @@ class SampleResult:
     chain  (B, n, K+1, T, A) x_{K-1}..x_{-1}=x0; None unless return_chain.
     means  (B, n, K, T, A) the mean of each denoising step's Gaussian; None unless return_chain.
     stds   (B, n, K, T, A) its std (floored by min_std); None unless return_chain.
-    ks     (K,) the step index k of each denoising step: K-1, ..., 0.
+    ks     (K,) the step index k of each denoising step: K-1, ..., 0 (DDPM), or the
+           S indices of a DDIM chain (then K reads S above).
+    k_prevs (K,) the index each step lands on (ks shifted, -1 last); None for DDPM.
     """
 
     x0: Tensor
     ks: Tensor
+    k_prevs: Tensor | None = None
     chain: Tensor | None = None
     means: Tensor | None = None
     stds: Tensor | None = None
@@ -80,6 +92,18 @@ class SampleResult:
             raise ValueError("sample(..., return_chain=True) is needed for the chain")
         sub = self.chain[:, :, -(n_steps + 1):]
         return self.ks[-n_steps:], sub[:, :, :-1], sub[:, :, 1:]
+
+
+def ddim_steps(n_train: int, n_steps: int) -> list[int]:
+    """The S = n_steps step indices a DDIM chain runs, noisiest first: K-1 ... 0 evenly
+    spaced and rounded ("trailing" spacing: every chain starts from pure noise at K-1 and
+    ends at k = 0). n_steps = K gives K-1, ..., 0, the DDPM chain's own steps."""
+    if not 1 <= n_steps <= n_train:
+        raise ValueError(f"DDIM steps must be in [1, {n_train}], got {n_steps}")
+    if n_steps == 1:
+        return [n_train - 1]
+    # S <= K points over K-1 are >= 1 apart, so rounding keeps them distinct.
+    return [int(round(v)) for v in np.linspace(n_train - 1, 0, n_steps)]
 
 
 class DDPM:
@@ -109,6 +133,8 @@ class DDPM:
             "coef_x0": ac_prev.sqrt() * betas / (1 - ac),
             "coef_xk": alphas.sqrt() * (1 - ac_prev) / (1 - ac),
             "post_std": var.clamp(min=1e-20).sqrt(),
+            # alpha_bar_{k'} looked up at k' + 1: index 0 is k' = -1 (alpha_bar 1, clean).
+            "ac_ext": torch.cat([torch.ones(1, dtype=ac.dtype), ac]),
         }
         self._sched = {name: t.float().to(device) for name, t in sched.items()}
 
@@ -185,6 +211,56 @@ class DDPM:
             std = std.clamp(min=min_std)
         return mean, std
 
+    def ddim_mean_std(
+        self,
+        model: Denoiser,
+        x_k: Tensor,
+        k: Tensor | int,
+        k_prev: Tensor | int,
+        cond: Tensor,
+        eta: float,
+        min_std: float | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Mean and std of the DDIM step x_k -> x_{k_prev} (k_prev < k; -1 is the clean
+        end): x0 predicted and clamped as in step_mean_std, the noise re-derived from the
+        clamped x0 (diffusers' use_clipped_model_output, which makes eta = 1 over
+        consecutive steps the DDPM step), sigma = eta * sqrt(beta_tilde(k, k_prev)) raised
+        to at least min_std. Both shaped like x_k; differentiable."""
+        k = self._steps(k, x_k.shape[0], x_k.device)
+        k_prev = self._steps(k_prev, x_k.shape[0], x_k.device)
+        ab = self._at("alphas_cumprod", k, x_k)
+        ab_prev = self._at("ac_ext", k_prev + 1, x_k)
+        eps = model(x_k, k, cond)
+        x0 = ((x_k - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-self.clip_sample,
+                                                                 self.clip_sample)
+        eps = (x_k - ab.sqrt() * x0) / (1 - ab).sqrt()
+        var = (1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev)
+        sigma = eta * var.clamp(min=0).sqrt()
+        mean = ab_prev.sqrt() * x0 + (1 - ab_prev - sigma**2).clamp(min=0).sqrt() * eps
+        std = sigma.expand_as(x_k)
+        if min_std is not None:
+            std = std.clamp(min=min_std)
+        return mean, std
+
+    def chain_steps(self, sampler: str = "ddpm",
+                    steps: int | None = None) -> tuple[list[int], list[int]]:
+        """(ks, k_prevs) of the chain a sampler runs: DDPM all K steps, DDIM `steps` of
+        them (all K when None)."""
+        if sampler == "ddpm":
+            if steps not in (None, self.n_steps):
+                raise ValueError(f"sampler 'ddpm' runs all {self.n_steps} steps, got {steps}")
+            ks = list(range(self.n_steps - 1, -1, -1))
+        elif sampler == "ddim":
+            ks = ddim_steps(self.n_steps, self.n_steps if steps is None else steps)
+        else:
+            raise ValueError(f"unknown sampler {sampler!r} (choose ddpm or ddim)")
+        return ks, ks[1:] + [-1]
+
+    def ft_count(self, sampler: str = "ddpm", steps: int | None = None) -> int:
+        """How many steps of that chain the fine-tuned denoiser runs (those with k <
+        ft_steps): the length of the chain DPPO optimises."""
+        return sum(k < self.ft_steps for k in self.chain_steps(sampler, steps)[0])
+
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
     def sample(
@@ -200,6 +276,9 @@ class DDPM:
         deterministic: bool = False,
         ft_model: Denoiser | None = None,
         ft_cond: Tensor | None = None,
+        sampler: str = "ddpm",
+        steps: int | None = None,
+        eta: float = 0.0,
     ) -> SampleResult:
         """Draw n_samples action sequences for each of the B conditions cond (B, C).
 
@@ -211,7 +290,13 @@ class DDPM:
         ft_model: if given, runs the last ft_steps steps (k < ft_steps) while `model` (the
             frozen copy) runs k >= ft_steps; ft_cond is its condition (defaults to cond).
         generator: a torch.Generator on cond's device makes the draw reproducible.
+        sampler, steps, eta: "ddpm" (all K steps; steps and eta unused) or "ddim" over
+            `steps` steps (None: all K) with noise scale eta (0: deterministic but for
+            the initial noise and the min_std floor).
         """
+        if sampler != "ddpm":
+            return self._sample_ddim(model, cond, n_samples, shape, generator, return_chain,
+                                     min_std, deterministic, ft_model, ft_cond, steps, eta)
         if shape is None:
             shape = (model.horizon, model.action_dim)  # type: ignore[attr-defined]
         B, dev = cond.shape[0], cond.device
@@ -242,6 +327,44 @@ class DDPM:
             return t.view(B, n_samples, *t.shape[1:])
 
         result = SampleResult(x0=per_sample(x), ks=ks)
+        if return_chain:
+            result.chain = per_sample(torch.stack(chain, dim=1))
+            result.means = per_sample(torch.stack(means, dim=1))
+            result.stds = per_sample(torch.stack(stds, dim=1))
+        return result
+
+    def _sample_ddim(self, model, cond, n_samples, shape, generator, return_chain, min_std,
+                     deterministic, ft_model, ft_cond, steps, eta) -> SampleResult:
+        """`sample` with sampler="ddim": the same conventions over the DDIM chain."""
+        if shape is None:
+            shape = (model.horizon, model.action_dim)
+        B, dev = cond.shape[0], cond.device
+        cond = cond.repeat_interleave(n_samples, dim=0)
+        if ft_model is not None:
+            ft_cond = cond if ft_cond is None else ft_cond.repeat_interleave(n_samples, dim=0)
+        ks, k_prevs = self.chain_steps("ddim", steps)
+        x = torch.randn((B * n_samples, *shape), device=dev, generator=generator)
+        chain, means, stds = [x], [], []
+        for k, k_prev in zip(ks, k_prevs, strict=True):
+            use_ft = ft_model is not None and k < self.ft_steps
+            mean, std = self.ddim_mean_std(ft_model if use_ft else model, x, k, k_prev,
+                                           ft_cond if use_ft else cond, eta, min_std)
+            last = k_prev < 0
+            if deterministic or (min_std is None and (last or eta == 0)):
+                x = mean
+            else:
+                x = mean + std * torch.randn(x.shape, device=dev, generator=generator)
+            if last:
+                x = x.clamp(-self.clip_sample, self.clip_sample)
+            chain.append(x)
+            means.append(mean)
+            stds.append(std)
+
+        def per_sample(t: Tensor) -> Tensor:
+            return t.view(B, n_samples, *t.shape[1:])
+
+        result = SampleResult(x0=per_sample(x), ks=torch.tensor(ks, device=dev),
+                              k_prevs=torch.tensor(k_prevs, device=dev))
         if return_chain:
             result.chain = per_sample(torch.stack(chain, dim=1))
             result.means = per_sample(torch.stack(means, dim=1))

@@ -4,7 +4,8 @@ The diffusion planner samples `candidates` paths, scores each by the predicted c
 trace with virtual measurements of value `virtual` ("zero": the paper's code, "mean": the
 posterior mean), executes the best one's first `execute_waypoints` waypoints, and samples
 with `sampler` over `steps` denoising steps (only "ddpm" over all of the checkpoint's
-`denoise_steps` exists today; null means all of them).
+`denoise_steps`; "ddim" over `steps` of them, null meaning all, with noise scale `eta`, 0
+for the deterministic DDIM chain).
 
 A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0),
 so `diffusion` and `diffusion-ft` keep their traces. A bench may override any field with a
@@ -18,7 +19,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 VIRTUAL_MODES = ("zero", "mean")
-SAMPLERS = ("ddpm",)
+SAMPLERS = ("ddpm", "ddim")
 
 
 class PlanningError(ValueError):
@@ -32,6 +33,7 @@ class PlanningConfig:
     execute_waypoints: int = 2
     sampler: str = "ddpm"
     steps: int | None = None  # denoising steps; None: all of the checkpoint's
+    eta: float = 0.0  # DDIM's noise scale (0 deterministic, 1 the DDPM posterior's); ddim only
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -45,6 +47,9 @@ class PlanningConfig:
         if self.virtual not in VIRTUAL_MODES:
             raise PlanningError(f"planning virtual must be one of {', '.join(VIRTUAL_MODES)}, "
                                 f"got {self.virtual!r}")
+        if (not isinstance(self.eta, (int, float)) or isinstance(self.eta, bool)
+                or not 0.0 <= self.eta <= 1.0):
+            raise PlanningError(f"planning eta must be a number in [0, 1], got {self.eta!r}")
         if self.sampler not in SAMPLERS:
             raise PlanningError(f"planning sampler must be one of {', '.join(SAMPLERS)}, "
                                 f"got {self.sampler!r}")
@@ -57,6 +62,9 @@ class PlanningConfig:
         if self.sampler == "ddpm" and self.steps not in (None, denoise_steps):
             raise PlanningError(f"planning steps={self.steps}: sampler 'ddpm' runs all "
                                 f"{denoise_steps} denoising steps of this checkpoint")
+        if self.sampler == "ddim" and self.steps is not None and self.steps > denoise_steps:
+            raise PlanningError(f"planning steps={self.steps} exceeds the checkpoint's "
+                                f"{denoise_steps} denoising steps")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -77,12 +85,14 @@ class PlanningConfig:
             if key not in FIELD_TYPES:
                 raise PlanningError(f"unknown planning option {key!r} "
                                     f"(choose from {', '.join(FIELD_TYPES)})")
-            if FIELD_TYPES[key] is int:
+            kind = FIELD_TYPES[key]
+            if kind in (int, float):
                 try:
-                    changes[key] = int(text)
+                    changes[key] = kind(text)
                 except ValueError:
-                    raise PlanningError(f"planning option {key}={text!r} is not an "
-                                        "integer") from None
+                    raise PlanningError(f"planning option {key}={text!r} is not "
+                                        f"{'an integer' if kind is int else 'a number'}"
+                                        ) from None
             else:
                 changes[key] = text
         return replace(self, **changes)
@@ -90,7 +100,7 @@ class PlanningConfig:
 
 DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
-               "steps": int}
+               "steps": int, "eta": float}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:

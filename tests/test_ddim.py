@@ -1,0 +1,167 @@
+"""The few-step (DDIM) sampler: it is the DDPM chain when it runs all steps with eta = 1,
+it samples the right distribution with few steps, checkpoints bring it, and DPPO can
+fine-tune its chain (log-probabilities of the worker's chain recomputed by the trainer)."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from agent_node.planners.diffusion import DiffusionPlanner
+from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.policy.config import PolicyConfig
+from agent_node.policy.critic import Critic
+from agent_node.policy.ddpm import DDPM, ddim_steps
+from agent_node.policy.encoder import ObservationEncoder
+from agent_node.policy.planning import PlanningConfig
+from agent_node.policy.unet import ConditionalUnet1D
+from belief_service.episode import run_episode
+from belief_service.scenario import Scenario
+from trainer import dppo_core as core
+from trainer.rollout import RolloutPlanner, batch_from_payloads, collect_episode
+
+SC = Scenario(agents=2, budget=0.5)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+
+
+class GaussianDenoiser(torch.nn.Module):
+    """The exact noise predictor for data x0 ~ N(m, s^2 I): E[eps | x_k] in closed form, so
+    a correct sampler must return samples with mean m and std s."""
+
+    def __init__(self, ddpm: DDPM, m: float, s: float):
+        super().__init__()
+        self.ac, self.m, self.s = ddpm.alphas_cumprod, m, s
+
+    def forward(self, x, k, cond):
+        ab = self.ac[k].view(-1, 1, 1)
+        return (1 - ab).sqrt() * (x - ab.sqrt() * self.m) / (ab * self.s**2 + 1 - ab)
+
+
+def test_ddim_steps_are_evenly_spaced_from_pure_noise_to_clean():
+    assert ddim_steps(20, 20) == list(range(19, -1, -1))
+    assert ddim_steps(20, 5) == [19, 14, 10, 5, 0]
+    assert ddim_steps(20, 2) == [19, 0] and ddim_steps(20, 1) == [19]
+    for s in range(1, 21):
+        ks = ddim_steps(20, s)
+        assert len(set(ks)) == s and ks[0] == 19 and ks == sorted(ks, reverse=True)
+    with pytest.raises(ValueError, match=r"\[1, 20\]"):
+        ddim_steps(20, 21)
+
+
+def test_ddim_with_every_step_and_eta_one_is_the_ddpm_step():
+    """Same mean and std as DDPM's posterior at every step, on a real (tiny) U-Net."""
+    cfg = PolicyConfig.tiny()
+    ddpm, unet = DDPM.from_config(cfg), ConditionalUnet1D.from_config(cfg).eval()
+    x, cond = torch.randn(16, 8, 2), torch.randn(16, cfg.cond_dim)
+    with torch.no_grad():
+        for k in range(cfg.denoise_steps):
+            m1, s1 = ddpm.step_mean_std(unet, x, k, cond)
+            m2, s2 = ddpm.ddim_mean_std(unet, x, k, k - 1, cond, eta=1.0)
+            assert torch.allclose(m1, m2, atol=1e-5), k
+            assert torch.allclose(s1, s2, atol=1e-5), k
+
+
+@pytest.mark.parametrize(("steps", "eta"), [(20, 1.0), (20, 0.0), (5, 0.0), (2, 0.0)])
+def test_ddim_on_a_toy_problem_against_the_ddpm_chain(steps, eta):
+    """With the exact denoiser of N(0.3, 0.2^2) and K = 20: DDIM with all 20 steps and
+    eta = 1 gives the DDPM chain's mean and spread (n = 8000: standard errors ~0.002);
+    every chain keeps the mean; deterministic few-step chains shrink the spread (measured:
+    DDPM 0.154, DDIM eta 0 with 20 / 5 / 2 steps 0.168 / 0.126 / 0.074), which is why few
+    steps cost candidate diversity."""
+    ddpm = DDPM(20, clip_sample=10.0)
+    model = GaussianDenoiser(ddpm, m=0.3, s=0.2)
+    cond = torch.zeros(1, 1)
+    g = torch.Generator().manual_seed(0)
+    ref = ddpm.sample(model, cond, 4000, shape=(1, 2), generator=g).x0.flatten()
+    out = ddpm.sample(model, cond, 4000, shape=(1, 2), generator=g, sampler="ddim",
+                      steps=steps, eta=eta).x0.flatten()
+    assert abs(float(ref.mean()) - 0.3) < 0.01 and abs(float(out.mean()) - 0.3) < 0.01
+    if (steps, eta) == (20, 1.0):
+        assert abs(float(out.std()) - float(ref.std())) < 0.01
+    else:
+        assert 0.05 < float(out.std()) < 0.19
+    if steps < 20:  # fewer deterministic steps, less spread, monotonically
+        more = ddpm.sample(model, cond, 4000, shape=(1, 2), generator=g, sampler="ddim",
+                           steps=steps * 2, eta=eta).x0.flatten()
+        assert float(out.std()) < float(more.std())
+
+
+def few_step_checkpoint(path, steps=3, eta=0.0, candidates=4):
+    torch.manual_seed(0)
+    cfg = PolicyConfig.tiny()
+    save_checkpoint(path, encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg,
+                    planning=PlanningConfig(candidates=candidates, virtual="mean",
+                                            sampler="ddim", steps=steps, eta=eta))
+    return path
+
+
+def test_a_few_step_checkpoint_round_trips_and_plans_with_its_steps(tmp_path):
+    ck = few_step_checkpoint(tmp_path / "ck", steps=3)
+    meta = json.loads((ck / "config.json").read_text())
+    assert meta["planning"]["sampler"] == "ddim" and meta["planning"]["steps"] == 3
+    policy = load_checkpoint(ck)
+    assert policy.planning == PlanningConfig(candidates=4, virtual="mean", sampler="ddim",
+                                             steps=3, eta=0.0)
+    rec = run_episode(SC, 7, [DiffusionPlanner(policy) for _ in range(2)], "d").record
+    # one batched U-Net call per DDIM step: 3 where the DDPM chain makes 6
+    assert {d["evaluations"]["denoiser"] for d in rec["decisions"]} == {3}
+    again = run_episode(SC, 7, [DiffusionPlanner(policy) for _ in range(2)], "d").record
+    assert again["final_trace"] == rec["final_trace"]  # reproducible from the seed
+    # the same weights with the DDPM chain (a spec override) make other decisions
+    ddpm = [DiffusionPlanner(policy, options={"sampler": "ddpm", "steps": "6"})
+            for _ in range(2)]
+    rec6 = run_episode(SC, 7, ddpm, "d").record
+    assert {d["evaluations"]["denoiser"] for d in rec6["decisions"]} == {6}
+    assert rec6["final_trace"] != rec["final_trace"]
+
+
+def test_dppo_fine_tunes_the_ddim_chain(tmp_path):
+    """The rollout records the DDIM chain's fine-tuned steps (those with k < ft_steps), and
+    the trainer's log-probabilities of it equal the worker's; the first minibatch has
+    ratio exactly 1."""
+    policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=4))
+    policy.ft_denoiser = copy.deepcopy(policy.denoiser)
+    cfg = core.DPPOConfig(minibatch=4, epochs=2, critic_warmup=0)
+    chain = core.FineTunedChain.of(policy.ddpm, "ddim", 4, cfg.ddim_eta)
+    # tiny: K = 6, ft_steps = 3; DDIM(4) runs k = 5, 3, 2, 0, of which 2 and 0 are fine-tuned
+    assert chain.ks == (2, 0) and chain.k_prevs == (0, -1)
+    p = collect_episode(policy, SC, 5001, cfg)
+    assert p["chains"].shape[1:] == (len(chain) + 1, 8, 2)
+    b = batch_from_payloads([p])
+    with torch.no_grad():
+        lp = core.chain_log_prob(policy.ddpm, policy.ft_denoiser, torch.from_numpy(b.chains),
+                                 policy.encoder(b.obs(np.arange(len(b)))), cfg, 0.1, chain)
+    assert np.abs(lp.numpy() - b.worker_logprobs).max() < 1e-4
+    critic = Critic(policy.config)
+    learner = core.Learner(policy.ddpm, policy.encoder, policy.ft_denoiser, critic, cfg,
+                           0.1, chain=chain)
+    st = learner.update(b, 1, np.random.default_rng(0))
+    assert st["first_ratio_dev"] == 0 and st["first_approx_kl"] == 0
+    assert st["logprob_gap"] < 1e-4 and st["actor_updated"]
+
+
+def test_rollout_chain_of_ddpm_checkpoints_is_unchanged(tmp_path):
+    """A DDPM checkpoint's fine-tuned chain is still its last ft_steps consecutive steps."""
+    torch.manual_seed(0)
+    cfg = PolicyConfig.tiny()
+    save_checkpoint(tmp_path / "ck", encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg)
+    policy = load_checkpoint(tmp_path / "ck")
+    policy.ft_denoiser = copy.deepcopy(policy.denoiser)
+    chain = core.FineTunedChain.of(policy.ddpm, "ddpm", None)
+    assert chain.ks == (2, 1, 0) and chain.k_prevs == (1, 0, -1)
+    planner = RolloutPlanner(policy, core.DPPOConfig())
+    seen = []
+    run_episode(SC, 5000, [planner, RolloutPlanner(policy, core.DPPOConfig())],
+                on_decision=lambda i, o, p: seen.append(p))
+    assert all(p.info["dppo"]["chain"].shape == (4, 8, 2) for p in seen)
