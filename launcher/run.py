@@ -593,6 +593,9 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
     for e in listen or []:
         if not e.startswith(("tcp/", "tls/")):
             raise bad("--listen", f"{e!r} is not an endpoint like tls/HOST:PORT")
+    if any(e.startswith(("tls/0.0.0.0:", "tls/[::]:")) for e in listen or []):
+        raise bad("--listen", "a tls/ endpoint needs this machine's address, not a wildcard "
+                  "(the other routers check it against the certificate)")
     if insecure and any(e.startswith("tls/") for e in listen or []):
         raise bad("--listen", "a tls/ endpoint needs the run's certificates: drop --insecure "
                   "(or listen on tcp/)")
