@@ -1,8 +1,21 @@
-"""The paper's rows must not move: the bench traces and executed paths of the bundled
-`diffusion` and `diffusion-ft` on seeds 0-4 at 3 agents, recorded before the planning
-settings existed (tests/golden/). Seed 0 always; seeds 1-4 with the slow tests."""
+"""Bench traces must not move.
+
+tests/golden/diffusion_3agents_seeds0-4.json: the bundled `diffusion` and `diffusion-ft` on
+seeds 0-4 at 3 agents, recorded before the planning settings existed (within 1e-9).
+
+tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents
+(`rigtree-naive` and `aid` on fewer: they are slow), recorded with `aid bench` before the
+architecture refactor of issue 17; compared exactly (final trace, trace curve, executed
+paths). Made with
+
+    aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
+    python -m tests.test_golden DIR/records.jsonl [...]
+
+The default run checks a few cheap episodes of every planner; the rest are slow tests.
+"""
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,17 +24,59 @@ import pytest
 from belief_service.scenario import Scenario
 from launcher.bench import run_one
 
-GOLDEN = json.loads((Path(__file__).parent / "golden" /
-                     "diffusion_3agents_seeds0-4.json").read_text())
-CASES = [pytest.param(spec, seed, marks=[pytest.mark.slow] if seed else [])
-         for spec in ("diffusion", "diffusion-ft") for seed in range(5)]
+HERE = Path(__file__).parent / "golden"
+OLD = json.loads((HERE / "diffusion_3agents_seeds0-4.json").read_text())
+BENCH_FILE = HERE / "bench_3agents_seeds0-19.json"
+BENCH = json.loads(BENCH_FILE.read_text()) if BENCH_FILE.exists() else {}
+FAST = {"greedy": (0, 1, 2), "random": (0, 1, 2), "rigtree": (0,), "rigtree-pm": (0,),
+        "diffusion-ft": (1,)}
 
 
-@pytest.mark.parametrize(("spec", "seed"), CASES)
+def golden_entry(rec: dict) -> dict:
+    """What the golden file keeps of a bench record."""
+    return {"final_trace": rec["final_trace"], "trace_curve": rec["trace_curve"],
+            "paths": rec["paths"]}
+
+
+def slow_unless(fast: bool):
+    return [] if fast else [pytest.mark.slow]
+
+
+OLD_CASES = [pytest.param(spec, seed, marks=slow_unless(seed == 0))
+             for spec in ("diffusion", "diffusion-ft") for seed in range(5)]
+
+
+@pytest.mark.parametrize(("spec", "seed"), OLD_CASES)
 def test_paper_rows_unchanged(spec, seed):
     rec = run_one(spec, 3, seed, Scenario(agents=3).model_dump())
-    want = GOLDEN[f"{spec}/{seed}"]
+    want = OLD[f"{spec}/{seed}"]
     assert len(rec["paths"]) == len(want["paths"])
     for got, expected in zip(rec["paths"], want["paths"], strict=True):
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
     assert rec["final_trace"] == pytest.approx(want["final_trace"], rel=1e-9)
+
+
+BENCH_CASES = [pytest.param(*key.split("/"), marks=slow_unless(
+    int(key.split("/")[1]) in FAST.get(key.split("/")[0], ()))) for key in BENCH]
+
+
+@pytest.mark.parametrize(("spec", "seed"), BENCH_CASES)
+def test_bench_trace_bit_identical(spec, seed):
+    got = golden_entry(run_one(spec, 3, int(seed), Scenario(agents=3).model_dump()))
+    # JSON floats round-trip exactly: equality is bit-identity.
+    assert got == BENCH[f"{spec}/{seed}"]
+
+
+def write_golden(records: list[Path]) -> None:
+    out = dict(BENCH)
+    for path in records:
+        for line in path.read_text().splitlines():
+            rec = json.loads(line)
+            assert rec["agents"] == 3, rec["agents"]
+            out[f"{rec['planner']}/{rec['seed']}"] = golden_entry(rec)
+    BENCH_FILE.write_text(json.dumps(dict(sorted(out.items(), key=lambda kv: (
+        kv[0].split("/")[0], int(kv[0].split("/")[1]))))) + "\n")
+
+
+if __name__ == "__main__":
+    write_golden([Path(p) for p in sys.argv[1:]])
