@@ -1,7 +1,7 @@
 """The in-process team simulation: the engine of the bench, of the expert data collection
 and of the DPPO rollouts.
 
-Event order (DESIGN.md): the unfinished agent with the least distance travelled acts next,
+Event order (docs/DESIGN.md): the unfinished agent with the least distance travelled acts next,
 ties to the lower id. It plans, moves along its path up to the planned execution length
 (or its remaining budget), and the measurements of that move enter the shared belief at
 once. A step that would overrun the budget is cut so the agent stops exactly on it.
@@ -17,12 +17,12 @@ import numpy as np
 
 from agent_node.intent import Intent
 from agent_node.planners.base import Observation, Plan, Planner, measurement_points, points_at
-from belief_service.field import Environment, grid_points
+from belief_service.field import Environment, new_belief
 from belief_service.gp import GP
 from belief_service.metric import covariance_trace
-from belief_service.scenario import Scenario
-
-EPS = 1e-9
+from belief_service.record import episode_record
+from belief_service.scenario import EPS, Scenario
+from belief_service.scenario import is_done as budget_done
 
 
 @dataclass
@@ -49,11 +49,6 @@ def remaining_waypoints(pts: np.ndarray, cum: np.ndarray, walked: float) -> np.n
     return pts[1:][cum[1:] > walked + EPS]
 
 
-def new_belief(scenario: Scenario) -> GP:
-    """An empty belief on the scenario's evaluation grid."""
-    return GP(grid_points(scenario.grid), scenario.length_scale, scenario.noise_var)
-
-
 def execute_plan(scenario: Scenario, measure: Callable[[np.ndarray], np.ndarray],
                  state: AgentState, plan: Plan):
     """Move along the plan, measuring with `measure` (the truth in-process, the world
@@ -74,7 +69,7 @@ def execute_plan(scenario: Scenario, measure: Callable[[np.ndarray], np.ndarray]
 
 def is_done(scenario: Scenario, state: AgentState, walked: float) -> bool:
     """Budget spent, or a move of zero length (a stuck planner would loop forever)."""
-    return scenario.budget - state.distance <= EPS or walked <= EPS
+    return budget_done(scenario.budget, state.distance, walked)
 
 
 @dataclass
@@ -87,7 +82,7 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
                 planner_name: str | None = None,
                 on_decision: Callable[[int, Observation, Plan], None] | None = None
                 ) -> EpisodeResult:
-    """One team episode. planners[i] drives agent i; returns the record of DESIGN.md."""
+    """One team episode. planners[i] drives agent i; returns the record of docs/DESIGN.md."""
     n = len(planners)
     if n != scenario.agents:
         raise ValueError(f"{n} planners for a scenario of {scenario.agents} agents")
@@ -111,7 +106,7 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
         obs = Observation(
             position=a.position.copy(), remaining=remaining, distance=a.distance,
             residual=a.residual, belief=belief,
-            roadmap=env.roadmap if getattr(planners[i], "needs_roadmap", False) else None,
+            roadmap=env.roadmap if planners[i].needs_roadmap else None,
             peers={j: it for j, it in intents.items() if j != i},
         )
         t0 = time.perf_counter()
@@ -138,18 +133,10 @@ def run_episode(scenario: Scenario, seed: int, planners: Sequence[Planner],
                            "cov": it.cov.tolist(), "waypoints": plan.path.tolist()})
         team = sum(ag.distance for ag in agents)
         trace_curve.append([team, covariance_trace(belief, scenario.mu_th, scenario.beta)])
-    record = {
-        "seed": seed,
-        "planner": planner_name or planners[0].name,
-        "agents": n,
-        "scenario": scenario.model_dump(),
-        "final_trace": trace_curve[-1][1],
-        "wall_time_s": time.perf_counter() - t_start,
-        "decisions": decisions,
-        "trace_curve": trace_curve,
-        "paths": [a.path for a in agents],
-        "intents": intent_log,
-        "measurements": measurements,
-        "stuck_agents": stuck,
-    }
+    record = episode_record(
+        seed=seed, planner=planner_name or planners[0].name, agents=n,
+        scenario=scenario.model_dump(), trace_curve=trace_curve,
+        wall_time_s=time.perf_counter() - t_start, decisions=decisions,
+        paths=[a.path for a in agents], intents=intent_log, measurements=measurements,
+        stuck_agents=stuck)
     return EpisodeResult(record, belief)

@@ -4,7 +4,7 @@ The node is thin: its peers' streams (decoding off zenoh's threads, sequence num
 control, dead and hung) are belief_service.stream's, shared with the monitor; it keeps the
 agent's own belief and its peers' latest intents, and calls the same engine functions as
 the in-process simulation
-(belief_service.episode: AgentState, execute_plan, is_done, new_belief) with any planner
+(agent_node.episode: AgentState, execute_plan, is_done) with any planner
 from make_planner. The truth stays in the world process: measurements are queries.
 
 Per decision the agent publishes exactly one MeasurementBatch (possibly empty; `seq` is the
@@ -14,7 +14,7 @@ batches 0..k-1 of agent j knows j's state after k decisions exactly, and the dec
 distance of batch k is the `distance` of batch k-1 (0 for the first). Odometry is only a
 heartbeat and a progress display; it may be dropped.
 
-Event order (DESIGN.md): peer batches enter the local GP sorted by (decision distance,
+Event order (docs/DESIGN.md): peer batches enter the local GP sorted by (decision distance,
 agent id). With `lockstep` in the control message an agent acts only when it is the
 unfinished agent with the least (distance, id) and holds every live peer's batches and
 intents up to its turn: this reproduces run_episode exactly. Free-running, the default
@@ -31,24 +31,24 @@ order follows peers' odometry at all (decoding every peer's heartbeat is O(N^2))
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
-import os
 import threading
 import time
 from pathlib import Path
+from typing import cast
 
 import numpy as np
+import zenoh
 
 import intent_proto as ip
+from agent_node.episode import AgentState, execute_plan, is_done
 from agent_node.intent import Intent
 from agent_node.planners import make_planner
-from agent_node.planners.base import Observation
-from belief_service import bus
-from belief_service.episode import EPS, AgentState, execute_plan, is_done, new_belief
-from belief_service.field import make_roadmap, start_point
-from belief_service.scenario import Scenario
+from agent_node.planners.base import LearnedPlanner, Observation, Planner
+from belief_service import atomic, bus
+from belief_service.field import make_roadmap, new_belief, start_point
+from belief_service.scenario import EPS, Scenario
 from belief_service.stream import TeamStream
 
 log = logging.getLogger("agent")
@@ -113,10 +113,10 @@ class AgentNode:
         with self.cv:
             self.cv.notify_all()
 
-    def _on_control_sample(self, sample) -> None:
+    def _on_control_sample(self, sample: zenoh.Sample) -> None:
         self.stream.offer_control(sample.payload)
 
-    def _on_sample(self, sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:
         self.stream.offer(sample.key_expr, sample.payload)
 
     # --- the stream's hooks (its worker, holding cv) -----------------------------------------
@@ -137,12 +137,12 @@ class AgentNode:
         self.counters.count("fused")
         self.latencies.append(max(time.time() - msg.stamp, 0.0))
 
-    def _on_stats(self, query) -> None:
+    def _on_stats(self, query: zenoh.Query) -> None:
         reply = ip.Stats(agent=self.id, counters=self.counters.snapshot())
         # Our own key, not the query's: a wildcard query must see one reply per agent.
         query.reply(ip.keys.stats(self.team, self.id), ip.encode(reply))
 
-    def _on_swap(self, query) -> None:
+    def _on_swap(self, query: zenoh.Query) -> None:
         """Validate a checkpoint and take it for the next decision, or refuse and keep the
         old one. Never raises: a bad request is an answer, not a crash."""
         payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -156,10 +156,10 @@ class AgentNode:
         query.reply(ip.keys.swap(self.team, self.id), ip.encode(reply))
 
     def version(self) -> str:
-        return getattr(self.planner, "version", self.spec)
+        return self.planner.version
 
     def _swap(self, checkpoint: str) -> ip.SwapReply:
-        if not hasattr(self.planner, "swap"):
+        if not self.planner.learned:
             return ip.SwapReply(ok=False, version=self.version(),
                                 reason=f"planner {self.spec!r} takes no checkpoint")
         from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
@@ -172,7 +172,7 @@ class AgentNode:
             return ip.SwapReply(ok=False, version=self.version(),
                                 reason=f"{type(e).__name__}: {e}"[:1000])
         with self.cv:  # the planner reads its policy once per decision
-            self.planner.swap(policy)
+            cast(LearnedPlanner, self.planner).swap(policy)
         return ip.SwapReply(ok=True, version=policy.version)
 
     def _heartbeat(self) -> None:
@@ -333,7 +333,7 @@ class AgentNode:
         planner.reset(sc, ctl.seed, self.id)
         start = start_point(ctl.seed)
         state = AgentState(start.copy(), path=[start.tolist()])
-        roadmap = make_roadmap(sc, ctl.seed) if getattr(planner, "needs_roadmap", False) else None
+        roadmap = make_roadmap(sc, ctl.seed) if planner.needs_roadmap else None
         belief = new_belief(sc)
         self.track = {"agent": self.id, "planner": spec, "episode": ctl.episode,
                       "seed": ctl.seed, "decisions": [], "intents": [], "path": state.path,
@@ -399,9 +399,7 @@ class AgentNode:
         self.track["fusion_latency_s"] = list(self.latencies)
         self.track["counters"] = self.counters.snapshot()
         path = self.out / f"agent-{self.id}.json"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.track, default=float))
-        os.replace(tmp, path)
+        atomic.write_text(path, json.dumps(self.track, default=float))
 
     def close(self) -> None:
         self.stop.set()
@@ -416,53 +414,7 @@ class AgentNode:
             p.undeclare()
 
 
-def warm_up(planner) -> None:
+def warm_up(planner: Planner) -> None:
     """Pay a planner's one-off costs (e.g. tracing the diffusion U-Net, seconds on a loaded
     machine) before the episode: in the sequential order every follower would wait on it."""
-    if hasattr(planner, "warm_up"):
-        planner.warm_up()
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m agent_node",
-                                     description="One AID agent on the bus.")
-    parser.add_argument("--id", type=int, required=True, help="agent id (0-based)")
-    parser.add_argument("--planner", default="rigtree", help="planner spec NAME[:CHECKPOINT]")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="directory for this agent's track file (agent-<id>.json)")
-    bus.common_args(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO,
-                        format=f"%(asctime)s agent {args.id} %(levelname)s %(message)s")
-    try:
-        ip.keys.check_team(args.team)
-        ip.keys.check_id(args.id)
-        from agent_node.planners import parse_spec
-
-        parse_spec(args.planner)
-    except ValueError as e:
-        parser.error(str(e))
-    stop = bus.stop_event(args.parent)
-    try:
-        session = bus.open_client(args.connect)
-    except bus.BusError as e:
-        log.error("%s", e)
-        return 1
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-    try:
-        node = AgentNode(session, args.team, args.id, args.planner, args.out, stop,
-                         episode=args.episode)
-    except Exception as e:  # e.g. a checkpoint that is not there: one line, not a traceback
-        log.error("cannot start: %s: %s", type(e).__name__, e)
-        session.close()
-        return 1
-    try:
-        return node.run()
-    except Exception:
-        log.exception("agent failed")
-        return 1
-    finally:
-        log.info("stopping; counters %s", node.counters.snapshot())
-        node.close()
-        session.close()
+    planner.warm_up()

@@ -30,7 +30,7 @@ LEASE_MS = 2000
 # load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
 HEARTBEAT_S = 0.25
 
-# Congestion control per key kind (DESIGN.md "Bus").
+# Congestion control per key kind (docs/DESIGN.md "Bus").
 BLOCK = zenoh.CongestionControl.BLOCK
 DROP = zenoh.CongestionControl.DROP
 CONGESTION = {"measurements": BLOCK, "intent": BLOCK, "control": BLOCK,
@@ -119,7 +119,7 @@ class Liveliness:
         self._sub = session.liveliness().declare_subscriber(
             keys.alive_wildcard(team), self._event, history=True)
 
-    def _event(self, sample) -> None:
+    def _event(self, sample: zenoh.Sample) -> None:
         try:
             _, role, node = keys.parse_alive_key(str(sample.key_expr))
         except ValueError:

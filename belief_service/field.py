@@ -1,6 +1,6 @@
 """The seeded world: ground-truth field, start point and roadmap.
 
-A seed fixes all three (DESIGN.md), each from its own random stream so that changing one
+A seed fixes all three (docs/DESIGN.md), each from its own random stream so that changing one
 part of the world generator never shifts the others.
 """
 
@@ -12,6 +12,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial import cKDTree
 
+from belief_service.gp import GP
 from belief_service.scenario import Scenario
 
 _FIELD_STREAM, _START_STREAM, _ROADMAP_STREAM = 0, 1, 2
@@ -98,6 +99,11 @@ class Environment:
     def measure(self, points: np.ndarray) -> np.ndarray:
         """Noise-free field values at points (the reference measures without noise)."""
         return self.truth(points)
+
+
+def new_belief(scenario: Scenario) -> GP:
+    """An empty belief on the scenario's evaluation grid."""
+    return GP(grid_points(scenario.grid), scenario.length_scale, scenario.noise_var)
 
 
 def start_point(seed: int) -> np.ndarray:

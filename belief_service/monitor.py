@@ -4,7 +4,7 @@
 
 It subscribes to every agent's measurement batches, keeps the team GP, publishes the
 team's covariance trace on `aid/<team>/score`, and when every agent is done, dead (token
-gone) or hung (no odometry for 3 s) writes RUN_DIR/record.jsonl in the DESIGN.md record
+gone) or hung (no odometry for 3 s) writes RUN_DIR/record.jsonl in the docs/DESIGN.md record
 format, plus `dead_agents`, `hung_agents`, `complete` and `outcome` (why it is not
 complete: every agent must spend its budget or stop as the engine stops it), and exits.
 The agents' streams are belief_service.stream's, shared with the agent node.
@@ -27,7 +27,6 @@ import heapq
 import json
 import logging
 import math
-import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -36,11 +35,11 @@ from pathlib import Path
 import numpy as np
 
 import intent_proto as ip
-from belief_service import bus
-from belief_service.episode import EPS, new_belief
-from belief_service.field import start_point
+from belief_service import atomic, bus, supervise
+from belief_service.field import new_belief, start_point
 from belief_service.metric import covariance_trace
-from belief_service.scenario import Scenario
+from belief_service.record import episode_record, planner_label
+from belief_service.scenario import EPS, Scenario
 from belief_service.stream import HANG_S, KINDS, Peer, TeamStream
 
 log = logging.getLogger("monitor")
@@ -199,40 +198,29 @@ class Monitor:
                  [start] + [p for _, p in self.agents[j].positions if p != start]
                  for j in range(ctl.agents)]
         specs = {j: ctl.planners.get(j, "?") for j in range(ctl.agents)}
-        names = sorted(set(specs.values()))
-        return {
-            "seed": ctl.seed,
-            "planner": names[0] if len(names) == 1 else ",".join(f"{j}={s}"
-                                                                  for j, s in specs.items()),
-            "agents": ctl.agents,
-            "scenario": sc.model_dump(),
-            "final_trace": self.trace_curve[-1][1],
-            "wall_time_s": time.perf_counter() - self.t_start,
-            "decisions": decisions,
-            "trace_curve": self.trace_curve,
-            "paths": paths,
-            "intents": intents,
-            "measurements": self.measurements,
-            "stuck_agents": self.stuck,
-            "dead_agents": sorted(j for j, v in self.agents.items() if v.dead),
-            "hung_agents": sorted(j for j, v in self.agents.items() if v.hung and not v.dead),
-            "episode": ctl.episode,
-            "lockstep": ctl.lockstep,
-            "order": "lockstep" if ctl.lockstep else ctl.order,
-            "planners": specs,
-            "distances": [self.agents[j].distance for j in range(ctl.agents)],
-            "complete": complete,
-            "monitor_counters": self.counters.snapshot(),
-            "monitor_peak_mb": _peak_mb(),
-        }
+        return episode_record(
+            seed=ctl.seed, planner=planner_label(specs), agents=ctl.agents,
+            scenario=sc.model_dump(), trace_curve=self.trace_curve,
+            wall_time_s=time.perf_counter() - self.t_start, decisions=decisions,
+            paths=paths, intents=intents, measurements=self.measurements,
+            stuck_agents=self.stuck,
+            dead_agents=sorted(j for j, v in self.agents.items() if v.dead),
+            hung_agents=sorted(j for j, v in self.agents.items() if v.hung and not v.dead),
+            episode=ctl.episode,
+            lockstep=ctl.lockstep,
+            order="lockstep" if ctl.lockstep else ctl.order,
+            planners=specs,
+            distances=[self.agents[j].distance for j in range(ctl.agents)],
+            complete=complete,
+            monitor_counters=self.counters.snapshot(),
+            monitor_peak_mb=_peak_mb(),
+        )
 
     def write(self, record: dict) -> None:
         if self.out is None:
             return
         self.out.mkdir(parents=True, exist_ok=True)
-        tmp = self.out / "record.jsonl.tmp"
-        tmp.write_text(json.dumps(record) + "\n")
-        os.replace(tmp, self.out / "record.jsonl")
+        atomic.write_text(self.out / "record.jsonl", json.dumps(record) + "\n")
 
     def run(self, stop: threading.Event) -> dict | None:
         """Until every agent is finished (or a stop): returns the record, written."""
@@ -303,12 +291,8 @@ def main(argv=None) -> int:
                         help="run directory: writes record.jsonl, reads agents/agent-<id>.json")
     bus.common_args(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s monitor %(message)s")
-    stop = bus.stop_event(args.parent)
-    try:
-        session = bus.open_client(args.connect)
-    except bus.BusError as e:
-        log.error("%s", e)
+    stop, session = supervise.start_bus_process(args, "monitor", log)
+    if session is None:
         return 1
     monitor = Monitor(session, args.team, args.out, args.episode)
     try:

@@ -8,16 +8,26 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-# Seed ranges (DESIGN.md): report on test, select on validation, never touch reserved.
+# Seed ranges (docs/DESIGN.md): report on test, select on validation, never touch reserved.
 TEST_SEEDS = range(0, 100)
 VALIDATION_SEEDS = range(100, 200)
 BC_SEEDS = range(1000, 5000)
 DPPO_SEEDS = range(5000, 10000)
 RESERVED_FROM = 10000
+# Distance tolerance of the motion rules: a budget within EPS is spent, a move shorter
+# than EPS did not happen.
+EPS = 1e-9
+
+
+def is_done(budget: float, distance: float, walked: float) -> bool:
+    """An agent is finished when its budget is spent or its last move had zero length (a
+    planner that cannot move would loop forever): the engine's rule, and every bus
+    process's reading of a peer's batches."""
+    return budget - distance <= EPS or walked <= EPS
 
 
 class Scenario(BaseModel):
-    """The MAIPP setting of the paper (REFERENCE.md), overridable field by field."""
+    """The MAIPP setting of the paper (docs/DESIGN.md), overridable field by field."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 

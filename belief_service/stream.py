@@ -3,12 +3,7 @@ bounded inbox that keeps both off zenoh's threads. The agent node, the monitor a
 world all use it; it imports no zenoh (feed it key strings and payload bytes: the tests do,
 without a router).
 
-Why an inbox: zenoh runs subscriber callbacks on its own threads, in order, one link at a
-time, so a callback that decodes (validation costs 0.1-1 ms a message) holds up everything
-behind it on that link, odometry and world replies included: 5,000 junk intents once
-starved a whole team. Here a callback only reads the key, checks the size and queues the
-payload (microseconds). One worker thread decodes and applies, taking the queues in turn,
-so a flood on one key delays the others by its share of the worker and never starves them.
+Why an inbox: see belief_service/inbox.py.
 
 What a stream checks, cheapest first, so that junk is refused before it costs validation:
 the key (`bad_key`), the size (`oversize`), the sender (`unknown_agent` once the team is
@@ -21,9 +16,7 @@ own rules: a repeat is a
 budget or behind the sender's distance, or after its last one, is refused
 (`beyond_budget`, `distance_backwards`, `after_done`).
 
-Control (`ControlGate`): an episode is started once and stopped only by a stop naming it;
-a process spawned by the launcher knows its episode id from the command line and refuses
-any other (`foreign_start`); otherwise `second_start` and `stray_stop`.
+Control: belief_service/control.py (`ControlGate`).
 """
 
 from __future__ import annotations
@@ -32,14 +25,14 @@ import logging
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import intent_proto as ip
-from belief_service.episode import EPS
-from belief_service.scenario import Scenario
+from belief_service.control import ControlGate
+from belief_service.inbox import CONTROL, MAX_QUEUES, QUEUE_LIMIT, Inbox, payload_size
+from belief_service.scenario import EPS, Scenario, is_done
 
 log = logging.getLogger("stream")
 
@@ -48,17 +41,10 @@ SEQ_AHEAD = 64  # a batch or intent further ahead of its sender's next seq is fo
 # Messages decoded before the start message are kept for it (a peer may start first); a
 # team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
 EARLY_LIMIT = 10_000
-# Inbox bounds: messages and bytes per queue (one per sender and kind), bytes in all.
-QUEUE_LIMIT = {"control": 4096, "measurements": 4096, "intent": 4096, "odom": 64}
 # Past a quarter of its limit a queue is under a flood: each new arrival is screened at the
 # door (its envelope's fields, on zenoh's thread) and only a plausible one joins the queue,
 # so junk at any rate cannot push the sender's real messages out.
 PRESSURE = 4
-DROP_OLDEST = frozenset({"odom"})  # a heartbeat is replaced by the next one
-QUEUE_BYTES = 4 << 20
-TOTAL_BYTES = 64 << 20
-MAX_QUEUES = 256  # before the team size is known, senders are not bounded otherwise
-TAKE = 16  # per queue per round of the worker
 # This many refusals within a second is a flood (a healthy team causes none): while one
 # lasts and for HANG_S after, a peer's silence is no evidence that it hung (see gone).
 FLOOD_REFUSALS = 100
@@ -66,121 +52,6 @@ FLOOD_REFUSALS = 100
 KINDS = ("measurements", "intent", "odom")
 TYPES: dict[str, type[ip.Message]] = {"control": ip.Control, "measurements": ip.MeasurementBatch,
                                       "intent": ip.Intent, "odom": ip.Odom}
-CONTROL = ("control", -1)  # the control key's queue
-
-
-def _size(payload: Any) -> int:
-    try:
-        return len(payload)  # bytes, or a zenoh ZBytes: no copy
-    except TypeError:
-        return 0  # not bytes at all: the codec refuses it
-
-
-class Inbox:
-    """Bounded FIFO queues keyed (kind, sender), filled on zenoh's threads and emptied in
-    turns by one worker. Overflow is dropped and counted as `dropped.<kind>`: the newest
-    message, or for heartbeats the oldest."""
-
-    def __init__(self, counters: ip.RejectCounter):
-        self.counters = counters
-        self._cond = threading.Condition()
-        self._queues: dict[tuple[str, int], deque] = {CONTROL: deque()}
-        self._bytes: dict[tuple[str, int], int] = {CONTROL: 0}
-        self._total = 0
-        self._waiting = 0
-
-    def put(self, queue: tuple[str, int], payload: Any, size: int, arrived: float) -> bool:
-        kind = queue[0]
-        with self._cond:
-            q = self._queues.get(queue)
-            if q is None:
-                if len(self._queues) >= MAX_QUEUES:
-                    self.counters.count(f"dropped.{kind}")
-                    return False
-                q = self._queues[queue] = deque()
-                self._bytes[queue] = 0
-            while (len(q) >= QUEUE_LIMIT[kind] or self._bytes[queue] + size > QUEUE_BYTES
-                   or self._total + size > TOTAL_BYTES):
-                if kind not in DROP_OLDEST or not q:
-                    self.counters.count(f"dropped.{kind}")
-                    return False
-                self._pop(queue, q)
-                self.counters.count(f"dropped.{kind}")
-            q.append((arrived, payload, size))
-            self._bytes[queue] += size
-            self._total += size
-            self._waiting += 1
-            self._cond.notify()
-        return True
-
-    def _pop(self, queue, q):
-        arrived, payload, size = q.popleft()
-        self._bytes[queue] -= size
-        self._total -= size
-        self._waiting -= 1
-        return arrived, payload
-
-    def take(self, timeout: float = 0.0) -> list[tuple[tuple[str, int], float, Any]]:
-        """Up to TAKE messages from every non-empty queue, control first; waits up to
-        `timeout` for one."""
-        with self._cond:
-            if not self._waiting and timeout > 0:
-                self._cond.wait(timeout)
-            out = []
-            for queue, q in self._queues.items():  # CONTROL was inserted first
-                for _ in range(min(TAKE, len(q))):
-                    out.append((queue, *self._pop(queue, q)))
-            return out
-
-    def length(self, queue: tuple[str, int]) -> int:
-        with self._cond:
-            q = self._queues.get(queue)
-            return len(q) if q is not None else 0
-
-    def newest(self, queue: tuple[str, int]) -> float | None:
-        """Arrival time of the newest message still queued there."""
-        with self._cond:
-            q = self._queues.get(queue)
-            return q[-1][0] if q else None
-
-    def waiting(self) -> int:
-        with self._cond:
-            return self._waiting
-
-
-class ControlGate:
-    """Who may start and stop the episode. `expected`: the episode id the launcher gave on
-    our command line (None for a process started by hand: it takes the first start)."""
-
-    def __init__(self, counters: ip.RejectCounter, expected: str | None = None):
-        self.counters, self.expected = counters, expected
-        self.control: ip.Control | None = None
-
-    def _refusal(self, action: Any, episode: Any) -> str | None:
-        if action == "start":
-            if self.control is not None:
-                return "second_start"
-            if self.expected is not None and episode != self.expected:
-                return "foreign_start"
-            return None
-        mine = self.control.episode if self.control is not None else self.expected
-        return None if mine is not None and episode == mine else "stray_stop"
-
-    def screen(self, body: dict) -> str | None:
-        """A refusal reason from the raw body, before validation (None: validate it)."""
-        return self._refusal(body.get("action"), body.get("episode"))
-
-    def take(self, msg: ip.Control) -> str | None:
-        """"start", "stop", or None when refused (counted as rejected.<reason>)."""
-        reason = self._refusal(msg.action, msg.episode)
-        if reason is not None:
-            self.counters.reject(reason)
-            return None
-        return msg.action
-
-    def latch(self, msg: ip.Control) -> None:
-        self.control = msg
-
 
 @dataclass
 class Peer:
@@ -282,7 +153,7 @@ class TeamStream:
         self._queue(CONTROL, payload, arrived)
 
     def _queue(self, queue, payload, arrived) -> None:
-        size = _size(payload)
+        size = payload_size(payload)
         if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
             self._refused("oversize")
             return
@@ -476,7 +347,7 @@ class TeamStream:
         peer.last_progress = time.monotonic()
         decided_at = peer.distance  # the distance after its previous move
         walked = msg.distance - decided_at
-        peer.done = budget - msg.distance <= EPS or walked <= EPS  # the engine's is_done
+        peer.done = is_done(budget, msg.distance, walked)
         peer.distance, peer.batches = msg.distance, msg.seq + 1
         self._hooks[2](sender, peer, msg, decided_at)
 

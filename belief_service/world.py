@@ -13,8 +13,10 @@ import argparse
 import logging
 import threading
 
+import zenoh
+
 import intent_proto as ip
-from belief_service import bus
+from belief_service import bus, supervise
 from belief_service.field import Environment
 from belief_service.scenario import Scenario
 from belief_service.stream import TeamStream
@@ -53,7 +55,7 @@ class World:
         self.env, self.episode = env, msg.episode
         log.info("episode %s: seed %d", msg.episode, msg.seed)
 
-    def _on_measure(self, query) -> None:
+    def _on_measure(self, query: zenoh.Query) -> None:
         req = ip.safe_decode(bus.payload_bytes(query), ip.MeasureRequest, self.counters)
         env = self.env
         if req is None:
@@ -77,9 +79,9 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     bus.common_args(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(message)s")
-    stop = bus.stop_event(args.parent)
-    session = bus.open_client(args.connect)
+    stop, session = supervise.start_bus_process(args, "world", log)
+    if session is None:
+        return 1
     world = World(session, args.team, args.episode)
     try:
         while not (stop.wait(0.2) or world.stopped.is_set()):

@@ -1,4 +1,4 @@
-"""Every bus message, its codec, and the key layout (DESIGN.md, "Bus"). Nothing else.
+"""Every bus message, its codec, and the key layout (docs/DESIGN.md, "Bus"). Nothing else.
 
 Imports only numpy, msgpack, pydantic and the standard library, never zenoh: the bus
 processes decode with this package and stay thin.

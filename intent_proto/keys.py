@@ -1,4 +1,5 @@
-"""The bus key layout of DESIGN.md ("Bus"): one function a key, so that no one formats keys by hand.
+"""The bus key layout of docs/DESIGN.md ("Bus"): one function a key, so that no one formats
+keys by hand.
 
     aid/<team>/control                     aid/<team>/world/measure
     aid/<team>/agent/<id>/<kind>           aid/<team>/score

@@ -1,7 +1,7 @@
 """`aid bench`: planners x team sizes x seeds, in-process, on spawned workers.
 
 Each worker process sets torch and BLAS threads to 1 before numpy loads, so a bench
-episode measures one thread, as DESIGN.md asks; `bench.json` says so.
+episode measures one thread, as docs/DESIGN.md asks; `bench.json` says so.
 """
 
 from __future__ import annotations
@@ -16,31 +16,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
-
-
-def single_thread_env() -> None:
-    """Pin BLAS/OpenMP to one thread; must run before numpy is first imported."""
-    for v in THREAD_VARS:
-        os.environ[v] = "1"
-
-
-def _worker_init() -> None:
-    single_thread_env()
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-        torch.set_num_interop_threads(1)
-    except Exception:  # torch absent or interop threads already fixed: nothing to pin
-        pass
+from belief_service.supervise import THREAD_VARS, pin_env, pin_threads
 
 
 def run_one(spec: str, agents: int, seed: int, scenario: dict) -> dict:
     """One bench episode (runs inside a worker)."""
+    from agent_node.episode import run_episode
     from agent_node.planners import make_planner
-    from belief_service.episode import run_episode
     from belief_service.scenario import Scenario
 
     sc = Scenario(**{**scenario, "agents": agents})
@@ -65,14 +47,42 @@ def machine() -> dict:
             "cpus": os.cpu_count(), "python": sys.version.split()[0]}
 
 
+def bench(specs: list[str], sizes: list[int], seeds: list[int], scenario: dict, workers: int,
+          baseline: str | None = None, out: Path | None = None, progress=None,
+          command: list[str] | None = None) -> tuple[list[dict], dict]:
+    """`aid bench` without the terminal: every (spec, team size, seed) episode on `workers`
+    spawned workers, `progress(done, total)` after each. With `out`, records land in
+    records.partial.jsonl as they come (a crash keeps what ran), then records.jsonl and
+    bench.json. Returns the records and the summary table."""
+    jobs = [(s, n, seed) for s in specs for n in sizes for seed in seeds]
+    records: list[dict] = []
+    partial = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        partial = open(out / "records.partial.jsonl", "w")
+    for rec in run_jobs(jobs, scenario, workers):
+        records.append(rec)
+        if partial is not None:
+            partial.write(json.dumps(rec) + "\n")
+            partial.flush()
+        if progress is not None:
+            progress(len(records), len(jobs))
+    summary = summarize(records, baseline)
+    if out is not None:
+        partial.close()
+        write_outputs(out, records, summary, command or sys.argv, workers)
+        (out / "records.partial.jsonl").unlink()
+    return records, summary
+
+
 def run_jobs(jobs: list[tuple[str, int, int]], scenario: dict, workers: int, progress=None):
     """Run (spec, agents, seed) jobs on spawned single-thread workers; yields records."""
-    single_thread_env()
+    pin_env()
     ctx = get_context("spawn")
     # Longest first (more agents) so the pool ends together.
     order = sorted(jobs, key=lambda j: -j[1])
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                             initializer=_worker_init) as pool:
+                             initializer=pin_threads) as pool:
         futures = [pool.submit(run_one, s, a, seed, scenario) for s, a, seed in order]
         for f in as_completed(futures):
             rec = f.result()

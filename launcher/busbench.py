@@ -34,15 +34,16 @@ import sys
 import time
 from pathlib import Path
 
-from launcher.bench import git_revision, machine, single_thread_env
+from belief_service.supervise import pin_env
 
-single_thread_env()  # before numpy: the in-process episodes run on one thread, like the bench
+pin_env()  # before numpy: the in-process episodes run on one thread, like the bench
 
 import numpy as np  # noqa: E402
 
+from agent_node.episode import run_episode  # noqa: E402
 from agent_node.planners import make_planner, parse_spec  # noqa: E402
-from belief_service.episode import run_episode  # noqa: E402
 from belief_service.scenario import Scenario, parse_seeds  # noqa: E402
+from launcher.bench import git_revision, machine  # noqa: E402
 from launcher.run import RunConfig, run  # noqa: E402
 
 ORDERS = ("lockstep", "sequential", "async")

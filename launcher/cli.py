@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Optional
@@ -10,12 +9,16 @@ from typing import Optional
 import typer
 from typer.exceptions import TyperException
 
+from launcher import cli_recordings
+from launcher.cli_recordings import foxglove_port, record_path
+from launcher.cli_train import train_app
 from launcher.options import (
     bad,
     int_list,
     make_scenario,
     planner_list,
     seeds_option,
+    warn_seed_range,
     with_scenario_options,
 )
 
@@ -42,7 +45,7 @@ def bench(
     """Benchmark planners in-process: a Table-1-style table of final trace and time."""
     from rich.progress import Progress
 
-    from launcher.bench import run_jobs, summarize, write_outputs
+    from launcher.bench import bench as run_bench
     from launcher.report import print_summary
 
     specs = planner_list(planners)
@@ -53,27 +56,19 @@ def bench(
     base_sc = make_scenario(scenario_overrides, sizes[0]).model_dump()
     for n in sizes:
         make_scenario(scenario_overrides, n)
-    jobs = [(s, n, seed) for s in specs for n in sizes for seed in seed_list]
-    records = []
-    partial = None
-    if out is not None:  # records land on disk as they come: a crash keeps what ran
-        out.mkdir(parents=True, exist_ok=True)
-        partial = open(out / "records.partial.jsonl", "w")
+    total = len(specs) * len(sizes) * len(seed_list)
     with Progress(disable=not sys.stdout.isatty()) as prog:
-        task = prog.add_task("bench", total=len(jobs))
-        for rec in run_jobs(jobs, base_sc, workers, lambda: prog.advance(task)):
-            records.append(rec)
-            if partial is not None:
-                partial.write(json.dumps(rec) + "\n")
-                partial.flush()
-            if not sys.stdout.isatty() and len(records) % max(1, len(jobs) // 20) == 0:
-                typer.echo(f"bench: {len(records)}/{len(jobs)} episodes", err=True)
-    summary = summarize(records, baseline)
+        task = prog.add_task("bench", total=total)
+
+        def progress(done: int, total: int) -> None:
+            prog.update(task, completed=done)
+            if not sys.stdout.isatty() and done % max(1, total // 20) == 0:
+                typer.echo(f"bench: {done}/{total} episodes", err=True)
+
+        _, summary = run_bench(specs, sizes, seed_list, base_sc, workers, baseline, out,
+                               progress)
     print_summary(summary)
     if out is not None:
-        partial.close()
-        write_outputs(out, records, summary, sys.argv, workers)
-        (out / "records.partial.jsonl").unlink()
         typer.echo(f"wrote {out}/records.jsonl and {out}/bench.json")
 
 
@@ -109,204 +104,7 @@ def collect(
                f"already present, {result['remaining']} left -> {out}")
 
 
-train_app = typer.Typer(help="Train the diffusion policy: behaviour cloning, then DPPO.",
-                        no_args_is_help=True)
 app.add_typer(train_app, name="train")
-
-
-@train_app.command("bc")
-def train_bc_cmd(
-    data: Path = typer.Option(..., help="expert data directory from `aid collect`"),
-    out: Path = typer.Option(..., help="output directory (best/, last/, train_log.csv)"),
-    preset: str = typer.Option("cpu", help="model size: cpu, reference or tiny"),
-    steps: int = typer.Option(20000, min=1, help="optimizer steps"),
-    batch: int = typer.Option(256, min=1, help="observations per step"),
-    n_noise: int = typer.Option(4, min=1, help="noise draws per observation"),
-    lr: float = typer.Option(3e-4, help="peak AdamW learning rate"),
-    warmup: int = typer.Option(500, min=0, help="linear warm-up steps before the cosine"),
-    eval_every: int = typer.Option(1000, min=1, help="steps between evaluations"),
-    eval_seeds: str = typer.Option("100-115", help="validation seeds (100-199)"),
-    device: str = typer.Option("cpu", help="cpu or cuda"),
-    threads: int = typer.Option(2, min=1, help="torch threads"),
-    resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),
-    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
-    planning: Optional[str] = typer.Option(
-        None, help="the checkpoint's planning settings, e.g. candidates=16,virtual=mean "
-        "(used by its evaluations too) [default: none, the paper's 5 and value 0]"),
-    init: Optional[Path] = typer.Option(None, help="start from this checkpoint's weights "
-                                        "(same preset)"),
-):
-    """Behaviour cloning on expert demonstrations; keeps the best validation checkpoint."""
-    import torch
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-    from trainer.bc import PRESETS, BCConfig, train_bc
-
-    if preset not in PRESETS:
-        raise bad("--preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise bad("--device", "CUDA is not available on this machine")
-    if not (data / "config.json").exists():
-        raise bad("--data", f"{data} holds no expert data (run `aid collect` first)")
-    seed_list = seeds_option(eval_seeds, "--eval-seeds")
-    warn_seed_range(seed_list, range(100, 200), "validation")
-    plan_cfg = planning_option(planning, "--planning")
-    if init is not None:
-        planner_list(f"diffusion:{init}", "--init")  # loadable, or say why not
-        from agent_node.policy.checkpoint import load_checkpoint
-
-        if load_checkpoint(init).config != PRESETS[preset]():
-            raise bad("--init", f"{init} is not a checkpoint of preset {preset!r}")
-    torch.set_num_threads(threads)
-    cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
-                   warmup=warmup, eval_every=eval_every, eval_seeds=seed_list, device=device,
-                   max_minutes=max_minutes, planning=plan_cfg, init=init)
-    cols = [TextColumn("bc"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-            TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]
-    with Progress(*cols, disable=not sys.stdout.isatty()) as prog:
-        task = prog.add_task("bc", total=steps, loss=float("nan"))
-        summary = train_bc(data, out, cfg, resume,
-                           lambda s, loss: prog.update(task, completed=s, loss=loss))
-    typer.echo(f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; best "
-               f"validation trace {summary['best_eval_trace']:.2f} -> {out}/best")
-
-
-@train_app.command("dppo")
-@with_scenario_options
-def train_dppo_cmd(
-    init: Optional[Path] = typer.Option(None, help="behaviour-cloned checkpoint to fine-tune"),
-    out: Path = typer.Option(..., help="run directory (last/, best/, train_log.csv, "
-                             "curves.png, train_state.pt)"),
-    workers: int = typer.Option(2, min=0, help="rollout worker processes spawned here "
-                                "(0: only workers started by hand with --connect)"),
-    resume: bool = typer.Option(False, help="continue the run in OUT after a stop or crash"),
-    connect: Optional[str] = typer.Option(None, help="join this router (tcp/HOST:PORT) "
-                                          "instead of starting one"),
-    port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
-    run_name: Optional[str] = typer.Option(None, "--run", help="run name in the keys "
-                                           "aid/train/<run>/ [default: OUT's name]"),
-    scale: str = typer.Option("cpu", help="preset: cpu (6 episodes, 4 epochs, 150 iterations, "
-                              "actor lr 2e-4, clip 0.005-0.05, shaped reward) or reference "
-                              "(50, 10, 500, 1e-5, 0.001-0.01, terminal)"),
-    iterations: Optional[int] = typer.Option(None, min=1,
-                                             help="total iterations (default: --scale's)"),
-    episodes_per_iter: Optional[int] = typer.Option(None, min=1, help="team episodes an "
-                                                    "iteration (default: --scale's)"),
-    epochs: Optional[int] = typer.Option(None, min=1,
-                                         help="PPO epochs an iteration (default: --scale's)"),
-    minibatch: Optional[int] = typer.Option(None, min=1,
-                                            help="decisions a minibatch (default: --scale's)"),
-    agents: int = typer.Option(3, min=1, help="team size"),
-    eval_every: int = typer.Option(10, min=0, help="iterations between evaluations"),
-    eval_seeds: str = typer.Option("100-129", help="validation seeds (100-199); 'none': skip"),
-    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
-    actor_lr: Optional[float] = typer.Option(None, help="learning rate of the fine-tuned "
-                                             "denoiser (default: --scale's)"),
-    critic_lr: float = typer.Option(1e-4, help="learning rate of the critic"),
-    critic_warmup: int = typer.Option(2, min=0, help="iterations with the actor frozen"),
-    std_floor: float = typer.Option(0.1, help="sampling and log-prob std floor"),
-    floor_units: str = typer.Option("model", help="model: the floor in normalised action "
-                                    "units (DPPO's; 0.1 = 0.01 raw); raw: in world units "
-                                    "(0.1 = the reference's, 1.0 in model units)"),
-    logprob_elements: str = typer.Option("executed", help="executed (the T_a=2 executed "
-                                         "waypoints) or all (8)"),
-    train_encoder: bool = typer.Option(False, help="also fine-tune a copy of the encoder"),
-    reward: Optional[str] = typer.Option(None, help="terminal (r_f at each agent's last "
-                                         "decision, the reference) or shaped (the same sum, "
-                                         "paid per decision as the team trace falls) "
-                                         "(default: --scale's)"),
-    clip_base: Optional[float] = typer.Option(None, help="PPO clip of the noisiest "
-                                              "fine-tuned step (default: --scale's)"),
-    clip_final: Optional[float] = typer.Option(None, help="PPO clip of the step that outputs "
-                                               "the action (default: --scale's)"),
-    target_kl: Optional[float] = typer.Option(None, help="skip the rest of an iteration's "
-                                              "minibatches once one's approx-KL exceeds this"),
-    threads: int = typer.Option(2, min=1, help="torch threads of the trainer"),
-    plot_only: bool = typer.Option(False, help="only redraw OUT/curves.png from the log"),
-    scenario_overrides: dict = None,
-):
-    """DPPO fine-tuning of the last denoising steps: a trainer and rollout workers on zenoh."""
-    from trainer.dppo import SCALES, TrainConfig, TrainError, plot_curves, train_dppo
-    from trainer.dppo_core import DPPOConfig
-
-    if plot_only:
-        if not (out / "train_log.csv").exists():
-            raise bad("--out", f"{out} has no train_log.csv")
-        typer.echo(f"wrote {plot_curves(out)}")
-        return
-    if scale not in SCALES:
-        raise bad("--scale", f"unknown scale {scale!r} (choose from {', '.join(SCALES)})")
-    preset = SCALES[scale]
-    if init is None:
-        raise bad("--init", "give the behaviour-cloned checkpoint to fine-tune")
-    planner_list(f"diffusion:{init}", "--init")  # a loadable checkpoint, or say why not
-    seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
-    warn_seed_range(seed_list, range(100, 200), "validation")
-    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
-    try:
-        port_n = 0 if port.strip().lower() == "auto" else int(port)
-    except ValueError:
-        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
-    try:
-        dppo = DPPOConfig(actor_lr=preset["actor_lr"] if actor_lr is None else actor_lr,
-                          critic_lr=critic_lr, critic_warmup=critic_warmup,
-                          std_floor=std_floor, floor_units=floor_units,
-                          logprob_elements=logprob_elements, train_encoder=train_encoder,
-                          reward=reward or preset["reward"],
-                          clip_base=preset["clip_base"] if clip_base is None else clip_base,
-                          clip_final=preset["clip_final"] if clip_final is None else clip_final,
-                          target_kl=target_kl, epochs=epochs or preset["epochs"],
-                          minibatch=minibatch or preset["minibatch"])
-    except ValueError as e:
-        names = (("std_floor", "--std-floor"), ("floor_units", "--floor-units"),
-                 ("reward", "--reward"), ("clip", "--clip-base"), ("target_kl", "--target-kl"),
-                 ("logprob", "--logprob-elements"))
-        raise bad(next((f for k, f in names if k in str(e)), "--reward"), str(e)) from None
-    cfg = TrainConfig(init=init, out=out, scenario=make_scenario(scenario_overrides, agents),
-                      dppo=dppo, scale=scale, iterations=iterations or preset["iterations"],
-                      episodes_per_iter=episodes_per_iter or preset["episodes_per_iter"],
-                      workers=workers, run=run_name, port=port_n, connect=connect,
-                      eval_every=eval_every, eval_seeds=seed_list, max_minutes=max_minutes,
-                      resume=resume, threads=threads)
-    from belief_service.bus import BusError
-
-    try:
-        summary = train_dppo(cfg, typer.echo)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: workers are stopped, the state is kept
-        typer.echo(f"dppo: stopped; `--resume` continues the run in {out}", err=True)
-        raise typer.Exit(130) from None
-    except TrainError as e:
-        raise bad(e.param, str(e)) from None
-    except BusError as e:
-        raise bad("--connect" if connect else "--port", str(e)) from None
-    best = summary["best_eval_trace"]
-    where = (f"best validation trace {best:.2f} -> {out}/best" if best != float("inf")
-             else f"not evaluated -> {out}/last")
-    typer.echo(f"dppo: {summary['iterations']} iterations in {summary['wall_time_s']:.0f} s; "
-               f"{where}; curves {summary['curves']}")
-
-
-def planning_option(text: Optional[str], param: str):
-    """--planning KEY=VALUE,... -> PlanningConfig (None when not given)."""
-    if text is None:
-        return None
-    from agent_node.policy.planning import DEFAULT, PlanningError, parse_options
-
-    try:
-        return DEFAULT.with_options(parse_options(text))
-    except PlanningError as e:
-        raise bad(param, str(e)) from None
-
-
-def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:
-    """Seeds outside their DESIGN.md range are allowed but said out loud."""
-    outside = [s for s in seeds if s not in allowed]
-    if outside:
-        typer.echo(f"warning: {len(outside)} seeds outside the {purpose} range "
-                   f"{allowed.start}-{allowed.stop - 1} (e.g. {outside[0]})", err=True)
-    if any(s >= 10000 for s in seeds):
-        raise bad("--seeds", "seeds from 10000 up are reserved: never train or tune on them")
 
 
 @app.command()
@@ -341,7 +139,7 @@ def run(
     scenario_overrides: dict = None,
 ):
     """One episode with every agent a separate process on the zenoh bus."""
-    from launcher.run import parse_run_options, run_command
+    from launcher.run_command import parse_run_options, run_command
 
     cfg = parse_run_options(scenario_overrides, agents, planner, planner_for, seed, lockstep,
                             out, port, connect, team, timeout, spawn_agents, order,
@@ -468,174 +266,16 @@ def spy(
         raise bad("--connect", str(e)) from None
 
 
-# --- recordings: `aid record`, `aid replay`, `aid view` (launcher/recorder.py, replay.py) -------
-
-
-def record_path(out: Path, param: str) -> Path:
-    if out.suffix != ".mcap":
-        raise bad(param, f"{out} does not end in .mcap")
-    if out.is_dir():
-        raise bad(param, f"{out} is a directory")
-    return out
-
-
-def foxglove_port(value: str, param: str) -> int:
-    """A port for the Foxglove server on 127.0.0.1 that is free now (0: any)."""
-    from belief_service.bus import port_busy
-
-    if value.strip().lower() == "auto":
-        return 0
-    try:
-        port = int(value)
-    except ValueError:
-        raise bad(param, f"{value!r} is not a port number or 'auto'") from None
-    if not 0 <= port <= 65535:
-        raise bad(param, f"{port} is not in 0-65535")
-    if port and port_busy(port):
-        raise bad(param, f"127.0.0.1:{port} is busy; choose another port, or 0")
-    return port
-
-
-def check_connect(connect: str) -> str:
-    if not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
-    return connect
-
-
-def check_team_option(team: str) -> str:
-    import intent_proto as ip
-
-    try:
-        return ip.keys.check_team(team)
-    except ValueError as e:
-        raise bad("--team", str(e)) from None
-
-
-def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False) -> dict:
-    """`aid record` and `aid view`: the recorder in this process, until Ctrl-C."""
-    import json as json_mod
-    import threading
-
-    from launcher.recorder import StartError, serve
-
-    stop = threading.Event()
-    if duration is not None and duration <= 0:
-        raise bad("--duration", f"{duration} is not a positive number of seconds")
-    if hz <= 0:
-        raise bad("--hz", f"{hz} is not a positive rate")
-    try:
-        import signal
-
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        signal.signal(signal.SIGINT, lambda *_: stop.set())
-        done = serve(connect, team, out, live_port, hz, duration, until_stop, stop=stop,
-                     on_ready=lambda info: typer.echo(json_mod.dumps({"event": "ready",
-                                                                      **info})))
-    except StartError as e:
-        raise bad(e.param, str(e)) from None
-    typer.echo(json_mod.dumps({"event": "done", **done}))
-    return done
-
-
-@app.command()
-def record(
-    out: Path = typer.Option(..., help="the MCAP file to write"),
-    connect: str = typer.Option("tcp/127.0.0.1:7447", help="router endpoint"),
-    team: str = typer.Option("aid", help="team name (records aid/<team>/**)"),
-    duration: Optional[float] = typer.Option(None, help="stop after this many seconds "
-                                             "[default: Ctrl-C]"),
-    until_stop: bool = typer.Option(False, help="end after the team's stop message"),
-    foxglove: Optional[str] = typer.Option(None, help="also serve the team live to Foxglove "
-                                           "on ws://127.0.0.1:PORT"),
-    hz: float = typer.Option(4.0, help="at most this many drawings of the derived channels "
-                             "a second"),
-):
-    """Record a team from the router to MCAP: every bus message and the derived channels."""
-    port = foxglove_port(foxglove, "--foxglove") if foxglove is not None else None
-    serve_recorder(check_connect(connect), check_team_option(team), record_path(out, "--out"),
-                   port, hz, duration, until_stop)
-
-
-@app.command()
-def view(
-    connect: str = typer.Option("tcp/127.0.0.1:7447", help="router endpoint"),
-    team: str = typer.Option("aid", help="team name"),
-    port: str = typer.Option("8765", help="Foxglove WebSocket port on 127.0.0.1 (0: any)"),
-    duration: Optional[float] = typer.Option(None, help="stop after this many seconds"),
-    hz: float = typer.Option(4.0, help="at most this many drawings a second"),
-):
-    """Serve a team live to Foxglove (ws://127.0.0.1:PORT): scene, GP grids, score."""
-    serve_recorder(check_connect(connect), check_team_option(team), None,
-                   foxglove_port(port, "--port"), hz, duration)
-
-
-@app.command()
-def replay(
-    file: Path = typer.Argument(..., help="an MCAP recording (aid record, aid run --record)"),
-    connect: Optional[str] = typer.Option(None, help="publish through this router "
-                                          "[default: tcp/127.0.0.1:7447]"),
-    port: Optional[str] = typer.Option(None, help="start a router on 127.0.0.1:PORT "
-                                       "instead (auto: a free one)"),
-    rate: float = typer.Option(1.0, help="speed: 2 plays twice as fast"),
-    loop: bool = typer.Option(False, help="start again at the end, until Ctrl-C"),
-    keys: Optional[str] = typer.Option(None, help="only the keys matching this key "
-                                       "expression, e.g. 'aid/*/agent/**'"),
-    delay: float = typer.Option(0.0, min=0.0, help="seconds to wait before the first message "
-                                "(time for subscribers to join a --port router)"),
-):
-    """Publish a recording's bus messages again, on their keys, with their timing."""
-    import signal
-    import threading
-
-    from belief_service import bus
-    from launcher.mcap_io import RecordingError
-    from launcher.replay import load
-    from launcher.replay import replay as do_replay
-
-    if not rate > 0:
-        raise bad("--rate", f"{rate} is not a positive speed")
-    if connect is not None and port is not None:
-        raise bad("--port", "give --connect or --port, not both")
-    if keys is not None:
-        from launcher.spy import check_keyexpr
-
-        try:
-            check_keyexpr(keys)
-        except ValueError as e:
-            raise bad("--keys", str(e)) from None
-    try:
-        messages = load(file, keys)  # a bad file is refused before anything goes out
-    except RecordingError as e:
-        typer.echo(f"aid: error: {e}", err=True)
-        sys.exit(2)
-    try:
-        if port is not None:
-            n = int(port) if port.strip().lower() != "auto" else 0
-            n = n or bus.free_port()
-            session = bus.open_router(n)
-            typer.echo(f"router listening on {bus.endpoint(n)}")
-        else:
-            session = bus.open_client(check_connect(connect or "tcp/127.0.0.1:7447"))
-    except ValueError:
-        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
-    except bus.BusError as e:
-        raise bad("--port" if port is not None else "--connect", str(e)) from None
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    try:
-        sent = 0 if stop.wait(delay) else do_replay(messages, session, rate, loop, stop)
-    finally:
-        session.close()
-    typer.echo(f"replayed {sent} messages from {file}")
+for command in (cli_recordings.record, cli_recordings.view, cli_recordings.replay):
+    app.command()(command)
 
 
 def main() -> None:
     """Entry point: usage errors become one line naming the argument, exit code 2."""
     if sys.argv[1:2] != ["train"]:  # one BLAS thread: measured faster here, and fair
-        from launcher.bench import single_thread_env
+        from belief_service.supervise import pin_env
 
-        single_thread_env()
+        pin_env()
     try:
         sys.exit(app(standalone_mode=False) or 0)
     except typer.Exit as e:

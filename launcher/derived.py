@@ -43,8 +43,7 @@ from foxglove.messages import (
 )
 
 import intent_proto as ip
-from belief_service.episode import new_belief
-from belief_service.field import start_point
+from belief_service.field import new_belief, start_point
 from belief_service.metric import high_interest
 from belief_service.scenario import Scenario
 

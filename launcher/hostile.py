@@ -26,6 +26,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import zenoh
 
 import intent_proto as ip
 from belief_service import bus
@@ -100,7 +101,7 @@ class Attacker:
         self._sub = self.session.declare_subscriber(ip.keys.agent_wildcard(team, "odom"),
                                                     self._on_odom)
 
-    def _on_odom(self, sample) -> None:
+    def _on_odom(self, sample: zenoh.Sample) -> None:
         msg = ip.safe_decode(bus.payload_bytes(sample), ip.Odom, ip.RejectCounter())
         if msg is not None and msg.distance > 0:
             self.moved.set()
@@ -214,9 +215,10 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
 
 
 def main(argv=None) -> int:
-    from launcher.bench import run_one, single_thread_env
+    from belief_service.supervise import pin_env
+    from launcher.bench import run_one
 
-    single_thread_env()
+    pin_env()
     ap = argparse.ArgumentParser(prog="python -m launcher.hostile", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--messages", type=int, default=20_000)

@@ -166,8 +166,10 @@ def record_from_messages(messages: list[tuple[str, int, ip.Message]]) -> dict:
     What the bus does not carry differs from the run directory's record: a path's vertices
     between measurement points, the executed part of a plan (the bus intent holds only the
     waypoints not yet executed; the end of the move is put in front of them), planning
-    times."""
+    times and wall time."""
     from belief_service.field import start_point
+    from belief_service.record import episode_record, planner_label
+    from belief_service.scenario import EPS
 
     ctl = next((m for _, _, m in messages if isinstance(m, ip.Control) and m.action == "start"),
                None)
@@ -216,16 +218,15 @@ def record_from_messages(messages: list[tuple[str, int, ip.Message]]) -> dict:
     scores = [m for _, _, m in messages if isinstance(m, ip.Score)]
     curve = [[s.distance, s.trace] for s in scores]
     specs = {j: ctl.planners.get(j, "?") for j in range(ctl.agents)}
-    names = sorted(set(specs.values()))
-    return {"seed": ctl.seed, "agents": ctl.agents, "scenario": ctl.scenario,
-            "planner": names[0] if len(names) == 1 else ",".join(f"{j}={s}"
-                                                                  for j, s in specs.items()),
-            "planners": specs, "episode": ctl.episode, "lockstep": ctl.lockstep,
-            "final_trace": curve[-1][1] if curve else None, "trace_curve": curve,
-            "decisions": decisions, "intents": intent_log, "measurements": measurements,
-            "paths": [paths[j] for j in range(ctl.agents)],
-            "distances": [max([0.0] + [b.distance for (a, _), b in batches.items() if a == j])
-                          for j in range(ctl.agents)]}
+    return episode_record(
+        seed=ctl.seed, planner=planner_label(specs), agents=ctl.agents,
+        scenario=ctl.scenario, trace_curve=curve, wall_time_s=None, decisions=decisions,
+        paths=[paths[j] for j in range(ctl.agents)], intents=intent_log,
+        measurements=measurements,
+        stuck_agents=[j for before, j, _, b in steps if b.distance - before <= EPS],
+        planners=specs, episode=ctl.episode, lockstep=ctl.lockstep,
+        distances=[max([0.0] + [b.distance for (a, _), b in batches.items() if a == j])
+                   for j in range(ctl.agents)])
 
 
 def record_from_mcap(path: Path) -> dict:

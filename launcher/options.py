@@ -108,3 +108,25 @@ def check_checkpoint(name: str, ckpt: str | None, param: str,
             policy.config.horizon, policy.config.denoise_steps)
     except (CheckpointError, PlanningError) as e:
         raise bad(param, str(e)) from None
+
+
+def planning_option(text: Optional[str], param: str):
+    """--planning KEY=VALUE,... -> PlanningConfig (None when not given)."""
+    if text is None:
+        return None
+    from agent_node.policy.planning import DEFAULT, PlanningError, parse_options
+
+    try:
+        return DEFAULT.with_options(parse_options(text))
+    except PlanningError as e:
+        raise bad(param, str(e)) from None
+
+
+def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:
+    """Seeds outside their docs/DESIGN.md range are allowed but said out loud."""
+    outside = [s for s in seeds if s not in allowed]
+    if outside:
+        typer.echo(f"warning: {len(outside)} seeds outside the {purpose} range "
+                   f"{allowed.start}-{allowed.stop - 1} (e.g. {outside[0]})", err=True)
+    if any(s >= 10000 for s in seeds):
+        raise bad("--seeds", "seeds from 10000 up are reserved: never train or tune on them")

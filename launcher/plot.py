@@ -19,8 +19,7 @@ from matplotlib.patches import Ellipse
 
 from agent_node.intent import Intent, fuse_intents
 from agent_node.planners.base import points_at
-from belief_service.episode import new_belief
-from belief_service.field import Environment, grid_points
+from belief_service.field import Environment, grid_points, new_belief
 from belief_service.gp import GP
 from belief_service.metric import covariance_trace, high_interest
 from belief_service.scenario import Scenario

@@ -80,6 +80,7 @@ class Recorder:
         self.sinks = [s for s in (self.file, self.live) if s is not None]
         self.team_stopped = False
         self.last_draw = 0.0
+        self._last_score = None  # the score last drawn (only a new one is drawn again)
 
     def put(self, key: str, payload: bytes) -> None:
         self.queue.put((key, payload, time.time_ns()))
@@ -115,7 +116,7 @@ class Recorder:
         if v.grid_dirty:
             out += [(t, g.encode()) for t, g in v.grids(now_ns).items()]
         score = v.score_json()
-        if score is not None and score != getattr(self, "_last_score", None):
+        if score is not None and score != self._last_score:
             out.append((derived.SCORE, score))
             self._last_score = score
         v.scene_dirty = v.grid_dirty = False

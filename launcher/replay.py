@@ -63,3 +63,18 @@ def replay(messages: list[tuple[str, int, int, bytes]], session, rate: float = 1
         for pub in publishers.values():
             pub.undeclare()
     return sent
+
+
+def replay_until_stopped(messages: list[tuple[str, int, int, bytes]], session, rate: float,
+                         loop: bool, delay: float = 0.0) -> int:
+    """`aid replay`: after `delay` seconds, `replay` until the end (or forever with loop)
+    or SIGINT/SIGTERM; the session is closed at the end. Returns how many went out."""
+    import signal
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        return 0 if stop.wait(delay) else replay(messages, session, rate, loop, stop)
+    finally:
+        session.close()

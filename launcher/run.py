@@ -8,7 +8,7 @@ every liveliness token is present, shows live progress, and writes a run directo
     scenario.json   what was run (scenario, seed, planners, lockstep, command)
     logs/           one log per process
     agents/         each agent's track file (planning times, planned and executed paths)
-    record.jsonl    the episode record, written by the monitor (DESIGN.md format)
+    record.jsonl    the episode record, written by the monitor (docs/DESIGN.md format)
     stats.json      each agent's counters, from its stats queryable, before it is stopped
     summary.json    the summary printed at the end
 
@@ -28,9 +28,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import zenoh
+
 import intent_proto as ip
-from belief_service import bus
+from belief_service import bus, supervise
 from belief_service.scenario import Scenario
+from launcher.run_report import print_summary, recorder_ready, summarize
 
 ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto Control.order)
 # Every token must appear within STARTUP_S plus STARTUP_PER_CHILD_S per spawned process:
@@ -38,8 +41,6 @@ ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto C
 STARTUP_S = 60.0
 STARTUP_PER_CHILD_S = 2.0
 STOP_GRACE_S = 3.0  # children get this long to exit after the stop message
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 
 
 @dataclass
@@ -86,14 +87,18 @@ class Team:
         self.n = n
         self.run_dir = cfg.out or Path("runs") / time.strftime(f"run-%Y%m%d-%H%M%S-s{cfg.seed}")
         self.children: list[Child] = []
-        self.session = None
+        self.session: zenoh.Session | None = None
         self.counters = ip.RejectCounter()
         self.lock = threading.Lock()
         self.score_raw = None  # latest payloads, decoded only when drawn (4 Hz), so that a
-        self.odom_raw: dict[int, object] = {}  # flood here cannot slow the router's process
+        self.odom_raw: dict[int, zenoh.ZBytes] = {}  # flood here cannot slow the router's process
         self.episode = f"{cfg.team}-s{cfg.seed}-{int(time.time() * 1000)}"
-        self.entities = []
-        self.alive = self.control = self.token = None
+        self.entities: list = []  # subscribers, undeclared at close
+        self.alive: bus.Liveliness | None = None
+        self.control: zenoh.Publisher | None = None
+        self.token: zenoh.LivelinessToken | None = None
+        self.endpoint = ""  # the router the children connect to, once open
+        self.t_start: float | None = None  # when the start message went out
 
     # --- bus ---------------------------------------------------------------------------------
 
@@ -101,13 +106,7 @@ class Team:
         """Start the router (or join --connect) before anything else: a busy port fails
         here, with nothing spawned yet."""
         cfg = self.cfg
-        if cfg.connect:
-            self.session = bus.open_client(cfg.connect)
-            self.endpoint = cfg.connect
-        else:
-            port = cfg.port or bus.free_port()
-            self.session = bus.open_router(port)
-            self.endpoint = bus.endpoint(port)
+        self.session, self.endpoint = supervise.open_bus(cfg.connect, cfg.port)
         self.claim_team()
         self.alive = bus.Liveliness(self.session, cfg.team)
         self.entities = [
@@ -150,10 +149,10 @@ class Team:
             raise TeamBusy(f"team {cfg.team!r} is already live on {self.endpoint} "
                            f"({', '.join(live)}): choose another --team")
 
-    def _on_score(self, sample) -> None:
+    def _on_score(self, sample: zenoh.Sample) -> None:
         self.score_raw = sample.payload
 
-    def _on_odom(self, sample) -> None:
+    def _on_odom(self, sample: zenoh.Sample) -> None:
         try:
             agent = ip.keys.parse_agent_key(str(sample.key_expr))[1]
         except ValueError:
@@ -196,16 +195,11 @@ class Team:
                                                      cfg.planners[i], "--out", str(d / "agents")])
 
     def _spawn(self, name: str, module: str, args: list[str]) -> None:
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **{v: "1" for v in THREAD_VARS}}
         log = self.run_dir / "logs" / f"{name}.log"
         # --episode: the children accept control for this episode only.
-        cmd = [sys.executable, "-m", module, "--team", self.cfg.team, "--connect",
-               self.endpoint, "--parent", str(os.getpid()), "--episode", self.episode, *args]
-        with open(log, "w") as f:
-            # A new session each: its own process group, killed as one; Ctrl-C on the
-            # terminal reaches only the launcher, which stops them in order.
-            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        proc = supervise.spawn_module(module, [
+            "--team", self.cfg.team, "--connect", self.endpoint, "--parent", str(os.getpid()),
+            "--episode", self.episode, *args], log)
         self.children.append(Child(name, proc, log))
 
     def child(self, name: str) -> Child:
@@ -264,7 +258,7 @@ class Team:
         """Stop the episode and let the monitor write its (incomplete) record; returns
         what it says, for the error message."""
         self.send_stop()
-        _wait(self.child("monitor").proc, STOP_GRACE_S)
+        supervise.wait(self.child("monitor").proc, STOP_GRACE_S)
         try:
             record = json.loads((self.run_dir / "record.jsonl").read_text().splitlines()[0])
         except (OSError, ValueError, IndexError):
@@ -306,20 +300,7 @@ class Team:
     def stop(self) -> None:
         """Stop every child, politely first; no process is left behind."""
         self.send_stop()
-        deadline = time.monotonic() + STOP_GRACE_S
-        for c in self.children:
-            _wait(c.proc, deadline - time.monotonic())
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            left = [c for c in self.children if c.proc.poll() is None]
-            for c in left:
-                _killpg(c.proc, signal.SIGCONT)  # a stopped process cannot handle SIGTERM
-                _killpg(c.proc, sig)
-            deadline = time.monotonic() + 2.0
-            for c in left:
-                _wait(c.proc, deadline - time.monotonic())
-        # Kill the groups too, in case a child left grandchildren behind.
-        for c in self.children:
-            _killpg(c.proc, signal.SIGKILL)
+        supervise.stop_all([c.proc for c in self.children], STOP_GRACE_S)
 
     def close(self) -> None:
         for e in [*self.entities, self.alive, self.control, self.token]:
@@ -333,7 +314,7 @@ class Team:
     def progress(self):
         from rich.table import Table
 
-        elapsed = time.monotonic() - getattr(self, "t_start", time.monotonic())
+        elapsed = 0.0 if self.t_start is None else time.monotonic() - self.t_start
         trace, odom = self.latest()
         trace = "-" if trace is None else f"{trace:.3f}"
         table = Table(title=f"aid run  seed {self.cfg.seed}  team trace {trace}  "
@@ -360,76 +341,6 @@ def query_stats(session, team: str, agents) -> dict[int, dict]:
                 if msg is not None:
                     stats[i] = msg.counters
     return stats
-
-
-def _wait(proc: subprocess.Popen, timeout: float) -> None:
-    try:
-        proc.wait(timeout=max(timeout, 0.01))
-    except subprocess.TimeoutExpired:
-        pass
-
-
-def _killpg(proc: subprocess.Popen, sig: int) -> None:
-    try:
-        os.killpg(proc.pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
-
-
-def summarize(team: Team, record: dict, stats: dict[int, dict]) -> dict:
-    agents = []
-    for i in range(team.n):
-        c = stats.get(i, {})
-        agents.append({"agent": i, "planner": team.cfg.planners[i],
-                       "distance": record["distances"][i],
-                       "decisions": sum(1 for d in record["decisions"] if d["agent"] == i),
-                       "fused": c.get("fused"), "rejected": c.get("rejected", 0 if c else None),
-                       "gaps": c.get("gaps", 0 if c else None),
-                       "status": ("dead" if i in record["dead_agents"] else
-                                  "hung" if i in record["hung_agents"] else
-                                  "done" if record["complete"] or not any(
-                                      f"agent {i} " in w for w in record.get("outcome", []))
-                                  else "unfinished")})
-    summary = {"run_dir": str(team.run_dir), "seed": record["seed"],
-               "planner": record["planner"], "lockstep": record["lockstep"],
-               "order": record.get("order", "lockstep" if record["lockstep"] else "async"),
-               "final_trace": record["final_trace"], "wall_time_s": record["wall_time_s"],
-               "complete": record["complete"], "outcome": record.get("outcome", []),
-               "dead_agents": record["dead_agents"],
-               "hung_agents": record["hung_agents"], "agents": agents}
-    (team.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
-
-
-def print_summary(summary: dict, console) -> None:
-    from rich.table import Table
-
-    mode = ("lockstep" if summary["lockstep"]
-            else f"free-running, {summary['order']} order")
-    table = Table(title=f"final trace {summary['final_trace']:.6f}  "
-                        f"({summary['wall_time_s']:.2f} s, seed {summary['seed']}, {mode})",
-                  title_justify="left")
-    for col in ("agent", "planner", "distance", "decisions", "fused", "rejected", "gaps",
-                "status"):
-        table.add_column(col)
-    for a in summary["agents"]:
-        table.add_row(*[str(a[k]) if a[k] is not None else "-" for k in
-                        ("agent", "planner", "distance", "decisions", "fused", "rejected",
-                         "gaps", "status")])
-    console.print(table)
-    if not summary["complete"]:
-        console.print("[bold red]incomplete:[/] " + "; ".join(summary["outcome"]
-                                                              or ["no reason recorded"]))
-    console.print(f"run directory: {summary['run_dir']}")
-
-
-def recorder_ready(log: Path) -> str:
-    """The recorder's ready line (its Foxglove address), from its log."""
-    for line in log.read_text().splitlines():
-        if line.startswith('{"event": "ready"'):
-            url = json.loads(line).get("foxglove")
-            return f"foxglove: {url} (layout: docs/foxglove_layout.json)"
-    return f"foxglove: see {log}"
 
 
 def _raise_interrupt(*_):
@@ -486,88 +397,3 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
         what = f"recording: {cfg.record}" if cfg.record is not None else "foxglove view"
         console.print(f"{what} (recorder exit {rec.proc.returncode}, log {rec.log})")
     return summary
-
-
-# --- the `aid run` command ---------------------------------------------------------------------
-
-
-def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, seed: int,
-                      lockstep: bool, out, port: str, connect, team: str, timeout: float,
-                      spawn_agents: str | None = None, order: str = "sequential",
-                      order_deadline: float = 2.0) -> RunConfig:
-    """CLI values -> RunConfig; a bad value is a BadParameter naming its flag."""
-    from launcher.options import bad, make_scenario, planner_list
-
-    scenario = make_scenario(overrides, agents)
-    default = planner_list(planner, "--planner")
-    if len(default) != 1:
-        raise bad("--planner", "give one planner spec (use --planner-for for others)")
-    planners = {i: default[0] for i in range(agents)}
-    for item in planner_for or []:
-        ident, sep, spec = item.partition("=")
-        try:
-            i = int(ident)
-        except ValueError:
-            i = -1
-        if not sep or not 0 <= i < agents:
-            raise bad("--planner-for", f"{item!r} is not ID=SPEC with 0 <= ID < {agents}")
-        planners[i] = planner_list(spec, "--planner-for")[0]
-    if port.strip().lower() == "auto":
-        port_n = 0
-    else:
-        try:
-            port_n = int(port)
-        except ValueError:
-            raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
-        if not 0 <= port_n <= 65535:
-            raise bad("--port", f"{port_n} is not in 0-65535")
-    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
-    try:
-        ip.keys.check_team(team)
-    except ValueError as e:
-        raise bad("--team", str(e)) from None
-    spawn = None
-    if spawn_agents is not None:
-        from belief_service.scenario import parse_seeds
-
-        try:  # the seed grammar, for agent ids: 0-3,7
-            spawn = parse_seeds(spawn_agents) if spawn_agents.strip() != "none" else []
-        except ValueError as e:
-            raise bad("--spawn-agents", str(e)) from None
-        if any(i >= agents for i in spawn):
-            raise bad("--spawn-agents", f"ids must be below --agents {agents}")
-    if order not in ORDERS:
-        raise bad("--order", f"{order!r} is not one of {', '.join(ORDERS)}")
-    if not 0.0 < order_deadline <= 600.0:
-        raise bad("--order-deadline", f"{order_deadline} is not in (0, 600] seconds")
-    return RunConfig(scenario=scenario, planners=planners, seed=seed, lockstep=lockstep,
-                     order=order, order_deadline=order_deadline, out=out, port=port_n,
-                     connect=connect, team=team, timeout=timeout,
-                     spawn=spawn)
-
-
-def run_command(cfg: RunConfig) -> int:
-    """`aid run`: 0 when the episode completed (every agent spent its budget, none dead or
-    hung), 1 when it did not; a busy port, an unreachable router or a team name already
-    live there is a usage error naming the flag (exit 2)."""
-    import typer
-
-    from launcher.options import bad
-
-    try:
-        summary = run(cfg)
-    except TeamBusy as e:
-        raise bad("--team", str(e)) from None
-    except bus.BusError as e:
-        if cfg.connect:
-            raise bad("--connect", str(e)) from None
-        raise bad("--port", f"cannot listen on {bus.endpoint(cfg.port)} ({e}); the port is "
-                  "busy? choose another with --port, or --port auto") from None
-    except RunError as e:
-        typer.echo(f"aid: run failed: {e}", err=True)
-        return 1
-    except KeyboardInterrupt:
-        typer.echo("aid: interrupted; every process was stopped", err=True)
-        return 130
-    return 0 if summary["complete"] else 1

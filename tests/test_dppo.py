@@ -22,6 +22,7 @@ import torch
 from procs import children_of
 
 import intent_proto as ip
+from agent_node.episode import run_episode
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy import (
     DDPM,
@@ -32,10 +33,9 @@ from agent_node.policy import (
     load_checkpoint,
     save_checkpoint,
 )
-from belief_service.episode import run_episode
 from belief_service.scenario import Scenario
 from trainer import dppo_core as core
-from trainer.dppo import Inbox
+from trainer.dppo_inbox import Inbox
 from trainer.rollout import (
     RolloutPlanner,
     batch_from_payloads,

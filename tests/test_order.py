@@ -33,8 +33,8 @@ def bus_run(tmp_path, name: str, seed: int, order: str, agents: int = 3, deadlin
 
 
 def engine_trace(seed: int, agents: int = 3) -> float:
+    from agent_node.episode import run_episode
     from agent_node.planners import make_planner
-    from belief_service.episode import run_episode
 
     sc = Scenario(agents=agents, budget=3.0)
     return run_episode(sc, seed, [make_planner("greedy") for _ in range(agents)]).record[

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from agent_node.episode import run_episode
 from agent_node.planners import make_planner, parse_spec, split_options, split_specs
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -19,7 +20,6 @@ from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import DEFAULT, PlanningConfig, PlanningError
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.episode import run_episode
 from belief_service.scenario import Scenario
 
 SC = Scenario(agents=2, budget=0.5)

@@ -11,8 +11,8 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+from agent_node.episode import run_episode
 from agent_node.planners import make_planner
-from belief_service.episode import run_episode
 from belief_service.scenario import Scenario
 from launcher import plot
 

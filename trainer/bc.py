@@ -83,8 +83,8 @@ class Batches:
 
 def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:
     """Mean final trace of the checkpoint's team on validation seeds (the bench engine)."""
+    from agent_node.episode import run_episode
     from agent_node.planners.diffusion import DiffusionPlanner
-    from belief_service.episode import run_episode
     from belief_service.scenario import Scenario
 
     policy = load_checkpoint(ckpt_dir)  # with the planning block it was saved with

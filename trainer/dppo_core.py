@@ -1,7 +1,7 @@
 """DPPO (Ren et al., "Diffusion Policy Policy Optimization") on the AID policy: the loss and
 one PPO update. Pure torch/numpy; the bus lives in trainer/dppo.py.
 
-The diffusion MDP (REFERENCE.md "DPPO fine-tuning"): every one of the last K' = ft_steps
+The diffusion MDP (docs/DESIGN.md "Training"): every one of the last K' = ft_steps
 denoising steps is an action x^{k-1} ~ N(mu(x^k, k, s), sigma_k^2). The frozen pretrained
 denoiser runs the first K - K' steps, the fine-tuned copy `ft_denoiser` the last K'. The
 environment's action is the executed candidate's whole chain; best-of-5 by predicted trace
@@ -64,7 +64,7 @@ class DPPOConfig:
     # one shows an approx-KL above this (None: never)
     target_kl: float | None = None
     train_encoder: bool = False  # fine-tune a copy of the actor's encoder too
-    # "terminal": r_f at each agent's last decision only (REFERENCE.md). "shaped": the same
+    # "terminal": r_f at each agent's last decision only (docs/DESIGN.md). "shaped": the same
     # objective as potential-based shaping (Ng et al. 1999): every decision is paid the drop
     # of Phi = -5 sqrt(Tr(P)/Tr(P_0)) of the team belief since the agent's previous decision.
     # The rewards of a trajectory sum to r_f minus Phi at its first decision, a constant of

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from agent_node.episode import run_episode
 from agent_node.observation import build_frame, future_deltas, laplacian_encoding
-from belief_service.episode import run_episode
+from belief_service import atomic
 from belief_service.field import make_roadmap
 from belief_service.scenario import Scenario
 
@@ -80,9 +81,11 @@ def save_shard(out: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
                                                                      strict=False)])
     arrays["episode"] = np.concatenate([np.full(len(e["agent"]), i, dtype=np.int32)
                                         for i, e in enumerate(episodes)])
-    tmp = name.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.rename(name)  # atomic: a crash never leaves a half shard that looks complete
+    def fill(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file, not a name: np.savez would add `.npz`
+            np.savez(f, **arrays)
+
+    atomic.write(name, fill)  # a crash never leaves a half shard that looks complete
     return name
 
 
@@ -181,7 +184,7 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from launcher.bench import _worker_init, single_thread_env
+    from belief_service.supervise import pin_env, pin_threads
 
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"expert": expert, "scenario": scenario.model_dump(), "seeds": seeds,
@@ -189,10 +192,10 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
     have = done_seeds(out)
     todo = [s for s in seeds if s not in have]
     deadline = time.monotonic() + 60 * max_minutes if max_minutes else None
-    single_thread_env()
+    pin_env()
     written, buffer = 0, []
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                             initializer=_worker_init) as pool:
+                             initializer=pin_threads) as pool:
         sc = scenario.model_dump()
         for i in range(0, len(todo), shard_size):
             if deadline is not None and time.monotonic() > deadline:

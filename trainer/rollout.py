@@ -5,7 +5,7 @@ Per decision the rollout keeps what PPO needs: the agent's two-frame observation
 denoising chain of the executed candidate over the fine-tuned steps (the DPPO action), its
 log-probabilities, and the reward. The reference reward is zero except at each agent's last
 decision, where it is r_f = -5 * sqrt(Tr(P_f) / Tr(P_0)) with Tr(P_f) the team belief's
-trace right after that agent's last move (REFERENCE.md); `shaped_rewards` spreads the same
+trace right after that agent's last move (docs/DESIGN.md); `shaped_rewards` spreads the same
 sum over the decisions (DPPOConfig.reward).
 """
 
@@ -17,12 +17,12 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from agent_node.episode import run_episode
 from agent_node.observation import ObservationBuilder
 from agent_node.planners.base import Observation, Plan
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import LoadedPolicy
 from agent_node.policy.encoder import EncoderInput
-from belief_service.episode import run_episode
 from belief_service.scenario import Scenario
 from trainer.dppo_core import Batch, DPPOConfig, element_log_prob
 
@@ -38,10 +38,13 @@ class RolloutPlanner(DiffusionPlanner):
     def __init__(self, policy: LoadedPolicy, cfg: DPPOConfig, **kw):
         super().__init__(policy, name="diffusion-dppo", **kw)
         self.cfg = cfg
+        self.builder: ObservationBuilder | None = None  # the episode's, with its tensors
+        self.pos_enc_t = self.neighbors_t = None
+        self._last: dict[str, np.ndarray] = {}  # the last decision's candidates and chains
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         super().reset(scenario, seed, agent_id)
-        self.builder: ObservationBuilder | None = None
+        self.builder = None
 
     @torch.inference_mode()
     def sample_paths(self, obs: Observation) -> tuple[np.ndarray, dict]:
@@ -75,9 +78,7 @@ class RolloutPlanner(DiffusionPlanner):
     def plan(self, obs: Observation) -> Plan:
         plan = super().plan(obs)
         last = self._last
-        # The parent's argmin picked plan.path; the first identical candidate is that one
-        # (an earlier identical one would have the same trace and have been picked).
-        best = next(i for i, w in enumerate(last["way"]) if np.array_equal(w, plan.path))
+        best = plan.chosen
         plan.info["dppo"] = {"node_feats": last["nodes"], "agent_feats": last["agent"],
                              "chain": last["chains"][best], "logprobs": last["logprobs"][best]}
         return plan

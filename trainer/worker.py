@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 import torch
+import zenoh
 
 import intent_proto as ip
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
@@ -61,13 +62,13 @@ class Worker:
                      session.declare_subscriber(ip.keys.ack(run, name), self._on_ack)]
 
     # ---- callbacks (zenoh threads) ----
-    def _on_policy(self, sample) -> None:
+    def _on_policy(self, sample: zenoh.Sample) -> None:
         msg = ip.safe_decode(bus.payload_bytes(sample), ip.PolicyWeights, self.counters)
         if msg is not None:
             with self.lock:
                 self.latest, self.received = msg, max(self.received, msg.version)
 
-    def _on_ack(self, sample) -> None:
+    def _on_ack(self, sample: zenoh.Sample) -> None:
         msg = ip.safe_decode(bus.payload_bytes(sample), ip.Ack, self.counters)
         if msg is not None and msg.worker == self.name:
             with self.lock:

@@ -1,4 +1,4 @@
-"""Planner registry: a spec on the CLI is NAME[:CHECKPOINT_DIR][@KEY=VALUE,...] (DESIGN.md;
+"""Planner registry: a spec on the CLI is NAME[:CHECKPOINT_DIR][@KEY=VALUE,...] (docs/DESIGN.md;
 the options override a learned planner's planning settings, agent_node/policy/planning.py).
 """
 

@@ -1,9 +1,14 @@
-"""The planner interface shared by the in-process engine and the agent processes."""
+"""The planner interface shared by the in-process engine and the agent processes.
+
+Every planner has a name, says whether it needs the roadmap, has a version (what it plans
+with), resets per episode, plans, and may pay its one-off costs in warm_up. A learned
+planner adds a checkpoint it can swap during a run (`learned` is True, `swap` takes a
+validated policy). Built-in planners inherit the defaults from BasePlanner."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -11,6 +16,9 @@ from agent_node.intent import Intent
 from belief_service.field import Roadmap
 from belief_service.gp import GP
 from belief_service.scenario import Scenario
+
+if TYPE_CHECKING:
+    from agent_node.policy.checkpoint import LoadedPolicy
 
 
 @dataclass
@@ -34,14 +42,45 @@ class Plan:
     execute: float  # path length to execute now
     intent: Intent
     info: dict[str, Any] = field(default_factory=dict)
+    chosen: int = 0  # which of the sampled candidate paths `path` is (learned planners)
 
 
 class Planner(Protocol):
+    """What every planner has; the engine and the agent node use nothing else."""
+
     name: str
+    needs_roadmap: bool  # Observation.roadmap is filled only for a planner that needs it
+    learned: bool  # True: a LearnedPlanner
+
+    @property
+    def version(self) -> str: ...  # the built-in's name, or the checkpoint's version
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None: ...
 
     def plan(self, obs: Observation) -> Plan: ...
+
+    def warm_up(self) -> None: ...  # one-off costs, paid before an episode
+
+
+class LearnedPlanner(Planner, Protocol):
+    """A planner with a checkpoint, which `aid swap` replaces during a run."""
+
+    def swap(self, policy: LoadedPolicy) -> None: ...
+
+
+class BasePlanner:
+    """The defaults of a built-in planner: no roadmap, no checkpoint, nothing to warm."""
+
+    name: str
+    needs_roadmap = False
+    learned = False
+
+    @property
+    def version(self) -> str:
+        return self.name
+
+    def warm_up(self) -> None:
+        pass
 
 
 def measurement_points(start: np.ndarray, path: np.ndarray, residual: float,

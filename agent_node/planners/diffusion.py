@@ -69,8 +69,9 @@ def cut_to_budget(start: np.ndarray, way: np.ndarray, budget: float) -> np.ndarr
     return mask
 
 
-class DiffusionPlanner:
+class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
     needs_roadmap = True
+    learned = True
 
     def __init__(self, policy: LoadedPolicy, name: str = "diffusion",
                  candidates: int | None = None, execute_waypoints: int | None = None,
@@ -85,6 +86,10 @@ class DiffusionPlanner:
             ("virtual", virtual)) if v is not None})
         self.device = next(policy.denoiser.parameters()).device
         self._take(policy)
+        # The episode's (reset) and its roadmap's tensors (_static, built at first use).
+        self.scenario, self.roadmap, self.pos_enc, self.allowed = Scenario(), None, None, None
+        self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
+        self.generator = torch.Generator(device=self.device)
 
     def _take(self, policy: LoadedPolicy) -> None:
         planning = policy.planning.with_options(self.overrides)
@@ -213,7 +218,7 @@ class DiffusionPlanner:
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         execute = float(seg[: self.execute_waypoints].sum())
         timings["score"] = time.perf_counter() - t0
-        return Plan(path=path, execute=execute,
+        return Plan(path=path, execute=execute, chosen=best,
                     intent=fit_intent(way.reshape(-1, 2), path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
                           "timings": timings, "version": self.policy.version})

@@ -1,7 +1,7 @@
 """One-step greedy: the best of 16 directions for a 0.2 step, by predicted trace.
 
 Virtual values are the posterior mean, conditioned on the peers' plans. Not in the
-paper; REFERENCE.md's prototype found it beats every row of Table 1, so every learned
+paper; the prototype of docs/DESIGN.md found it beats every row of Table 1, so every learned
 planner is set beside it.
 """
 
@@ -13,6 +13,7 @@ import numpy as np
 
 from agent_node.intent import fit_intent
 from agent_node.planners.base import (
+    BasePlanner,
     Observation,
     Plan,
     measurement_points,
@@ -31,9 +32,10 @@ def inside(points: np.ndarray) -> np.ndarray:
     return ((points >= 0.0) & (points <= 1.0)).all(axis=-1)
 
 
-class GreedyPlanner:
+class GreedyPlanner(BasePlanner):
     def __init__(self, name: str = "greedy", n_directions: int = 16, step: float = 0.2):
         self.name, self.n_directions, self.step = name, n_directions, step
+        self.scenario = Scenario()  # the episode's, from reset
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.scenario = scenario

@@ -5,15 +5,16 @@ from __future__ import annotations
 import numpy as np
 
 from agent_node.intent import fit_intent
-from agent_node.planners.base import Observation, Plan
+from agent_node.planners.base import BasePlanner, Observation, Plan
 from agent_node.planners.greedy import inside
 from belief_service.field import planner_rng
 from belief_service.scenario import Scenario
 
 
-class RandomPlanner:
+class RandomPlanner(BasePlanner):
     def __init__(self, name: str = "random", step: float = 0.2):
         self.name, self.step = name, step
+        self.rng = planner_rng(0, 0)  # the episode's, from reset
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.rng = planner_rng(seed, agent_id)

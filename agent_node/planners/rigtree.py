@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from agent_node.intent import fit_intent
-from agent_node.planners.base import Observation, Plan, peer_virtual_points
+from agent_node.planners.base import BasePlanner, Observation, Plan, peer_virtual_points
 from belief_service.field import planner_rng
 from belief_service.metric import (
     VirtualValue,
@@ -68,7 +68,7 @@ def root_paths(nodes: np.ndarray, parent: np.ndarray, leaves: np.ndarray, length
     return nodes[idx]
 
 
-class RigTreePlanner:
+class RigTreePlanner(BasePlanner):
     """RIG-tree + SGA. virtual='zero' is the paper's code; 'mean' is rigtree-pm."""
 
     def __init__(self, name: str = "rigtree", virtual: VirtualValue = "zero",
@@ -76,6 +76,8 @@ class RigTreePlanner:
                  cost_range: tuple[float, float] = (0.3, 0.4), execute: float = 0.2):
         self.name, self.virtual, self.naive = name, virtual, naive
         self.n_nodes, self.step, self.cost_range, self.execute = n_nodes, step, cost_range, execute
+        self.scenario = Scenario()  # the episode's and its own stream, from reset
+        self.rng = planner_rng(0, 0)
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.scenario = scenario

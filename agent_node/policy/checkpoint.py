@@ -23,7 +23,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
+
+from belief_service import atomic
 
 from .config import PolicyConfig
 from .critic import Critic
@@ -106,18 +107,6 @@ def _prefixed(prefix: str, module: nn.Module) -> dict[str, Tensor]:
             module.state_dict().items()}
 
 
-def _atomic_write(path: Path, write) -> None:
-    """Write to a temporary file beside `path`, then rename: no half-written checkpoint."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(
     directory: str | os.PathLike,
     *,
@@ -142,7 +131,7 @@ def save_checkpoint(
             tensors.update(_prefixed(prefix, module))
 
     weights = directory / WEIGHTS_FILE
-    _atomic_write(weights, lambda p: save_file(tensors, p, metadata={"format": "pt"}))
+    atomic.write(weights, lambda p: save_file(tensors, p, metadata={"format": "pt"}))
     sha = _sha256(weights)
     meta = {
         "schema_version": SCHEMA_VERSION,
@@ -161,7 +150,7 @@ def save_checkpoint(
         planning.check_policy(config.horizon, config.denoise_steps)
         meta["planning"] = planning.to_dict()
     text = json.dumps(meta, indent=2, sort_keys=True) + "\n"
-    _atomic_write(directory / CONFIG_FILE, lambda p: Path(p).write_text(text))
+    atomic.write(directory / CONFIG_FILE, lambda p: Path(p).write_text(text))
     return sha[:VERSION_CHARS]
 
 

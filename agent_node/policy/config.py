@@ -3,7 +3,7 @@
 One flat dataclass so that `config.json` is readable and a checkpoint rebuilds its
 modules from it alone. Presets:
 
-- `PolicyConfig.reference()`: the sizes of the authors' implementation (REFERENCE.md,
+- `PolicyConfig.reference()`: the sizes of the authors' implementation (docs/DESIGN.md,
   "Networks (reference sizes)").
 - `PolicyConfig.cpu()`: the variant we train and run on a 2-core CPU (see its docstring).
 - `PolicyConfig.tiny()`: a few thousand parameters, for tests.
@@ -27,7 +27,7 @@ MAX_CHANNELS, MAX_LEVELS = 4096, 8
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    # observation encoder (REFERENCE.md "Roadmap and observation")
+    # observation encoder (docs/DESIGN.md "Roadmap, observation, intent")
     node_features: int = 5  # rel. x, rel. y, GP mean, GP std, fused intent
     pos_enc_dim: int = 32  # Laplacian eigenvectors per node
     agent_features: int = 4  # x, y, remaining budget, mu_th

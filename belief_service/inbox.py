@@ -1,0 +1,105 @@
+"""The bounded inbox between zenoh's threads and a bus process's one worker thread.
+
+Why an inbox: zenoh runs subscriber callbacks on its own threads, in order, one link at a
+time, so a callback that decodes (validation costs 0.1-1 ms a message) holds up everything
+behind it on that link, odometry and world replies included: 5,000 junk intents once
+starved a whole team. Here a callback only reads the key, checks the size and queues the
+payload (microseconds). One worker thread decodes and applies, taking the queues in turn,
+so a flood on one key delays the others by its share of the worker and never starves them.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from typing import Any
+
+import intent_proto as ip
+
+# Bounds: messages and bytes per queue (one per sender and kind), bytes in all.
+QUEUE_LIMIT = {"control": 4096, "measurements": 4096, "intent": 4096, "odom": 64}
+DROP_OLDEST = frozenset({"odom"})  # a heartbeat is replaced by the next one
+QUEUE_BYTES = 4 << 20
+TOTAL_BYTES = 64 << 20
+MAX_QUEUES = 256  # before the team size is known, senders are not bounded otherwise
+TAKE = 16  # per queue per round of the worker
+CONTROL = ("control", -1)  # the control key's queue
+
+
+def payload_size(payload: Any) -> int:
+    try:
+        return len(payload)  # bytes, or a zenoh ZBytes: no copy
+    except TypeError:
+        return 0  # not bytes at all: the codec refuses it
+
+
+class Inbox:
+    """Bounded FIFO queues keyed (kind, sender), filled on zenoh's threads and emptied in
+    turns by one worker. Overflow is dropped and counted as `dropped.<kind>`: the newest
+    message, or for heartbeats the oldest."""
+
+    def __init__(self, counters: ip.RejectCounter):
+        self.counters = counters
+        self._cond = threading.Condition()
+        self._queues: dict[tuple[str, int], deque] = {CONTROL: deque()}
+        self._bytes: dict[tuple[str, int], int] = {CONTROL: 0}
+        self._total = 0
+        self._waiting = 0
+
+    def put(self, queue: tuple[str, int], payload: Any, size: int, arrived: float) -> bool:
+        kind = queue[0]
+        with self._cond:
+            q = self._queues.get(queue)
+            if q is None:
+                if len(self._queues) >= MAX_QUEUES:
+                    self.counters.count(f"dropped.{kind}")
+                    return False
+                q = self._queues[queue] = deque()
+                self._bytes[queue] = 0
+            while (len(q) >= QUEUE_LIMIT[kind] or self._bytes[queue] + size > QUEUE_BYTES
+                   or self._total + size > TOTAL_BYTES):
+                if kind not in DROP_OLDEST or not q:
+                    self.counters.count(f"dropped.{kind}")
+                    return False
+                self._pop(queue, q)
+                self.counters.count(f"dropped.{kind}")
+            q.append((arrived, payload, size))
+            self._bytes[queue] += size
+            self._total += size
+            self._waiting += 1
+            self._cond.notify()
+        return True
+
+    def _pop(self, queue, q):
+        arrived, payload, size = q.popleft()
+        self._bytes[queue] -= size
+        self._total -= size
+        self._waiting -= 1
+        return arrived, payload
+
+    def take(self, timeout: float = 0.0) -> list[tuple[tuple[str, int], float, Any]]:
+        """Up to TAKE messages from every non-empty queue, control first; waits up to
+        `timeout` for one."""
+        with self._cond:
+            if not self._waiting and timeout > 0:
+                self._cond.wait(timeout)
+            out = []
+            for queue, q in self._queues.items():  # CONTROL was inserted first
+                for _ in range(min(TAKE, len(q))):
+                    out.append((queue, *self._pop(queue, q)))
+            return out
+
+    def length(self, queue: tuple[str, int]) -> int:
+        with self._cond:
+            q = self._queues.get(queue)
+            return len(q) if q is not None else 0
+
+    def newest(self, queue: tuple[str, int]) -> float | None:
+        """Arrival time of the newest message still queued there."""
+        with self._cond:
+            q = self._queues.get(queue)
+            return q[-1][0] if q else None
+
+    def waiting(self) -> int:
+        with self._cond:
+            return self._waiting

@@ -1,0 +1,186 @@
+"""`aid train bc` and `aid train dppo`: flags to a config, then trainer.bc / trainer.dppo."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from launcher.options import (
+    bad,
+    make_scenario,
+    planner_list,
+    planning_option,
+    seeds_option,
+    warn_seed_range,
+    with_scenario_options,
+)
+
+train_app = typer.Typer(help="Train the diffusion policy: behaviour cloning, then DPPO.",
+                        no_args_is_help=True)
+
+
+@train_app.command("bc")
+def train_bc_cmd(
+    data: Path = typer.Option(..., help="expert data directory from `aid collect`"),
+    out: Path = typer.Option(..., help="output directory (best/, last/, train_log.csv)"),
+    preset: str = typer.Option("cpu", help="model size: cpu, reference or tiny"),
+    steps: int = typer.Option(20000, min=1, help="optimizer steps"),
+    batch: int = typer.Option(256, min=1, help="observations per step"),
+    n_noise: int = typer.Option(4, min=1, help="noise draws per observation"),
+    lr: float = typer.Option(3e-4, help="peak AdamW learning rate"),
+    warmup: int = typer.Option(500, min=0, help="linear warm-up steps before the cosine"),
+    eval_every: int = typer.Option(1000, min=1, help="steps between evaluations"),
+    eval_seeds: str = typer.Option("100-115", help="validation seeds (100-199)"),
+    device: str = typer.Option("cpu", help="cpu or cuda"),
+    threads: int = typer.Option(2, min=1, help="torch threads"),
+    resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),
+    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+    planning: Optional[str] = typer.Option(
+        None, help="the checkpoint's planning settings, e.g. candidates=16,virtual=mean "
+        "(used by its evaluations too) [default: none, the paper's 5 and value 0]"),
+    init: Optional[Path] = typer.Option(None, help="start from this checkpoint's weights "
+                                        "(same preset)"),
+):
+    """Behaviour cloning on expert demonstrations; keeps the best validation checkpoint."""
+    import torch
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from trainer.bc import PRESETS, BCConfig, train_bc
+
+    if preset not in PRESETS:
+        raise bad("--preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise bad("--device", "CUDA is not available on this machine")
+    if not (data / "config.json").exists():
+        raise bad("--data", f"{data} holds no expert data (run `aid collect` first)")
+    seed_list = seeds_option(eval_seeds, "--eval-seeds")
+    warn_seed_range(seed_list, range(100, 200), "validation")
+    plan_cfg = planning_option(planning, "--planning")
+    if init is not None:
+        planner_list(f"diffusion:{init}", "--init")  # loadable, or say why not
+        from agent_node.policy.checkpoint import load_checkpoint
+
+        if load_checkpoint(init).config != PRESETS[preset]():
+            raise bad("--init", f"{init} is not a checkpoint of preset {preset!r}")
+    torch.set_num_threads(threads)
+    cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
+                   warmup=warmup, eval_every=eval_every, eval_seeds=seed_list, device=device,
+                   max_minutes=max_minutes, planning=plan_cfg, init=init)
+    cols = [TextColumn("bc"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+            TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]
+    with Progress(*cols, disable=not sys.stdout.isatty()) as prog:
+        task = prog.add_task("bc", total=steps, loss=float("nan"))
+        summary = train_bc(data, out, cfg, resume,
+                           lambda s, loss: prog.update(task, completed=s, loss=loss))
+    typer.echo(f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; best "
+               f"validation trace {summary['best_eval_trace']:.2f} -> {out}/best")
+
+
+@train_app.command("dppo")
+@with_scenario_options
+def train_dppo_cmd(
+    init: Optional[Path] = typer.Option(None, help="behaviour-cloned checkpoint to fine-tune"),
+    out: Path = typer.Option(..., help="run directory (last/, best/, train_log.csv, "
+                             "curves.png, train_state.pt)"),
+    workers: int = typer.Option(2, min=0, help="rollout worker processes spawned here "
+                                "(0: only workers started by hand with --connect)"),
+    resume: bool = typer.Option(False, help="continue the run in OUT after a stop or crash"),
+    connect: Optional[str] = typer.Option(None, help="join this router (tcp/HOST:PORT) "
+                                          "instead of starting one"),
+    port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
+    run_name: Optional[str] = typer.Option(None, "--run", help="run name in the keys "
+                                           "aid/train/<run>/ [default: OUT's name]"),
+    scale: str = typer.Option("cpu", help="preset: cpu (6 episodes, 4 epochs, 150 iterations, "
+                              "actor lr 2e-4, clip 0.005-0.05, shaped reward) or reference "
+                              "(50, 10, 500, 1e-5, 0.001-0.01, terminal)"),
+    iterations: Optional[int] = typer.Option(None, min=1,
+                                             help="total iterations (default: --scale's)"),
+    episodes_per_iter: Optional[int] = typer.Option(None, min=1, help="team episodes an "
+                                                    "iteration (default: --scale's)"),
+    epochs: Optional[int] = typer.Option(None, min=1,
+                                         help="PPO epochs an iteration (default: --scale's)"),
+    minibatch: Optional[int] = typer.Option(None, min=1,
+                                            help="decisions a minibatch (default: --scale's)"),
+    agents: int = typer.Option(3, min=1, help="team size"),
+    eval_every: int = typer.Option(10, min=0, help="iterations between evaluations"),
+    eval_seeds: str = typer.Option("100-129", help="validation seeds (100-199); 'none': skip"),
+    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+    actor_lr: Optional[float] = typer.Option(None, help="learning rate of the fine-tuned "
+                                             "denoiser (default: --scale's)"),
+    critic_lr: float = typer.Option(1e-4, help="learning rate of the critic"),
+    critic_warmup: int = typer.Option(2, min=0, help="iterations with the actor frozen"),
+    std_floor: float = typer.Option(0.1, help="sampling and log-prob std floor"),
+    floor_units: str = typer.Option("model", help="model: the floor in normalised action "
+                                    "units (DPPO's; 0.1 = 0.01 raw); raw: in world units "
+                                    "(0.1 = the reference's, 1.0 in model units)"),
+    logprob_elements: str = typer.Option("executed", help="executed (the T_a=2 executed "
+                                         "waypoints) or all (8)"),
+    train_encoder: bool = typer.Option(False, help="also fine-tune a copy of the encoder"),
+    reward: Optional[str] = typer.Option(None, help="terminal (r_f at each agent's last "
+                                         "decision, the reference) or shaped (the same sum, "
+                                         "paid per decision as the team trace falls) "
+                                         "(default: --scale's)"),
+    clip_base: Optional[float] = typer.Option(None, help="PPO clip of the noisiest "
+                                              "fine-tuned step (default: --scale's)"),
+    clip_final: Optional[float] = typer.Option(None, help="PPO clip of the step that outputs "
+                                               "the action (default: --scale's)"),
+    target_kl: Optional[float] = typer.Option(None, help="skip the rest of an iteration's "
+                                              "minibatches once one's approx-KL exceeds this"),
+    threads: int = typer.Option(2, min=1, help="torch threads of the trainer"),
+    plot_only: bool = typer.Option(False, help="only redraw OUT/curves.png from the log"),
+    scenario_overrides: dict = None,
+):
+    """DPPO fine-tuning of the last denoising steps: a trainer and rollout workers on zenoh."""
+    from trainer.dppo import SCALES, TrainError, make_config, train_dppo
+    from trainer.dppo_log import plot_curves
+
+    if plot_only:
+        if not (out / "train_log.csv").exists():
+            raise bad("--out", f"{out} has no train_log.csv")
+        typer.echo(f"wrote {plot_curves(out)}")
+        return
+    if scale not in SCALES:
+        raise bad("--scale", f"unknown scale {scale!r} (choose from {', '.join(SCALES)})")
+    if init is None:
+        raise bad("--init", "give the behaviour-cloned checkpoint to fine-tune")
+    planner_list(f"diffusion:{init}", "--init")  # a loadable checkpoint, or say why not
+    seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
+    warn_seed_range(seed_list, range(100, 200), "validation")
+    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
+        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
+    try:
+        port_n = 0 if port.strip().lower() == "auto" else int(port)
+    except ValueError:
+        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
+    try:
+        cfg = make_config(init, out, make_scenario(scenario_overrides, agents), scale,
+                          iterations=iterations, episodes_per_iter=episodes_per_iter,
+                          epochs=epochs, minibatch=minibatch, actor_lr=actor_lr,
+                          reward=reward, clip_base=clip_base, clip_final=clip_final,
+                          critic_lr=critic_lr, critic_warmup=critic_warmup,
+                          std_floor=std_floor, floor_units=floor_units,
+                          logprob_elements=logprob_elements, train_encoder=train_encoder,
+                          target_kl=target_kl, workers=workers, run=run_name, port=port_n,
+                          connect=connect, eval_every=eval_every, eval_seeds=seed_list,
+                          max_minutes=max_minutes, resume=resume, threads=threads)
+    except TrainError as e:
+        raise bad(e.param, str(e)) from None
+    from belief_service.bus import BusError
+
+    try:
+        summary = train_dppo(cfg, typer.echo)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: workers are stopped, the state is kept
+        typer.echo(f"dppo: stopped; `--resume` continues the run in {out}", err=True)
+        raise typer.Exit(130) from None
+    except TrainError as e:
+        raise bad(e.param, str(e)) from None
+    except BusError as e:
+        raise bad("--connect" if connect else "--port", str(e)) from None
+    best = summary["best_eval_trace"]
+    where = (f"best validation trace {best:.2f} -> {out}/best" if best != float("inf")
+             else f"not evaluated -> {out}/last")
+    typer.echo(f"dppo: {summary['iterations']} iterations in {summary['wall_time_s']:.0f} s; "
+               f"{where}; curves {summary['curves']}")

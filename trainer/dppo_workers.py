@@ -1,0 +1,48 @@
+"""The rollout workers this trainer spawns (`python -m trainer.worker`): started in their own
+process groups, replaced when one dies (its seeds go to the others meanwhile), stopped
+with the run. Workers started by hand on other hosts join through the router alone."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+from belief_service import supervise
+from trainer.dppo_config import TrainError
+
+
+class Workers:
+    def __init__(self, out: Path, init: Path, count: int):
+        self.logs = out / "logs"
+        self.init = Path(init).resolve()
+        self.count = count
+        self.children: list[tuple[int, subprocess.Popen]] = []
+        self.respawns = 0
+        self.endpoint, self.run = "", ""
+
+    def start(self, endpoint: str, run: str) -> None:
+        self.endpoint, self.run = endpoint, run
+        for slot in range(self.count):
+            self.spawn(slot)
+
+    def spawn(self, slot: int) -> None:
+        self.logs.mkdir(exist_ok=True)
+        proc = supervise.spawn_module("trainer.worker", [
+            "--connect", self.endpoint, "--run", self.run, "--init", str(self.init),
+            "--parent", str(os.getpid())], self.logs / f"worker-{slot}.log", mode="a")
+        self.children.append((slot, proc))
+
+    def watch(self) -> None:
+        """Replace a worker that died; TrainError when they keep dying."""
+        for slot, proc in list(self.children):
+            if proc.poll() is not None:
+                self.respawns += 1
+                if self.respawns > 3 * max(1, self.count):
+                    raise TrainError("--workers", f"workers keep dying (see {self.logs})")
+                self.children.remove((slot, proc))
+                self.spawn(slot)
+
+    def stop(self) -> None:
+        """The workers were told to stop (the stop policy message): 3 s, then signals."""
+        supervise.stop_all([p for _, p in self.children], grace=3.0)
