@@ -14,6 +14,8 @@ from launcher.cli_recordings import foxglove_port, record_path
 from launcher.cli_train import train_app
 from launcher.options import (
     bad,
+    check_connect,
+    check_team_option,
     int_list,
     make_scenario,
     planner_list,
@@ -160,13 +162,9 @@ def swap(
     timeout: float = typer.Option(30.0, min=0.1, help="seconds to wait for the agent"),
 ):
     """Swap one running agent's checkpoint; it validates it or refuses and keeps the old."""
-    from intent_proto import keys
     from launcher.swap import request_swap
 
-    try:
-        keys.check_team(team)
-    except ValueError as e:
-        raise bad("--team", str(e)) from None
+    check_team_option(team)
     try:
         reply = request_swap(connect, team, agent, str(checkpoint.resolve()), timeout)
     except Exception as e:  # zenoh cannot connect: say where
@@ -228,21 +226,16 @@ def spy(
 
     from rich.console import Console
 
-    import intent_proto as ip
     from belief_service.bus import BusError
     from launcher import spy as spy_mod
 
     if team is not None:
-        try:
-            ip.keys.check_team(team)
-        except ValueError as e:
-            raise bad("--team", str(e)) from None
+        check_team_option(team)
     if duration is not None and duration <= 0:
         raise bad("--duration", f"{duration} is not a positive number of seconds")
     if interval <= 0:
         raise bad("--interval", f"{interval} is not a positive number of seconds")
-    if not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
+    check_connect(connect)
     try:
         if stats:
             rows = spy_mod.stats(connect, team or "aid")

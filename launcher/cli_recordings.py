@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from launcher.options import bad
+from launcher.options import bad, check_connect, check_team_option, port_option
 
 
 def record_path(out: Path, param: str) -> Path:
@@ -35,21 +35,6 @@ def foxglove_port(value: str, param: str) -> int:
     if port and port_busy(port):
         raise bad(param, f"127.0.0.1:{port} is busy; choose another port, or 0")
     return port
-
-
-def check_connect(connect: str) -> str:
-    if not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
-    return connect
-
-
-def check_team_option(team: str) -> str:
-    import intent_proto as ip
-
-    try:
-        return ip.keys.check_team(team)
-    except ValueError as e:
-        raise bad("--team", str(e)) from None
 
 
 def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False) -> dict:
@@ -142,10 +127,7 @@ def replay(
     except RecordingError as e:
         typer.echo(f"aid: error: {e}", err=True)
         sys.exit(2)
-    try:
-        n = None if port is None else 0 if port.strip().lower() == "auto" else int(port)
-    except ValueError:
-        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
+    n = None if port is None else port_option(port)
     try:
         session, endpoint = supervise.open_bus(
             None if n is not None else check_connect(connect or "tcp/127.0.0.1:7447"), n or 0)

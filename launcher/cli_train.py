@@ -10,9 +10,11 @@ import typer
 
 from launcher.options import (
     bad,
+    check_connect,
     make_scenario,
     planner_list,
     planning_option,
+    port_option,
     seeds_option,
     warn_seed_range,
     with_scenario_options,
@@ -149,12 +151,9 @@ def train_dppo_cmd(
     planner_list(f"diffusion:{init}", "--init")  # a loadable checkpoint, or say why not
     seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
     warn_seed_range(seed_list, range(100, 200), "validation")
-    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
-    try:
-        port_n = 0 if port.strip().lower() == "auto" else int(port)
-    except ValueError:
-        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
+    if connect is not None:
+        check_connect(connect)
+    port_n = port_option(port)
     try:
         cfg = make_config(init, out, make_scenario(scenario_overrides, agents), scale,
                           iterations=iterations, episodes_per_iter=episodes_per_iter,

@@ -130,3 +130,31 @@ def warn_seed_range(seeds: list[int], allowed: range, purpose: str) -> None:
                    f"{allowed.start}-{allowed.stop - 1} (e.g. {outside[0]})", err=True)
     if any(s >= 10000 for s in seeds):
         raise bad("--seeds", "seeds from 10000 up are reserved: never train or tune on them")
+
+
+def check_connect(connect: str) -> str:
+    if not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
+        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
+    return connect
+
+
+def check_team_option(team: str) -> str:
+    import intent_proto as ip
+
+    try:
+        return ip.keys.check_team(team)
+    except ValueError as e:
+        raise bad("--team", str(e)) from None
+
+
+def port_option(text: str, param: str = "--port") -> int:
+    """A port number, or `auto` (0: a free one)."""
+    if text.strip().lower() == "auto":
+        return 0
+    try:
+        port = int(text)
+    except ValueError:
+        raise bad(param, f"{text!r} is not a port number or 'auto'") from None
+    if not 0 <= port <= 65535:
+        raise bad(param, f"{port} is not in 0-65535")
+    return port

@@ -3,7 +3,6 @@ the exit code of the run (launcher/run.py)."""
 
 from __future__ import annotations
 
-import intent_proto as ip
 from belief_service import bus
 from launcher.run import ORDERS, RunConfig, RunError, TeamBusy, run
 
@@ -13,7 +12,14 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
                       spawn_agents: str | None = None, order: str = "sequential",
                       order_deadline: float = 2.0) -> RunConfig:
     """CLI values -> RunConfig; a bad value is a BadParameter naming its flag."""
-    from launcher.options import bad, make_scenario, planner_list
+    from launcher.options import (
+        bad,
+        check_connect,
+        check_team_option,
+        make_scenario,
+        planner_list,
+        port_option,
+    )
 
     scenario = make_scenario(overrides, agents)
     default = planner_list(planner, "--planner")
@@ -29,21 +35,10 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
         if not sep or not 0 <= i < agents:
             raise bad("--planner-for", f"{item!r} is not ID=SPEC with 0 <= ID < {agents}")
         planners[i] = planner_list(spec, "--planner-for")[0]
-    if port.strip().lower() == "auto":
-        port_n = 0
-    else:
-        try:
-            port_n = int(port)
-        except ValueError:
-            raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
-        if not 0 <= port_n <= 65535:
-            raise bad("--port", f"{port_n} is not in 0-65535")
-    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
-    try:
-        ip.keys.check_team(team)
-    except ValueError as e:
-        raise bad("--team", str(e)) from None
+    port_n = port_option(port)
+    if connect is not None:
+        check_connect(connect)
+    check_team_option(team)
     spawn = None
     if spawn_agents is not None:
         from belief_service.scenario import parse_seeds
