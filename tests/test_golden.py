@@ -3,10 +3,10 @@
 tests/golden/diffusion_3agents_seeds0-4.json: the bundled `diffusion` and `diffusion-ft` on
 seeds 0-4 at 3 agents, recorded before the planning settings existed (within 1e-9).
 
-tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents
-(`rigtree-naive` and `aid` on fewer: they are slow), recorded with `aid bench` before the
-architecture refactor of issue 17; compared exactly (final trace, trace curve, executed
-paths). Made with
+tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents (`aid`
+on seeds 0-9 only: minutes an episode on the loaded 2-core machine), recorded with `aid
+bench` before the architecture refactor of issue 17; compared exactly (final trace, trace
+curve, executed paths). Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden DIR/records.jsonl [...]
@@ -58,6 +58,12 @@ def test_paper_rows_unchanged(spec, seed):
 
 BENCH_CASES = [pytest.param(*key.split("/"), marks=slow_unless(
     int(key.split("/")[1]) in FAST.get(key.split("/")[0], ()))) for key in BENCH]
+
+
+def test_golden_covers_every_planner():
+    from agent_node.planners import NAMES
+
+    assert {key.split("/")[0] for key in BENCH} == set(NAMES)
 
 
 @pytest.mark.parametrize(("spec", "seed"), BENCH_CASES)
