@@ -63,7 +63,7 @@ class Recorder:
     def __init__(self, team: str, out: Path | None = None, live_port: int | None = None,
                  hz: float = DEFAULT_HZ, exit_on_stop: bool = False,
                  episode: str | None = None):
-        from belief_service.stream import ControlGate
+        from belief_service.control import ControlGate
         from launcher.mcap_io import McapSink
 
         self.team, self.hz, self.exit_on_stop = team, hz, exit_on_stop
@@ -86,6 +86,7 @@ class Recorder:
         self.sinks = [s for s in (self.file, self.live) if s is not None]
         self.team_stopped = False
         self.last_draw = 0.0
+        self._last_score = None  # the score last drawn (only a new one is drawn again)
 
     def put(self, key: str, payload: bytes) -> None:
         self.queue.put((key, payload, time.time_ns()))
@@ -135,7 +136,7 @@ class Recorder:
         if v.grid_dirty:
             out += [(t, g.encode()) for t, g in v.grids(now_ns).items()]
         score = v.score_json()
-        if score is not None and score != getattr(self, "_last_score", None):
+        if score is not None and score != self._last_score:
             out.append((derived.SCORE, score))
             self._last_score = score
         v.scene_dirty = v.grid_dirty = False

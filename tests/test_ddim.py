@@ -19,7 +19,7 @@ from agent_node.policy.ddpm import DDPM, ddim_steps
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.episode import run_episode
+from agent_node.episode import run_episode
 from belief_service.scenario import Scenario
 from trainer import dppo_core as core
 from trainer.rollout import RolloutPlanner, batch_from_payloads, collect_episode
