@@ -3,10 +3,11 @@
 tests/golden/diffusion_3agents_seeds0-4.json: the bundled `diffusion` and `diffusion-ft` on
 seeds 0-4 at 3 agents, recorded before the planning settings existed (within 1e-9).
 
-tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents (`aid`
-on seeds 0-9 only: minutes an episode on the loaded 2-core machine), recorded with `aid
-bench` before the architecture refactor of issue 17; compared exactly (final trace, trace
-curve, executed paths). Made with
+tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents,
+recorded with `aid bench` before the architecture refactor of issue 17 (`aid` re-recorded
+after it, when its planning block became DDIM 5 steps x 32 candidates: the bench of
+docs/BENCHMARKS.md section 10); compared exactly (final trace, trace curve, executed
+paths). Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden DIR/records.jsonl [...]
