@@ -21,7 +21,7 @@ from agent_node.policy.critic import Critic
 from belief_service import bus, supervise
 from belief_service.scenario import DPPO_SEEDS
 from trainer.dppo_config import TrainConfig, TrainError, run_name
-from trainer.dppo_core import Learner
+from trainer.dppo_core import FineTunedChain, Learner
 from trainer.dppo_inbox import Inbox
 from trainer.dppo_log import plot_curves, progress_bar, progress_line, write_log
 from trainer.dppo_state import STATE_FILE, load_state, save_checkpoints, save_state
@@ -45,8 +45,11 @@ class Trainer:
         self.ft_encoder = (copy.deepcopy(b.ft_encoder or b.encoder)
                            if cfg.dppo.train_encoder else None)
         self.critic = b.critic if b.critic is not None else self.new_critic()
+        # The fine-tuned steps of the chain the base's planning samples (DDPM or DDIM).
+        self.chain = FineTunedChain.of(b.ddpm, b.planning.sampler, b.planning.steps,
+                                       cfg.dppo.ddim_eta)
         self.learner = Learner(b.ddpm, b.encoder, self.ft_denoiser, self.critic, cfg.dppo,
-                               pc.action_scale, self.ft_encoder)
+                               pc.action_scale, self.ft_encoder, chain=self.chain)
         self.iteration, self.next_seed, self.elapsed = 0, cfg.first_seed, 0.0
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict] = []
@@ -109,7 +112,7 @@ class Trainer:
         c = self.cfg
         self.session, self.endpoint = supervise.open_bus(c.connect, c.port)
         self.bus_opened = time.monotonic()
-        self.inbox = Inbox(self.session, self.run, self.base.config.ft_steps)
+        self.inbox = Inbox(self.session, self.run, len(self.chain))
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
                                                          congestion_control=bus.BLOCK)
 
