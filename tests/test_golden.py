@@ -5,8 +5,10 @@ seeds 0-4 at 3 agents, recorded before the planning settings existed (within 1e-
 
 tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents (`aid`
 on seeds 0-9 only: minutes an episode on the loaded 2-core machine), recorded with `aid
-bench` before the architecture refactor of issue 17; compared exactly (final trace, trace
-curve, executed paths). Made with
+bench` before the architecture refactor of issue 17 (the refactored tree reproduced all 150
+exactly); compared exactly (final trace, trace curve, executed paths). `aid` was recorded
+again after issue 13 gave its checkpoint new planning settings (32 candidates, DDIM 5).
+Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden DIR/records.jsonl [...]
