@@ -3,12 +3,12 @@
 Per decision: build the two-frame observation, encode it once, denoise C candidate delta
 sequences (20 DDPM steps, or S DDIM steps), turn them into waypoints clipped to the map and
 to the remaining budget, score each by the predicted covariance trace after measuring at
-its waypoints (on
-top of the peers' not-yet-executed plans, as the expert it clones does; the reference code
-leaves the peers out here), execute the best one's first T_a waypoints, and publish an
-intent fitted to all C x 8 sampled waypoints. C, T_a and the virtual values of the scoring
-are the checkpoint's planning settings (agent_node/policy/planning.py; without the block
-the paper's: C = 5, T_a = 2, value 0), overridable per spec.
+its waypoints (on top of the peers' not-yet-executed plans, as the expert it clones does;
+the reference code leaves the peers out here), execute the best one's first T_a waypoints,
+and publish an intent fitted to all C x 8 sampled waypoints. C, T_a, the sampler and the
+virtual values of the scoring are the checkpoint's planning settings
+(agent_node/policy/planning.py; without the block the paper's: C = 5, T_a = 2, value 0,
+DDPM), overridable per spec.
 """
 
 from __future__ import annotations
