@@ -165,7 +165,8 @@ class AgentNode:
         from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
 
         try:
-            policy = load_checkpoint(checkpoint)
+            # a planner with its own checkpoint format loads it itself (intentmaipp)
+            policy = getattr(self.planner, "load_policy", load_checkpoint)(checkpoint)
         except CheckpointError as e:
             return ip.SwapReply(ok=False, version=self.version(), reason=str(e)[:1000])
         except Exception as e:  # anything else a broken file can raise: refuse, keep going

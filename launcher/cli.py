@@ -171,6 +171,11 @@ def train_bc_cmd(
                f"validation trace {summary['best_eval_trace']:.2f} -> {out}/best")
 
 
+from launcher.train_ppo import train_ppo_cmd  # noqa: E402
+
+train_app.command("ppo")(with_scenario_options(train_ppo_cmd))
+
+
 @train_app.command("dppo")
 @with_scenario_options
 def train_dppo_cmd(

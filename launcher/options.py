@@ -102,6 +102,14 @@ def check_checkpoint(name: str, ckpt: str | None, param: str,
     from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
     from agent_node.policy.planning import PlanningError
 
+    if name == "intentmaipp":
+        from agent_node.planners.intentmaipp import IntentMAIPPPlanner
+
+        try:
+            IntentMAIPPPlanner.from_spec(name, ckpt, options)
+        except (CheckpointError, PlanningError) as e:
+            raise bad(param, str(e)) from None
+        return
     try:
         policy = load_checkpoint(resolve_checkpoint(name, ckpt))
         policy.planning.with_options(options or {}).check_policy(

@@ -219,13 +219,17 @@ class Inbox:
         if seed not in self.seeds or seed in self.received:
             return False, "seed-done"
         try:
-            check_payload(msg.payload, self.ft_steps)
+            self.check(msg.payload)
         except ValueError:
             return False, "invalid"
         atomic_bytes(self.dir / f"{seed}-{msg.worker}-{msg.seq}.msg", data)
         self.received[seed] = rid
         self.ids.add(rid)
         return True, ""
+
+    def check(self, payload: dict) -> None:
+        """ValueError unless the payload is a well-formed rollout (PPO's inbox overrides)."""
+        check_payload(payload, self.ft_steps)
 
     def _ack(self, worker: str, seq: int, accepted: bool, reason: str) -> None:
         pub = self.acks.get(worker)
@@ -359,17 +363,24 @@ class Trainer:
             port = c.port or bus.free_port()
             self.session, self.endpoint = bus.open_router(port), bus.endpoint(port)
         self.bus_opened = time.monotonic()
-        self.inbox = Inbox(self.session, self.run, self.base.config.ft_steps)
+        self.inbox = self.make_inbox()
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
                                                          congestion_control=bus.BLOCK)
+
+    def make_inbox(self) -> Inbox:
+        return Inbox(self.session, self.run, self.base.config.ft_steps)
+
+    def worker_command(self) -> list[str]:
+        """The spawned worker's command line (PPO's trainer runs its own worker)."""
+        return [sys.executable, "-m", "trainer.worker", "--connect", self.endpoint, "--run",
+                self.run, "--init", str(Path(self.cfg.init).resolve()), "--parent",
+                str(os.getpid())]
 
     def spawn(self, slot: int) -> None:
         logs = self.cfg.out / "logs"
         logs.mkdir(exist_ok=True)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **{v: "1" for v in THREAD_VARS}}
-        cmd = [sys.executable, "-m", "trainer.worker", "--connect", self.endpoint, "--run",
-               self.run, "--init", str(Path(self.cfg.init).resolve()), "--parent",
-               str(os.getpid())]
+        cmd = self.worker_command()
         with open(logs / f"worker-{slot}.log", "a") as f:
             proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env=env, start_new_session=True)
@@ -461,7 +472,7 @@ class Trainer:
                 if received.get(m.payload["seed"]) == f"{m.worker}:{m.seq}"]
         msgs.sort(key=lambda m: m.payload["seed"])  # arrival order must not matter
         payloads = [dict(m.payload) for m in msgs]
-        batch = batch_from_payloads(payloads)
+        batch = self.make_batch(payloads)
         t0 = time.monotonic()
         stats = self.learner.update(batch, self.iteration, self.rng)
         counts = self.inbox.counters.snapshot()
@@ -478,6 +489,9 @@ class Trainer:
                "duplicates": counts.get("ack.duplicate", 0) - prev.get("ack.duplicate", 0),
                "collect_s": collect_s, "update_s": time.monotonic() - t0, **stats}
         return row
+
+    def make_batch(self, payloads: list[dict]):
+        return batch_from_payloads(payloads)
 
     def evaluate(self, row: dict) -> None:
         # One thread: the workers are collecting on the other cores meanwhile, and an

@@ -100,6 +100,7 @@ class Worker:
             with self.lock:  # older rollouts would be stale: stop resending them
                 for seq in [s for s, u in self.unacked.items() if u[0] < self.version]:
                     del self.unacked[seq]
+        self.config = cfg  # what a subclass's collect may need beyond the DPPO settings
         self.scenario = Scenario(**cfg["scenario"])
         self.dppo = DPPOConfig.from_dict(cfg["dppo"])
         self.assigned = list(cfg.get("assign", {}).get(self.name, []))
@@ -136,7 +137,7 @@ class Worker:
 
     def run_one(self, seed: int) -> None:
         t0 = time.monotonic()
-        payload = collect_episode(self.policy, self.scenario, seed, self.dppo)
+        payload = self.collect(seed)
         data = ip.encode(ip.Rollout(worker=self.name, seq=self.seq, version=self.version,
                                     payload=payload))
         with self.lock:
@@ -147,6 +148,10 @@ class Worker:
                  f"{len(payload['rewards'])} decisions, trace {payload['final_trace']:.2f}, "
                  f"{time.monotonic() - t0:.1f} s")
         self.seq += 1
+
+    def collect(self, seed: int) -> dict:
+        """One team episode with the current policy -> its rollout payload."""
+        return collect_episode(self.policy, self.scenario, seed, self.dppo)
 
     def loop(self, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -166,13 +171,16 @@ class Worker:
         self.pub.undeclare()
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m trainer.worker", description=__doc__,
+def main(argv=None, make_worker=None, prog="python -m trainer.worker", doc=__doc__) -> int:
+    """make_worker(session, args, name) -> Worker: another trainer's worker (trainer/ppo.py)
+    on the same transport; by default the DPPO worker of --init."""
+    ap = argparse.ArgumentParser(prog=prog, description=doc,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--connect", default=bus.endpoint(bus.DEFAULT_PORT),
                     help="router endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--run", required=True, help="the training run's name (aid/train/<run>/)")
-    ap.add_argument("--init", required=True, help="the pretrained checkpoint being fine-tuned")
+    ap.add_argument("--init", required=make_worker is None,
+                    help="the pretrained checkpoint being fine-tuned")
     ap.add_argument("--name", default=None, help="worker name [default: <host>-<pid>]")
     ap.add_argument("--parent", type=int, default=None, help="exit when this process is gone")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -187,9 +195,10 @@ def main(argv=None) -> int:
         return 2
     torch.set_num_threads(args.threads)
     stop = bus.stop_event(args.parent)
-    base = load_checkpoint(args.init)
+    base = load_checkpoint(args.init) if make_worker is None else None
     session = bus.open_client(args.connect)
-    worker = Worker(session, args.run, name, base)
+    worker = (Worker(session, args.run, name, base) if make_worker is None
+              else make_worker(session, args, name))
 
     def heartbeat():
         while not stop.is_set():

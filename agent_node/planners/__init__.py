@@ -9,7 +9,7 @@ import re
 from agent_node.planners.base import Observation, Plan, Planner
 
 BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random")
-LEARNED = ("diffusion", "diffusion-ft", "aid")
+LEARNED = ("diffusion", "diffusion-ft", "aid", "intentmaipp")
 NAMES = BUILTIN + LEARNED
 _OPTION = re.compile(r"^[a-z_]+=")  # a list item that continues the previous spec's options
 
@@ -80,6 +80,10 @@ def make_planner(spec: str) -> Planner:
         from agent_node.planners.random import RandomPlanner
 
         return RandomPlanner()
+    if name == "intentmaipp":
+        from agent_node.planners.intentmaipp import IntentMAIPPPlanner
+
+        return IntentMAIPPPlanner.from_spec(name, ckpt, options=split_options(spec)[1])
     from agent_node.planners.diffusion import DiffusionPlanner
 
     return DiffusionPlanner.from_spec(name, ckpt, options=split_options(spec)[1])

@@ -1,0 +1,107 @@
+"""`aid train ppo`: the command's flags, checked, turned into a PPOTrainConfig."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from launcher.options import bad, make_scenario, planner_list, seeds_option
+
+
+def train_ppo_cmd(
+    out: Path = typer.Option(..., help="run directory (last/, best/, train_log.csv, "
+                             "curves.png, train_state.pt)"),
+    init: Optional[Path] = typer.Option(None, help="intentmaipp checkpoint to continue from "
+                                        "[default: a fresh network of --scale's size]"),
+    workers: int = typer.Option(2, min=0, help="rollout worker processes spawned here "
+                                "(0: only workers started by hand with --connect)"),
+    resume: bool = typer.Option(False, help="continue the run in OUT after a stop or crash"),
+    connect: Optional[str] = typer.Option(None, help="join this router (tcp/HOST:PORT) "
+                                          "instead of starting one"),
+    port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
+    run_name: Optional[str] = typer.Option(None, "--run", help="run name in the keys "
+                                           "aid/train/<run>/ [default: OUT's name]"),
+    scale: str = typer.Option("cpu", help="preset: cpu (embedding 64, 2 layers x 4 heads, "
+                              "FF 128; 8 episodes, 4 epochs, minibatch 256, lr 3e-4, grad "
+                              "norm 1, shaped reward) or reference (128, 3 x 8, 512; 50, 8, "
+                              "512, 5e-5, none, terminal)"),
+    iterations: Optional[int] = typer.Option(None, min=1, help="total iterations "
+                                             "(default: --scale's)"),
+    episodes_per_iter: Optional[int] = typer.Option(None, min=1, help="team episodes an "
+                                                    "iteration (default: --scale's)"),
+    epochs: Optional[int] = typer.Option(None, min=1, help="PPO epochs (default: --scale's)"),
+    minibatch: Optional[int] = typer.Option(None, min=1, help="decisions a minibatch "
+                                            "(default: --scale's)"),
+    lr: Optional[float] = typer.Option(None, help="learning rate, x0.96 every 32 updates "
+                                       "(default: --scale's)"),
+    clip: float = typer.Option(0.2, help="PPO clip"),
+    reward: Optional[str] = typer.Option(None, help="terminal or shaped (default: --scale's)"),
+    max_grad_norm: Optional[float] = typer.Option(None, help="gradient norm clip "
+                                                  "(default: --scale's)"),
+    target_kl: Optional[float] = typer.Option(None, help="skip the rest of an iteration's "
+                                              "minibatches once one's approx-KL exceeds this"),
+    agents: int = typer.Option(3, min=1, help="team size"),
+    eval_every: int = typer.Option(10, min=0, help="iterations between evaluations"),
+    eval_seeds: str = typer.Option("100-129", help="validation seeds (100-199); 'none': skip"),
+    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+    threads: int = typer.Option(2, min=1, help="torch threads of the trainer"),
+    plot_only: bool = typer.Option(False, help="only redraw OUT/curves.png from the log"),
+    scenario_overrides: dict = None,
+):
+    """PPO training of the IntentMAIPP pointer policy: a trainer and rollout workers on zenoh."""
+    from belief_service.bus import BusError
+    from trainer.dppo import TrainError, plot_curves
+    from trainer.ppo import SCALES, PPOTrainConfig, train_ppo
+    from trainer.ppo_core import PPOConfig
+
+    if plot_only:
+        if not (out / "train_log.csv").exists():
+            raise bad("--out", f"{out} has no train_log.csv")
+        typer.echo(f"wrote {plot_curves(out)}")
+        return
+    if scale not in SCALES:
+        raise bad("--scale", f"unknown scale {scale!r} (choose from {', '.join(SCALES)})")
+    preset = SCALES[scale]
+    if init is not None:
+        planner_list(f"intentmaipp:{init}", "--init")  # loadable, or say why not
+    seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
+    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
+        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
+    try:
+        port_n = 0 if port.strip().lower() == "auto" else int(port)
+    except ValueError:
+        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
+    try:
+        ppo = PPOConfig(lr=preset["lr"] if lr is None else lr, clip=clip,
+                        epochs=epochs or preset["epochs"],
+                        minibatch=minibatch or preset["minibatch"],
+                        reward=reward or preset["reward"], target_kl=target_kl,
+                        max_grad_norm=preset["max_grad_norm"] if max_grad_norm is None
+                        else max_grad_norm)
+    except ValueError as e:
+        names = (("reward", "--reward"), ("clip", "--clip"), ("target_kl", "--target-kl"),
+                 ("lr", "--lr"))
+        raise bad(next((f for k, f in names if k in str(e)), "--lr"), str(e)) from None
+    cfg = PPOTrainConfig(init=init, out=out, scenario=make_scenario(scenario_overrides, agents),
+                         ppo=ppo, pointer=preset["pointer"], scale=scale,
+                         iterations=iterations or preset["iterations"],
+                         episodes_per_iter=episodes_per_iter or preset["episodes_per_iter"],
+                         workers=workers, run=run_name, port=port_n, connect=connect,
+                         eval_every=eval_every, eval_seeds=seed_list, max_minutes=max_minutes,
+                         resume=resume, threads=threads)
+    try:
+        summary = train_ppo(cfg, typer.echo)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: workers are stopped, the state is kept
+        typer.echo(f"ppo: stopped; `--resume` continues the run in {out}", err=True)
+        raise typer.Exit(130) from None
+    except TrainError as e:
+        raise bad(e.param, str(e)) from None
+    except BusError as e:
+        raise bad("--connect" if connect else "--port", str(e)) from None
+    best = summary["best_eval_trace"]
+    where = (f"best validation trace {best:.2f} -> {out}/best" if best != float("inf")
+             else f"not evaluated -> {out}/last")
+    typer.echo(f"ppo: {summary['iterations']} iterations, {summary['episodes']} episodes in "
+               f"{summary['wall_time_s']:.0f} s; {where}; curves {summary['curves']}")

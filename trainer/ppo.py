@@ -1,0 +1,254 @@
+"""`aid train ppo`: IntentMAIPP's pointer policy trained with PPO, on the transport of `aid
+train dppo` (trainer/dppo.py, trainer/worker.py): the same router, keys, acknowledged and
+persisted rollouts, versions, stale/duplicate handling, --resume, --connect, CSV log,
+curves and evaluation on validation seeds. What differs is the learner (trainer/ppo_core.py),
+the episodes (trainer/ppo_rollout.py), the state and the checkpoints; those are the
+methods overridden here. The trainer sends the whole network each version (it is small).
+
+Out directory: as DPPO's (train_state.pt, rollouts/, last/, best/, train_log.csv,
+curves.png, logs/), with intentmaipp checkpoints in last/ and best/.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import sys
+import threading
+import time
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import intent_proto as ip
+from agent_node.policy.planning import PlanningConfig
+from agent_node.policy.pointer import PointerConfig, PointerNet
+from agent_node.policy.pointer_checkpoint import (
+    PLANNING,
+    LoadedPointer,
+    load_pointer,
+    save_pointer,
+)
+from trainer import dppo
+from trainer.ppo_core import Learner, PPOConfig
+from trainer.ppo_rollout import batch_from_payloads, check_payload, collect_episode, evaluate
+from trainer.worker import Worker
+
+# The reference (REFERENCE.md) and ours for the shared 2-core machine, where a run has
+# about an hour: a smaller network, 8 episodes an iteration (each ~10 s to collect here),
+# fewer epochs on smaller minibatches, a 6x larger step, and the shaped reward (the same
+# objective; trainer/rollout.py) so that a short run's critic has something to explain.
+SCALES = {
+    "cpu": {"pointer": "cpu", "episodes_per_iter": 8, "epochs": 4, "minibatch": 256,
+            "lr": 3e-4, "reward": "shaped", "iterations": 600, "max_grad_norm": 1.0},
+    "reference": {"pointer": "reference", "episodes_per_iter": 50, "epochs": 8,
+                  "minibatch": 512, "lr": 5e-5, "reward": "terminal", "iterations": 100,
+                  "max_grad_norm": None},
+}
+
+
+@dataclass
+class PPOTrainConfig(dppo.TrainConfig):
+    """TrainConfig's run, bus and evaluation settings; `init` (optional) is an intentmaipp
+    checkpoint to continue from, else a fresh network of `pointer`'s size."""
+
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    pointer: str = "cpu"
+
+
+class PPOInbox(dppo.Inbox):
+    def check(self, payload: dict) -> None:
+        check_payload(payload, self.ft_steps)  # here ft_steps holds the hops of a path
+
+
+class PPOTrainer(dppo.Trainer):
+    def __init__(self, cfg: PPOTrainConfig):
+        self.cfg, out = cfg, cfg.out
+        out.mkdir(parents=True, exist_ok=True)
+        if (out / dppo.STATE_FILE).exists() and not cfg.resume:
+            raise dppo.TrainError("--resume", f"{out} already holds a run ({dppo.STATE_FILE});"
+                                  " use --resume or another --out")
+        torch.manual_seed(cfg.seed)
+        if cfg.init is not None:
+            start = load_pointer(cfg.init)
+            self.net, self.planning = copy.deepcopy(start.net), start.planning
+            self.base_version = start.version
+        else:
+            self.net = PointerNet(getattr(PointerConfig, cfg.pointer)())
+            self.planning, self.base_version = PLANNING, f"scratch-{cfg.pointer}"
+        self.base = types.SimpleNamespace(version=self.base_version)
+        self.learner = Learner(self.net, cfg.ppo, cfg.scenario.mu_th)
+        self.iteration, self.next_seed, self.elapsed = 0, cfg.first_seed, 0.0
+        self.rng = np.random.default_rng(cfg.seed)
+        self.history: list[dict] = []
+        self.best = math.inf
+        self.run = cfg.run or dppo.run_name(out)
+        if cfg.resume and (out / dppo.STATE_FILE).exists():
+            self._load_state(out / dppo.STATE_FILE)
+        ip.keys.check_name(self.run, "run")
+        self.children, self.respawns = [], 0
+        self.session = self.inbox = self.policy_pub = None
+        self.started = time.monotonic()
+
+    # ---- state ----
+    def _load_state(self, path: Path) -> None:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+        meta = json.loads(st["meta"])
+        if meta["base_version"] != self.base_version:
+            raise dppo.TrainError("--init", f"this run started from {meta['base_version']}, "
+                                  f"not {self.base_version}: give the same --init (or none)")
+        if meta["pointer"] != self.net.cfg.to_dict():
+            raise dppo.TrainError("--scale", f"this run trains a network of {meta['pointer']}"
+                                  ": resume it with the same --scale")
+        self.net.load_state_dict(st["net"])
+        self.learner.load_state_dict(st["learner"])
+        torch.set_rng_state(st["torch_rng"])
+        self.rng.bit_generator.state = meta["rng"]
+        self.iteration, self.next_seed = meta["iteration"], meta["next_seed"]
+        self.history = meta["history"]
+        self.best = math.inf if meta["best"] is None else meta["best"]
+        self.elapsed = meta["elapsed"]
+        self.run = self.cfg.run or meta["run"]
+
+    def save_state(self) -> None:
+        """The commit point: everything a resume needs, in one atomically replaced file."""
+        meta = {"iteration": self.iteration, "next_seed": self.next_seed,
+                "rng": self.rng.bit_generator.state, "history": self.history,
+                "best": self.best if math.isfinite(self.best) else None,
+                "elapsed": self.wall(), "run": self.run, "base_version": self.base_version,
+                "pointer": self.net.cfg.to_dict()}
+        st = {"net": self.net.state_dict(), "learner": self.learner.state_dict(),
+              "torch_rng": torch.get_rng_state(), "meta": json.dumps(meta)}
+        path = self.cfg.out / dppo.STATE_FILE
+        tmp = path.with_name(f".{dppo.STATE_FILE}.tmp")
+        torch.save(st, tmp)
+        os.replace(tmp, path)
+
+    # ---- policy and transport ----
+    def policy(self) -> LoadedPointer:
+        return LoadedPointer(self.net.cfg, self.net, f"ppo-v{self.iteration}", {},
+                             self.planning)
+
+    def weights(self) -> dict[str, np.ndarray]:
+        return {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+
+    def publish(self, stop: bool = False) -> None:
+        c = self.cfg
+        config = {"run": self.run, "iteration": self.iteration, "base": self.base_version,
+                  "scenario": c.scenario.model_dump(), "dppo": {}, "ppo": c.ppo.to_dict(),
+                  "pointer": self.net.cfg.to_dict(), "planning": self.planning.to_dict(),
+                  "assign": self.inbox.assignment(), "stop": stop}
+        tensors = {}
+        if not stop:
+            if getattr(self, "_weights_version", None) != self.iteration:
+                self._weights, self._weights_version = self.weights(), self.iteration
+            tensors = self._weights
+        self.policy_pub.put(ip.encode(ip.PolicyWeights(version=self.iteration,
+                                                       tensors=tensors, config=config)))
+        self.last_publish = time.monotonic()
+
+    def make_inbox(self) -> PPOInbox:
+        return PPOInbox(self.session, self.run, self.net.cfg.hops)
+
+    def worker_command(self) -> list[str]:
+        return [sys.executable, "-m", "trainer.ppo", "--connect", self.endpoint, "--run",
+                self.run, "--parent", str(os.getpid())]
+
+    def make_batch(self, payloads: list[dict]):
+        return batch_from_payloads(payloads)
+
+    # ---- evaluation and outputs ----
+    def evaluate(self, row: dict) -> None:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # the workers collect on the other cores meanwhile
+        try:
+            ev = evaluate(self.policy(), self.cfg.scenario, self.cfg.eval_seeds)
+        finally:
+            torch.set_num_threads(threads)
+        row.update({"eval_trace": ev["trace_mean"], "eval_std": ev["trace_std"],
+                    "eval_traces": ev["traces"]})
+
+    def summary(self) -> dict:
+        c = self.cfg
+        done = [h for h in self.history if "decisions" in h]
+        return {"method": "ppo", "scale": c.scale, "pointer": self.net.cfg.to_dict(),
+                "parameters": sum(p.numel() for p in self.net.parameters()),
+                "iterations": self.iteration, "episodes_per_iter": c.episodes_per_iter,
+                "episodes": sum(h["episodes"] for h in done),
+                "decisions": sum(h["decisions"] for h in done),
+                "optimizer_updates": self.learner.updates, "agents": c.scenario.agents,
+                "seeds": f"{c.first_seed}-{self.next_seed - 1}",
+                "init": None if c.init is None else str(c.init),
+                "base_version": self.base_version, "ppo": c.ppo.to_dict(),
+                "scenario": c.scenario.model_dump(), "wall_time_s": self.wall(),
+                "machine": os.environ.get("AID_MACHINE", "")}
+
+    def save_checkpoints(self, row: dict | None) -> None:
+        evaluation = {}
+        if row is not None and "eval_trace" in row:
+            evaluation = {"validation": {"seeds": self.cfg.eval_seeds,
+                                         "agents": self.cfg.scenario.agents,
+                                         "trace_mean": row["eval_trace"],
+                                         "trace_std": row["eval_std"],
+                                         "iteration": row["iteration"]}}
+        kw = {"training": self.summary(), "planning": self.planning}
+        save_pointer(self.cfg.out / "last", self.net, evaluation=evaluation, **kw)
+        if evaluation and row["eval_trace"] < self.best:
+            self.best = row["eval_trace"]
+            save_pointer(self.cfg.out / "best", self.net, evaluation=evaluation, **kw)
+
+
+def train_ppo(cfg: PPOTrainConfig, echo=print) -> dict:
+    torch.set_num_threads(cfg.threads)
+    if threading.current_thread() is threading.main_thread():
+        import signal
+
+        signal.signal(signal.SIGTERM, dppo._stop_on_sigterm)
+    # the loop's progress lines are DPPO's; say which trainer speaks
+    return PPOTrainer(cfg).train(lambda s: echo(s.replace("dppo", "ppo", 1)))
+
+
+# --------------------------------------------------------------------------- the worker
+class PPOWorker(Worker):
+    """DPPO's worker (policy messages, acks, resends, hellos), collecting intentmaipp
+    episodes with the whole network each version carries."""
+
+    def __init__(self, session, run: str, name: str, **kw):
+        super().__init__(session, run, name, types.SimpleNamespace(version=None), **kw)
+
+    def apply_latest(self) -> bool:
+        with self.lock:
+            msg = self.latest
+        if msg is not None:  # the network comes whole: any run's base is acceptable
+            self.base.version = msg.config.get("base")
+        return super().apply_latest()
+
+    def _policy(self, msg: ip.PolicyWeights) -> LoadedPointer:
+        cfg = PointerConfig.from_dict(msg.config["pointer"])
+        net = PointerNet(cfg)
+        net.load_state_dict({k.split(".", 1)[1]: torch.from_numpy(np.array(v))
+                             for k, v in msg.tensors.items()})
+        return LoadedPointer(cfg, net.eval(), f"ppo-v{msg.version}", {},
+                             PlanningConfig.from_dict(msg.config["planning"]))
+
+    def collect(self, seed: int) -> dict:
+        return collect_episode(self.policy, self.scenario, seed,
+                               PPOConfig.from_dict(self.config["ppo"]))
+
+
+def worker_main(argv=None) -> int:
+    from trainer.worker import main
+
+    return main(argv, make_worker=lambda session, args, name: PPOWorker(session, args.run,
+                                                                        name),
+                prog="python -m trainer.ppo",
+                doc="A PPO rollout worker of `aid train ppo` (see trainer/worker.py).")
+
+
+if __name__ == "__main__":
+    raise SystemExit(worker_main())
