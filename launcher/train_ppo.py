@@ -23,8 +23,8 @@ def train_ppo_cmd(
     port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
     run_name: Optional[str] = typer.Option(None, "--run", help="run name in the keys "
                                            "aid/train/<run>/ [default: OUT's name]"),
-    scale: str = typer.Option("cpu", help="preset: cpu (embedding 64, 2 layers x 4 heads, "
-                              "FF 128; 8 episodes, 4 epochs, minibatch 256, lr 3e-4, grad "
+    scale: str = typer.Option("cpu", help="preset: cpu (embedding 32, 2 layers x 2 heads, "
+                              "FF 128; 8 episodes, 4 epochs, minibatch 256, lr 1e-4, grad "
                               "norm 1, shaped reward) or reference (128, 3 x 8, 512; 50, 8, "
                               "512, 5e-5, none, terminal)"),
     iterations: Optional[int] = typer.Option(None, min=1, help="total iterations "

@@ -40,12 +40,13 @@ from trainer.ppo_rollout import batch_from_payloads, check_payload, collect_epis
 from trainer.worker import Worker
 
 # The reference (REFERENCE.md) and ours for the shared 2-core machine, where a run has
-# about an hour: a smaller network, 8 episodes an iteration (each ~10 s to collect here),
-# fewer epochs on smaller minibatches, a 6x larger step, and the shaped reward (the same
-# objective; trainer/rollout.py) so that a short run's critic has something to explain.
+# about an hour: a smaller network, 8 episodes an iteration (~5 s each to collect here),
+# fewer epochs on smaller minibatches, a 2x larger step (3e-4 gave approx-KL 0.02 and a
+# clip fraction 0.27 in the first iterations), and the shaped reward (the same objective;
+# trainer/rollout.py) so that a short run's critic has something to explain.
 SCALES = {
     "cpu": {"pointer": "cpu", "episodes_per_iter": 8, "epochs": 4, "minibatch": 256,
-            "lr": 3e-4, "reward": "shaped", "iterations": 600, "max_grad_norm": 1.0},
+            "lr": 1e-4, "reward": "shaped", "iterations": 600, "max_grad_norm": 1.0},
     "reference": {"pointer": "reference", "episodes_per_iter": 50, "epochs": 8,
                   "minibatch": 512, "lr": 5e-5, "reward": "terminal", "iterations": 100,
                   "max_grad_norm": None},

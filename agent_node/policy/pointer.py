@@ -83,10 +83,12 @@ class PointerConfig:
 
     @classmethod
     def cpu(cls) -> PointerConfig:
-        """What we train on the shared 2-core machine: embedding 64, 2 layers x 4 heads,
-        feed-forward 128. The full attention over 201 nodes and the feed-forward dominate a
-        512-decision minibatch; these sizes cut it ~8x (measured in docs/BENCHMARKS.md)."""
-        return cls(embed_dim=64, n_heads=4, n_layers=2, ff_dim=128)
+        """What we train on the shared 2-core machine: embedding 32, 2 layers x 2 heads,
+        feed-forward 128. The full attention over 201 nodes dominates a PPO minibatch
+        (its score matrices grow with batch x heads x 201^2): measured here, forward and
+        backward of the encoder on 256 graphs took 6.2 s at 64 x 4 heads, 4.4 s at 64 x 2
+        and 2.0 s at 32 x 2 (one thread, loaded machine)."""
+        return cls(embed_dim=32, n_heads=2, n_layers=2, ff_dim=128)
 
     @classmethod
     def tiny(cls) -> PointerConfig:

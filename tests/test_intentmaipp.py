@@ -1,0 +1,287 @@
+"""IntentMAIPP: the pointer network's masks and paths, the planner, its checkpoints, PPO
+(log-probabilities, the first minibatch, a learning test), and a killed and resumed
+`aid train ppo` over zenoh. Tiny real models throughout; no mocks.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from procs import children_of
+
+from agent_node.observation import laplacian_encoding
+from agent_node.planners import make_planner, parse_spec
+from agent_node.planners.intentmaipp import IntentMAIPPPlanner
+from agent_node.policy import CheckpointError
+from agent_node.policy.pointer import NEG, PointerConfig, PointerNet, RoadmapTables, walk
+from agent_node.policy.pointer_checkpoint import load_pointer, save_pointer
+from belief_service.episode import run_episode
+from belief_service.field import Roadmap
+from belief_service.scenario import Scenario
+from trainer.ppo_core import Batch, Learner, PPOConfig
+from trainer.ppo_rollout import batch_from_payloads, check_payload, collect_episode
+
+ROOT = Path(__file__).resolve().parent.parent
+SC = Scenario(agents=2, budget=0.5)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+
+
+def tiny_checkpoint(path: Path, seed: int = 0, **cfg) -> Path:
+    torch.manual_seed(seed)
+    save_pointer(path, PointerNet(PointerConfig(**{**PointerConfig.tiny().to_dict(), **cfg})))
+    return path
+
+
+def toy_tables(n: int = 12, k: int = 5, seed: int = 0) -> tuple[Roadmap, RoadmapTables]:
+    rng = np.random.default_rng(seed)
+    rm = Roadmap.sample(rng, np.array([0.5, 0.5]), n - 1, k)
+    return rm, RoadmapTables.build(rm.nodes, rm.neighbors)
+
+
+def run_walk(net, rm, tables, current, remaining, rows, feats=None, paths=None, gen=None):
+    N = len(rm.nodes)
+    feats = torch.rand(1, N, 5) if feats is None else feats
+    enc = torch.from_numpy(laplacian_encoding(rm))[None]
+    H, g = net.encode(feats, enc)
+    z = torch.zeros(rows, net.cfg.embed_dim)
+    return walk(net, H.expand(rows, -1, -1), g.expand(rows, -1),
+                torch.from_numpy(tables.dist)[None], torch.from_numpy(tables.neighbors)[None],
+                torch.zeros(rows, dtype=torch.long), torch.full((rows,), current),
+                torch.full((rows,), float(remaining)), 0.4, (z, z.clone()), paths=paths,
+                generator=gen)
+
+
+# --------------------------------------------------------------------------- the pointer
+def test_pointer_never_chooses_a_masked_neighbour():
+    """Budget: over 400 sampled paths no hop leaves the budget; the current node, listed
+    among its own neighbours here on purpose, is never chosen; masked logits are NEG.
+    With no neighbour in budget the first hop is forced to the nearest (log-prob 0)."""
+    rm, t = toy_tables()
+    nb = t.neighbors.copy()
+    cur = rm.start_index
+    nb[cur, 0] = cur  # the current node among its neighbours: it must still be masked
+    t = RoadmapTables(t.nodes, nb, t.dist)
+    d = t.dist[cur, nb[cur]]
+    budget = float(np.sort(d[1:])[2]) + 1e-4  # three neighbours in budget, the rest not
+    net = PointerNet(PointerConfig.tiny()).eval()
+    with torch.no_grad():
+        w = run_walk(net, rm, t, cur, budget, 400, gen=torch.Generator().manual_seed(1))
+        H, g = net.encode(torch.rand(1, len(rm.nodes), 5),
+                          torch.from_numpy(laplacian_encoding(rm))[None])
+        logits, valid, _, _ = net.step(
+            H, g, torch.from_numpy(t.dist)[None], torch.from_numpy(nb)[None],
+            torch.zeros(1, dtype=torch.long), torch.tensor([cur]), torch.tensor([budget]),
+            0.4, (torch.zeros(1, 16), torch.zeros(1, 16)))
+    ok = (d < budget) & (nb[cur] != cur)
+    assert ok.sum() == 3 and valid[0].numpy().tolist() == ok.tolist()
+    assert (logits[0][~valid[0]] == NEG).all()
+    first = w.paths[:, 0].numpy()
+    assert set(first) <= set(nb[cur][ok]) and len(set(first)) == 3  # all three get chosen
+    for p in w.paths.numpy():  # every later hop within the budget left
+        at, left = cur, budget
+        for node in p[p >= 0]:
+            assert node != at and node in nb[at]
+            left -= t.dist[at, node]
+            assert left > 0
+            at = node
+    # no neighbour in budget: the nearest, forced
+    with torch.no_grad():
+        w = run_walk(net, rm, t, cur, float(d[1:].min()) / 2, 20)
+    nearest = nb[cur][1:][np.argmin(d[1:])]
+    assert (w.paths[:, 0].numpy() == nearest).all() and (w.paths[:, 1:] == -1).all()
+    assert torch.equal(w.logp, torch.zeros(20))
+
+
+def test_sampled_paths_have_at_most_five_hops_along_roadmap_edges(tmp_path):
+    """In real episodes: every decision's chosen path has 1-5 hops, each along a kNN edge
+    from the node before it, starting at the agent's node; the executed hop is the first."""
+    policy = load_pointer(tiny_checkpoint(tmp_path / "ck"))
+    planners = [IntentMAIPPPlanner(policy, record=True) for _ in range(2)]
+    seen = []
+    rec = run_episode(Scenario(agents=2, budget=1.0), 3, planners,
+                      on_decision=lambda i, obs, plan: seen.append((obs, plan))).record
+    assert len(seen) > 10 and not rec["stuck_agents"]
+    for obs, plan in seen:
+        rm, info = obs.roadmap, plan.info["ppo"]
+        path = info["path"]
+        hops = path[path >= 0]
+        assert 1 <= len(hops) <= 5 and (path[len(hops):] == -1).all()
+        assert np.allclose(rm.nodes[info["current"]], obs.position)
+        at = info["current"]
+        for node in hops:
+            assert node in rm.neighbors[at]
+            at = node
+        assert np.allclose(plan.path, rm.nodes[hops])
+        assert np.isclose(plan.execute, np.linalg.norm(rm.nodes[hops[0]] - obs.position))
+
+
+# --------------------------------------------------------------------------- planner, ckpt
+def test_planner_spec_options_and_checkpoint_refusals(tmp_path):
+    ck = tiny_checkpoint(tmp_path / "ck")
+    assert parse_spec(f"intentmaipp:{ck}@virtual=mean") == ("intentmaipp", str(ck))
+    p = make_planner(f"intentmaipp:{ck}@virtual=mean,candidates=4")
+    assert p.planning.virtual == "mean" and p.planning.candidates == 4
+    with pytest.raises(ValueError, match="execute_waypoints=9 exceeds the 5 hops"):
+        make_planner(f"intentmaipp:{ck}@execute_waypoints=9")
+    # the same weights and seed give the same episode; the other virtual mode another
+    a = run_episode(SC, 7, [make_planner(f"intentmaipp:{ck}") for _ in range(2)]).record
+    b = run_episode(SC, 7, [make_planner(f"intentmaipp:{ck}") for _ in range(2)]).record
+    assert a["final_trace"] == b["final_trace"] and a["paths"] == b["paths"]
+    cfg = json.loads((ck / "config.json").read_text())
+    (ck / "config.json").write_text(json.dumps({**cfg, "weights_sha256": "0" * 64}))
+    with pytest.raises(CheckpointError, match="sha256 mismatch"):
+        load_pointer(ck)
+    (ck / "config.json").write_text(json.dumps({**cfg, "kind": None}))
+    with pytest.raises(CheckpointError, match="not an intentmaipp checkpoint"):
+        load_pointer(ck)
+    (ck / "config.json").write_text(json.dumps({**cfg, "pointer": {**cfg["pointer"],
+                                                                   "embed_dim": 15}}))
+    with pytest.raises(CheckpointError, match="not divisible"):
+        load_pointer(ck)
+
+
+# --------------------------------------------------------------------------- PPO
+def test_trainer_recomputes_the_workers_log_probabilities(tmp_path):
+    """The rollout's log-probability of each chosen path (computed while sampling 8 paths,
+    LSTM state carried across decisions) equals the trainer's recomputation from the
+    payload, and the first PPO minibatch of every iteration has ratio 1 and approx-KL 0,
+    also after the network has moved."""
+    policy = load_pointer(tiny_checkpoint(tmp_path / "ck"))
+    payloads = [collect_episode(policy, SC, s, PPOConfig()) for s in (5000, 5001)]
+    for p in payloads:
+        check_payload(p, 5)
+    batch = batch_from_payloads(payloads)
+    learner = Learner(policy.net, PPOConfig(minibatch=16, epochs=3, lr=3e-3), SC.mu_th)
+    T = learner.tensors(batch)
+    shared = {k: T.pop(k) for k in ("pos_enc", "dist", "neighbors")}
+    with torch.no_grad():
+        lp, _, _ = learner.evaluate(np.arange(len(batch)), T, shared)
+    assert torch.allclose(lp, torch.from_numpy(batch.logprobs), atol=1e-5)
+    assert (batch.logprobs < 0).any()  # real choices, not only forced moves
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        st = learner.update(batch, 0, rng)
+        assert st["first_ratio_dev"] == 0 and st["first_approx_kl"] == 0
+        assert st["minibatches"] == 3 * int(np.ceil(len(batch) / 16))
+    assert st["approx_kl"] > 0 and st["ratio_max"] > 1  # the network moved between them
+    assert st["logprob_gap"] > 0  # the worker's log-probs are the old network's now
+
+
+def test_a_tiny_policy_learns_to_move_to_the_node_that_pays():
+    """A one-hop bandit on a toy roadmap: one neighbour of the start pays 1, the others 0;
+    which one changes per decision and is marked only by its GP-mean feature. PPO must
+    raise the probability of the paying node from ~1/5 to over 0.8."""
+    rm, t = toy_tables(n=12, k=5, seed=2)
+    cur = rm.start_index
+    N, B = len(rm.nodes), 128
+    net = PointerNet(PointerConfig(embed_dim=16, n_heads=2, n_layers=1, ff_dim=32, hops=1))
+    learner = Learner(net, PPOConfig(lr=3e-3, minibatch=64, epochs=4), 0.4)
+    enc = laplacian_encoding(rm)
+    rng = np.random.default_rng(0)
+    gen = torch.Generator().manual_seed(0)
+
+    def play():
+        target = rng.choice(rm.neighbors[cur], size=B)
+        feats = np.zeros((B, N, 5), np.float32)
+        feats[np.arange(B), target, 2] = 1.0  # the paying node's GP mean
+        z = torch.zeros(B, 16)
+        with torch.no_grad():
+            H, g = net.encode(torch.from_numpy(feats), torch.from_numpy(enc).expand(B, -1, -1))
+            w = walk(net, H, g, torch.from_numpy(t.dist)[None],
+                     torch.from_numpy(t.neighbors)[None], torch.zeros(B, dtype=torch.long),
+                     torch.full((B,), cur), torch.full((B,), 10.0), 0.4, (z, z.clone()),
+                     generator=gen)
+        hit = (w.paths[:, 0].numpy() == target).astype(np.float64)
+        return feats, w, hit
+
+    start = np.mean([play()[2].mean() for _ in range(3)])
+    for _ in range(15):
+        feats, w, hit = play()
+        batch = Batch(node_feats=feats, current=np.full(B, cur), remaining=np.full(B, 10.0),
+                      h=np.zeros((B, 16), np.float32), c=np.zeros((B, 16), np.float32),
+                      paths=w.paths.numpy(), logprobs=w.logp.numpy(), rewards=hit,
+                      dones=np.ones(B, bool), episode=np.zeros(B, np.int64),
+                      pos_enc=enc[None], tables=[t])
+        learner.update(batch, 0, rng)
+    end = np.mean([play()[2].mean() for _ in range(3)])
+    assert start < 0.4 and end > 0.8, (start, end)
+
+
+# --------------------------------------------------------------------------- the bus
+def aid_ppo(out: Path, init: Path, *args: str, popen: bool = False):
+    cmd = [sys.executable, "-m", "launcher.cli", "train", "ppo", "--init", str(init), "--out",
+           str(out), "--port", "auto", "--agents", "2", "--threads", "1", *args]
+    if popen:
+        return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+
+def history(out: Path) -> list[dict]:
+    st = torch.load(out / "train_state.pt", weights_only=True)
+    return json.loads(st["meta"])["history"]
+
+
+@pytest.mark.slow
+def test_killed_and_resumed_training_loses_no_acknowledged_rollout(tmp_path):
+    """SIGKILL the trainer mid-iteration: the rollouts it acknowledged are on disk, the
+    resumed run uses them (same ids) instead of collecting those seeds again, runs every
+    seed once and in order, and writes a loadable intentmaipp checkpoint with its record."""
+    init, out = tiny_checkpoint(tmp_path / "ck"), tmp_path / "run"
+    args = ("--workers", "1", "--iterations", "2", "--episodes-per-iter", "3",
+            "--eval-seeds", "none", "--budget", "0.4")
+    proc = aid_ppo(out, init, *args, popen=True)
+    it0 = out / "rollouts" / "it00000"
+    deadline = time.monotonic() + 120
+    try:
+        while not (it0.exists() and len(list(it0.glob("*.msg"))) >= 2):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    kept = {f.name for f in it0.glob("*.msg")}
+    assert len(kept) == 2, "the kill was meant to land mid-iteration"
+    for _ in range(100):  # the orphaned worker notices its parent is gone
+        if not children_of(proc.pid):
+            break
+        time.sleep(0.1)
+    for pid in children_of(proc.pid):
+        os.kill(pid, signal.SIGKILL)
+        pytest.fail(f"worker {pid} outlived its trainer")
+
+    r = aid_ppo(out, init, *args, "--resume")
+    assert r.returncode == 0, r.stderr + r.stdout
+    hist = history(out)
+    assert [h["iteration"] for h in hist] == [0, 1, 2]
+    ids_before = {"-".join(n[:-4].split("-")[1:-1]) + ":" + n[:-4].split("-")[-1] for n in kept}
+    assert ids_before <= set(hist[1]["rollouts"])  # acknowledged before the crash, kept
+    assert hist[1]["seeds"] == list(range(5000, 5003)) and hist[1]["episodes"] == 3
+    assert hist[2]["seeds"] == list(range(5003, 5006))
+    rows = list(csv.DictReader(open(out / "train_log.csv")))
+    assert [int(x["iteration"]) for x in rows] == [0, 1, 2]  # no row twice
+    for row in rows[1:]:
+        assert float(row["first_ratio_dev"]) == 0 and float(row["first_approx_kl"]) == 0
+        assert float(row["logprob_gap"]) < 1e-4  # workers' log-probs match the trainer's
+    ck = load_pointer(out / "last")
+    tr = ck.meta["training"]
+    assert tr["method"] == "ppo" and tr["iterations"] == 2 and tr["episodes"] == 6
+    assert tr["decisions"] == sum(h["decisions"] for h in hist[1:]) and tr["scale"] == "cpu"
