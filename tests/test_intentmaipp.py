@@ -285,3 +285,40 @@ def test_killed_and_resumed_training_loses_no_acknowledged_rollout(tmp_path):
     tr = ck.meta["training"]
     assert tr["method"] == "ppo" and tr["iterations"] == 2 and tr["episodes"] == 6
     assert tr["decisions"] == sum(h["decisions"] for h in hist[1:]) and tr["scale"] == "cpu"
+
+
+@pytest.mark.slow
+def test_aid_run_with_intentmaipp_agents_and_a_swap(tmp_path):
+    """On the bus: two intentmaipp agents beside a greedy one; agent 0 swaps to another
+    intentmaipp checkpoint and plans with it, agent 1 refuses a diffusion checkpoint (the
+    wrong kind, with the reason) and keeps its weights."""
+    from agent_node.policy import ObservationEncoder, PolicyConfig, save_checkpoint
+    from agent_node.policy.unet import ConditionalUnet1D
+    from belief_service.bus import free_port
+    from launcher.run import RunConfig, run
+    from launcher.swap import request_swap
+
+    a, b = tiny_checkpoint(tmp_path / "a", 0), tiny_checkpoint(tmp_path / "b", 1)
+    va, vb = load_pointer(a).version, load_pointer(b).version
+    pc = PolicyConfig.tiny()
+    save_checkpoint(tmp_path / "diff", encoder=ObservationEncoder(pc),
+                    denoiser=ConditionalUnet1D.from_config(pc), config=pc)
+    port, team = free_port(), f"im{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = RunConfig(scenario=Scenario(agents=3, budget=0.8),
+                    planners={0: f"intentmaipp:{a}", 1: f"intentmaipp:{a}", 2: "greedy"},
+                    seed=2, out=tmp_path / "run", port=port, team=team, timeout=180, live=False)
+    replies = {}
+
+    def before_start(t):
+        replies["ok"] = request_swap(endpoint, team, 0, str(b))
+        replies["wrong"] = request_swap(endpoint, team, 1, str(tmp_path / "diff"))
+
+    summary = run(cfg, before_start=before_start)
+    assert summary["complete"]
+    assert replies["ok"].ok and replies["ok"].version == vb != va
+    assert not replies["wrong"].ok and "not an intentmaipp checkpoint" in replies["wrong"].reason
+    tracks = {i: json.loads((tmp_path / "run" / "agents" / f"agent-{i}.json").read_text())
+              for i in (0, 1)}
+    assert {d["version"] for d in tracks[0]["decisions"]} == {vb}
+    assert {d["version"] for d in tracks[1]["decisions"]} == {va}
