@@ -182,6 +182,24 @@ def test_trainer_recomputes_the_workers_log_probabilities(tmp_path):
     assert st["logprob_gap"] > 0  # the worker's log-probs are the old network's now
 
 
+def test_the_trainer_gate_refuses_malformed_rollouts(tmp_path):
+    policy = load_pointer(tiny_checkpoint(tmp_path / "ck"))
+    good = collect_episode(policy, SC, 5000, PPOConfig())
+    for key, value, why in (("paths", good["paths"] + 10_000, "outside"),
+                            ("rewards", good["rewards"][:-1], "rows"),
+                            ("dones", np.zeros_like(good["dones"]), "end a trajectory")):
+        with pytest.raises(ValueError, match=why):
+            check_payload({**good, key: value}, 5)
+    with pytest.raises(ValueError, match="lacks"):
+        check_payload({k: v for k, v in good.items() if k != "h"}, 5)
+    with pytest.raises(ValueError, match="reward"):
+        PPOConfig(reward="dense")
+    r = subprocess.run([sys.executable, "-m", "launcher.cli", "train", "ppo", "--out",
+                        str(tmp_path / "x"), "--scale", "huge"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "--scale" in r.stderr and "huge" in r.stderr
+
+
 def test_a_tiny_policy_learns_to_move_to_the_node_that_pays():
     """A one-hop bandit on a toy roadmap: one neighbour of the start pays 1, the others 0;
     which one changes per decision and is marked only by its GP-mean feature. PPO must
