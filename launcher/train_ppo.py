@@ -38,6 +38,9 @@ def train_ppo_cmd(
                                        "(default: --scale's)"),
     clip: float = typer.Option(0.2, help="PPO clip"),
     reward: Optional[str] = typer.Option(None, help="terminal or shaped (default: --scale's)"),
+    action: str = typer.Option("sampled", help="sampled (on-policy: the walked hop is drawn "
+                               "from the pointer) or best (the best of 8 sampled paths by "
+                               "predicted trace, the whole path the action)"),
     max_grad_norm: Optional[float] = typer.Option(None, help="gradient norm clip "
                                                   "(default: --scale's)"),
     target_kl: Optional[float] = typer.Option(None, help="skip the rest of an iteration's "
@@ -78,11 +81,12 @@ def train_ppo_cmd(
                         epochs=epochs or preset["epochs"],
                         minibatch=minibatch or preset["minibatch"],
                         reward=reward or preset["reward"], target_kl=target_kl,
+                        action=action,
                         max_grad_norm=preset["max_grad_norm"] if max_grad_norm is None
                         else max_grad_norm)
     except ValueError as e:
-        names = (("reward", "--reward"), ("clip", "--clip"), ("target_kl", "--target-kl"),
-                 ("lr", "--lr"))
+        names = (("action", "--action"), ("reward", "--reward"), ("clip", "--clip"),
+                 ("target_kl", "--target-kl"), ("lr", "--lr"))
         raise bad(next((f for k, f in names if k in str(e)), "--lr"), str(e)) from None
     cfg = PPOTrainConfig(init=init, out=out, scenario=make_scenario(scenario_overrides, agents),
                          ppo=ppo, pointer=preset["pointer"], scale=scale,

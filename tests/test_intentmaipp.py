@@ -111,7 +111,7 @@ def test_sampled_paths_have_at_most_five_hops_along_roadmap_edges(tmp_path):
     """In real episodes: every decision's chosen path has 1-5 hops, each along a kNN edge
     from the node before it, starting at the agent's node; the executed hop is the first."""
     policy = load_pointer(tiny_checkpoint(tmp_path / "ck"))
-    planners = [IntentMAIPPPlanner(policy, record=True) for _ in range(2)]
+    planners = [IntentMAIPPPlanner(policy, record="best") for _ in range(2)]
     seen = []
     rec = run_episode(Scenario(agents=2, budget=1.0), 3, planners,
                       on_decision=lambda i, obs, plan: seen.append((obs, plan))).record
@@ -156,16 +156,20 @@ def test_planner_spec_options_and_checkpoint_refusals(tmp_path):
 
 
 # --------------------------------------------------------------------------- PPO
-def test_trainer_recomputes_the_workers_log_probabilities(tmp_path):
-    """The rollout's log-probability of each chosen path (computed while sampling 8 paths,
-    LSTM state carried across decisions) equals the trainer's recomputation from the
-    payload, and the first PPO minibatch of every iteration has ratio 1 and approx-KL 0,
-    also after the network has moved."""
+@pytest.mark.parametrize("action", ["sampled", "best"])
+def test_trainer_recomputes_the_workers_log_probabilities(tmp_path, action):
+    """The rollout's log-probability of each action (the walked hop drawn from the
+    pointer, or the best of 8 sampled paths; LSTM state carried across decisions) equals
+    the trainer's recomputation from the payload, and the first PPO minibatch of every
+    iteration has ratio 1 and approx-KL 0, also after the network has moved."""
     policy = load_pointer(tiny_checkpoint(tmp_path / "ck"))
-    payloads = [collect_episode(policy, SC, s, PPOConfig()) for s in (5000, 5001)]
+    payloads = [collect_episode(policy, SC, s, PPOConfig(action=action))
+                for s in (5000, 5001)]
     for p in payloads:
         check_payload(p, 5)
     batch = batch_from_payloads(payloads)
+    hops = (batch.paths >= 0).sum(axis=1)
+    assert (hops == 1).all() if action == "sampled" else (hops > 1).any()
     learner = Learner(policy.net, PPOConfig(minibatch=16, epochs=3, lr=3e-3), SC.mu_th)
     T = learner.tensors(batch)
     shared = {k: T.pop(k) for k in ("pos_enc", "dist", "neighbors")}

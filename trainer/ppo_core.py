@@ -1,10 +1,14 @@
 """PPO for IntentMAIPP's pointer policy: the batch, the loss (CleanRL's), one update.
 Pure torch/numpy; the bus lives in trainer/ppo.py, the episodes in trainer/ppo_rollout.py.
 
-The action of a decision is the path the agent chose to follow: the hops of the best of
-the 8 sampled paths, its log-probability the sum over its hops (choosing the best by
-predicted trace is part of the environment, as in DPPO). The LSTM state before the
-decision is stored with it and fed back as part of the observation (truncated
+The action of a decision (PPOConfig.action): "sampled", the default, is on-policy: the
+agent walks the first hop of a path drawn from the pointer, and that hop is the action
+(the other sampled paths still make its intent). "best" walks the planner's best of the 8
+sampled paths by predicted trace and takes that whole path as the action, its
+log-probability summed over its hops (choosing the best treated as part of the
+environment, as DPPO does); our first run used it and the policy got worse (BENCHMARKS.md,
+IntentMAIPP section), which an action not drawn from the policy allows. The LSTM state
+before the decision is stored with it and fed back as part of the observation (truncated
 backpropagation of one decision), so the trainer recomputes exactly what the worker did.
 """
 
@@ -37,10 +41,16 @@ class PPOConfig:
     max_grad_norm: float | None = None  # the reference names none
     target_kl: float | None = None  # CleanRL's early stop (None: never)
     reward: str = "terminal"  # "terminal" (r_f, the reference) | "shaped" (trainer/rollout.py)
+    # "sampled": on-policy, the walked hop is drawn from the pointer and is the action (the
+    # 8 sampled paths still make the intent); "best": the planner's best-of-8 path by
+    # predicted trace is the action (DPPO's view: the choice is part of the environment).
+    action: str = "sampled"
 
     def __post_init__(self) -> None:
         if self.reward not in ("terminal", "shaped"):
             raise ValueError(f"reward must be 'terminal' or 'shaped', got {self.reward!r}")
+        if self.action not in ("sampled", "best"):
+            raise ValueError(f"action must be 'sampled' or 'best', got {self.action!r}")
         if not 0 < self.clip < 1:
             raise ValueError(f"clip must be in (0, 1), got {self.clip}")
         if self.lr < 0 or not 0 < self.lr_decay <= 1 or self.decay_every < 1:

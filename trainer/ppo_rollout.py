@@ -28,7 +28,7 @@ PAYLOAD_KEYS = PER_DECISION + ("pos_enc", "nodes", "neighbors")
 def collect_episode(policy: LoadedPointer, scenario: Scenario, seed: int,
                     cfg: PPOConfig) -> dict:
     """One team episode -> the rollout payload, each agent's decisions contiguous."""
-    planners = [IntentMAIPPPlanner(policy, "intentmaipp-ppo", record=True)
+    planners = [IntentMAIPPPlanner(policy, "intentmaipp-ppo", record=cfg.action)
                 for _ in range(scenario.agents)]
     steps: list[dict] = []
     rec = run_episode(scenario, seed, planners, "intentmaipp-ppo",

@@ -79,9 +79,14 @@ class IntentMAIPPPlanner:
     needs_roadmap = True
 
     def __init__(self, policy: LoadedPointer, name: str = "intentmaipp",
-                 options: dict[str, str] | None = None, record: bool = False):
-        """options: a spec's planning overrides (candidates, virtual, execute_waypoints);
-        record: keep what PPO needs in plan.info["ppo"] (the rollout workers)."""
+                 options: dict[str, str] | None = None, record: str | None = None):
+        """options: a spec's planning overrides (candidates, virtual, execute_waypoints).
+        record: keep what PPO needs in plan.info["ppo"] (the rollout workers), with the
+        action either "sampled" (on-policy: the first hop of the first sampled path is
+        walked, nothing is scored) or "best" (the planner's own choice, the best of the
+        sampled paths by predicted trace, all of its hops the action)."""
+        if record not in (None, "sampled", "best"):
+            raise ValueError(f"record must be None, 'sampled' or 'best', got {record!r}")
         self.name, self.overrides, self.record = name, dict(options or {}), record
         self._take(policy)
 
@@ -141,8 +146,11 @@ class IntentMAIPPPlanner:
         t2 = time.perf_counter()
         paths = w.paths.numpy()
         coords = [tables.nodes[p[p >= 0]] for p in paths]
-        traces = score_paths(obs, sc, coords, self.planning.virtual)
-        best = int(np.argmin(traces))
+        if self.record == "sampled":  # a draw from the policy itself: PPO's action
+            traces, best = np.full(C, np.nan), 0
+        else:
+            traces = score_paths(obs, sc, coords, self.planning.virtual)
+            best = int(np.argmin(traces))
         path = coords[best]
         pts = np.vstack([obs.position[None], path])
         execute = float(np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -152,11 +160,14 @@ class IntentMAIPPPlanner:
                 "timings": {"observation": t1 - t0, "policy": t2 - t1,
                             "score": time.perf_counter() - t2}}
         if self.record:
+            action, logp = paths[best].copy(), float(w.logp[best])
+            if self.record == "sampled":  # the action is the walked hop alone
+                action[1:], logp = -1, float(w.hop_logp[best, 0])
             info["ppo"] = {"node_feats": frame.node_feats, "current": current,
                            "remaining": float(obs.remaining),
                            "h": state_before[0][0].numpy().copy(),
                            "c": state_before[1][0].numpy().copy(),
-                           "path": paths[best].copy(), "logprob": float(w.logp[best])}
+                           "path": action, "logprob": logp}
         return Plan(path=path, execute=execute,
                     intent=fit_intent(np.vstack(coords), path, obs.distance), info=info)
 

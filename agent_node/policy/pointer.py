@@ -195,6 +195,7 @@ def init_state(net: PointerNet, rows: int, device=None) -> tuple[Tensor, Tensor]
 class Walk:
     paths: Tensor  # (R, hops) node ids, -1 past a path's end
     logp: Tensor  # (R,) log-probability of the path, summed over its hops
+    hop_logp: Tensor  # (R, hops) each hop's log-probability (0 past the end)
     value: Tensor  # (R,) the value at the first hop (the decision's state)
     state: tuple[Tensor, Tensor]  # LSTM state after the first hop: the agent's memory
     entropy: Tensor  # (R,) pointer entropies summed over the path's hops
@@ -211,7 +212,7 @@ def walk(net: PointerNet, H: Tensor, g: Tensor, dist: Tensor, neighbors: Tensor,
     rows = torch.arange(R, device=H.device)
     alive = torch.ones(R, dtype=torch.bool, device=H.device)
     out = torch.full((R, hops), -1, dtype=torch.long, device=H.device)
-    logp = torch.zeros(R, device=H.device)
+    hop_logp = torch.zeros(R, hops, device=H.device)
     ent = torch.zeros(R, device=H.device)
     cur, rem = current.clone(), remaining.clone()
     value = first = None
@@ -231,11 +232,11 @@ def walk(net: PointerNet, H: Tensor, g: Tensor, dist: Tensor, neighbors: Tensor,
             col = torch.multinomial(lsm.exp(), 1, generator=generator).squeeze(1)
         else:  # the recorded node's column (argmax of an all-False row: 0, then unused)
             col = ((nb == paths[:, t, None]) & valid).float().argmax(dim=1)
-        zero = torch.zeros_like(logp)
-        logp = logp + torch.where(alive, lsm[rows, col], zero)
+        zero = torch.zeros_like(ent)
+        hop_logp[:, t] = torch.where(alive, lsm[rows, col], zero)
         ent = ent + torch.where(alive, -(lsm.exp() * lsm.masked_fill(~valid, 0)).sum(-1), zero)
         nxt = nb[rows, col]
         rem = torch.where(alive, rem - dist[ep, cur, nxt], rem)
         out[:, t] = torch.where(alive, nxt, torch.full_like(nxt, -1))
         cur = torch.where(alive, nxt, cur)
-    return Walk(out, logp, value, first, ent)
+    return Walk(out, hop_logp.sum(dim=1), hop_logp, value, first, ent)
