@@ -55,7 +55,8 @@ def train_ppo_cmd(
 ):
     """PPO training of the IntentMAIPP pointer policy: a trainer and rollout workers on zenoh."""
     from belief_service.bus import BusError
-    from trainer.dppo import TrainError, plot_curves
+    from trainer.dppo_config import TrainError
+    from trainer.dppo_log import plot_curves
     from trainer.ppo import SCALES, PPOTrainConfig, train_ppo
     from trainer.ppo_core import PPOConfig
 

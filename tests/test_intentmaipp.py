@@ -19,13 +19,13 @@ import pytest
 import torch
 from procs import children_of
 
+from agent_node.episode import run_episode
 from agent_node.observation import laplacian_encoding
 from agent_node.planners import make_planner, parse_spec
 from agent_node.planners.intentmaipp import IntentMAIPPPlanner
 from agent_node.policy import CheckpointError
 from agent_node.policy.pointer import NEG, PointerConfig, PointerNet, RoadmapTables, walk
 from agent_node.policy.pointer_checkpoint import load_pointer, save_pointer
-from belief_service.episode import run_episode
 from belief_service.field import Roadmap
 from belief_service.scenario import Scenario
 from trainer.ppo_core import Batch, Learner, PPOConfig

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from agent_node.episode import run_episode
 from agent_node.planners import make_planner, parse_spec, split_options, split_specs
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -19,7 +20,6 @@ from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import DEFAULT, PlanningConfig, PlanningError
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.episode import run_episode
 from belief_service.scenario import Scenario
 
 SC = Scenario(agents=2, budget=0.5)
@@ -42,7 +42,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
     tiny(tmp_path / "ck", want)
     meta = json.loads((tmp_path / "ck" / "config.json").read_text())
     assert meta["planning"] == {"candidates": 16, "virtual": "mean", "execute_waypoints": 3,
-                                "sampler": "ddpm", "steps": None}
+                                "sampler": "ddpm", "steps": None, "eta": 0.0}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -55,8 +55,10 @@ def test_planning_round_trips_through_config_json(tmp_path):
     ({"candidates": 0}, "candidates must be an integer >= 1"),
     ({"candidates": 2.5}, "candidates must be an integer >= 1"),
     ({"virtual": "median"}, "virtual must be one of zero, mean"),
-    ({"sampler": "ddim"}, "sampler must be one of ddpm"),
+    ({"sampler": "ddim2"}, "sampler must be one of ddpm, ddim"),
     ({"steps": 3}, "sampler 'ddpm' runs all 6 denoising steps"),
+    ({"sampler": "ddim", "steps": 7}, "steps=7 exceeds the checkpoint's 6 denoising steps"),
+    ({"sampler": "ddim", "eta": 1.5}, "eta must be a number in [0, 1]"),
     ({"execute_waypoints": 9}, "exceeds the policy's horizon of 8"),
     ({"candidate": 5}, "unknown keys ['candidate']"),
 ])

@@ -15,7 +15,6 @@ import copy
 import json
 import math
 import os
-import sys
 import threading
 import time
 import types
@@ -34,7 +33,8 @@ from agent_node.policy.pointer_checkpoint import (
     load_pointer,
     save_pointer,
 )
-from trainer import dppo
+from trainer import dppo, dppo_config, dppo_inbox, dppo_state, dppo_trainer
+from trainer.dppo_workers import Workers
 from trainer.ppo_core import Learner, PPOConfig
 from trainer.ppo_rollout import batch_from_payloads, check_payload, collect_episode, evaluate
 from trainer.worker import Worker
@@ -54,7 +54,7 @@ SCALES = {
 
 
 @dataclass
-class PPOTrainConfig(dppo.TrainConfig):
+class PPOTrainConfig(dppo_config.TrainConfig):
     """TrainConfig's run, bus and evaluation settings; `init` (optional) is an intentmaipp
     checkpoint to continue from, else a fresh network of `pointer`'s size."""
 
@@ -62,18 +62,19 @@ class PPOTrainConfig(dppo.TrainConfig):
     pointer: str = "cpu"
 
 
-class PPOInbox(dppo.Inbox):
+class PPOInbox(dppo_inbox.Inbox):
     def check(self, payload: dict) -> None:
         check_payload(payload, self.ft_steps)  # here ft_steps holds the hops of a path
 
 
-class PPOTrainer(dppo.Trainer):
+class PPOTrainer(dppo_trainer.Trainer):
     def __init__(self, cfg: PPOTrainConfig):
         self.cfg, out = cfg, cfg.out
         out.mkdir(parents=True, exist_ok=True)
-        if (out / dppo.STATE_FILE).exists() and not cfg.resume:
-            raise dppo.TrainError("--resume", f"{out} already holds a run ({dppo.STATE_FILE});"
-                                  " use --resume or another --out")
+        state = out / dppo_state.STATE_FILE
+        if state.exists() and not cfg.resume:
+            raise dppo_config.TrainError("--resume", f"{out} already holds a run ({state.name});"
+                                         " use --resume or another --out")
         torch.manual_seed(cfg.seed)
         if cfg.init is not None:
             start = load_pointer(cfg.init)
@@ -88,24 +89,27 @@ class PPOTrainer(dppo.Trainer):
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict] = []
         self.best = math.inf
-        self.run = cfg.run or dppo.run_name(out)
-        if cfg.resume and (out / dppo.STATE_FILE).exists():
-            self._load_state(out / dppo.STATE_FILE)
+        self.run = cfg.run or dppo_config.run_name(out)
+        if cfg.resume and state.exists():
+            self._load_state(state)
         ip.keys.check_name(self.run, "run")
-        self.children, self.respawns = [], 0
+        self.workers = Workers(out, None, cfg.workers, module="trainer.ppo")
         self.session = self.inbox = self.policy_pub = None
+        self.endpoint = ""
         self.started = time.monotonic()
+        self.bus_opened = self.opened_at = self.last_publish = self.started
+        self._weights, self._weights_version, self._counts = {}, -1, {}
 
     # ---- state ----
     def _load_state(self, path: Path) -> None:
         st = torch.load(path, map_location="cpu", weights_only=True)
         meta = json.loads(st["meta"])
         if meta["base_version"] != self.base_version:
-            raise dppo.TrainError("--init", f"this run started from {meta['base_version']}, "
+            raise dppo_config.TrainError("--init", f"this run started from {meta['base_version']}, "
                                   f"not {self.base_version}: give the same --init (or none)")
         if meta["pointer"] != self.net.cfg.to_dict():
-            raise dppo.TrainError("--scale", f"this run trains a network of {meta['pointer']}"
-                                  ": resume it with the same --scale")
+            raise dppo_config.TrainError("--scale", "this run trains a network of "
+                                         f"{meta['pointer']}: resume it with the same --scale")
         self.net.load_state_dict(st["net"])
         self.learner.load_state_dict(st["learner"])
         torch.set_rng_state(st["torch_rng"])
@@ -125,8 +129,8 @@ class PPOTrainer(dppo.Trainer):
                 "pointer": self.net.cfg.to_dict()}
         st = {"net": self.net.state_dict(), "learner": self.learner.state_dict(),
               "torch_rng": torch.get_rng_state(), "meta": json.dumps(meta)}
-        path = self.cfg.out / dppo.STATE_FILE
-        tmp = path.with_name(f".{dppo.STATE_FILE}.tmp")
+        path = self.cfg.out / dppo_state.STATE_FILE
+        tmp = path.with_name(f".{path.name}.tmp")
         torch.save(st, tmp)
         os.replace(tmp, path)
 
@@ -146,7 +150,7 @@ class PPOTrainer(dppo.Trainer):
                   "assign": self.inbox.assignment(), "stop": stop}
         tensors = {}
         if not stop:
-            if getattr(self, "_weights_version", None) != self.iteration:
+            if self._weights_version != self.iteration:
                 self._weights, self._weights_version = self.weights(), self.iteration
             tensors = self._weights
         self.policy_pub.put(ip.encode(ip.PolicyWeights(version=self.iteration,
@@ -155,10 +159,6 @@ class PPOTrainer(dppo.Trainer):
 
     def make_inbox(self) -> PPOInbox:
         return PPOInbox(self.session, self.run, self.net.cfg.hops)
-
-    def worker_command(self) -> list[str]:
-        return [sys.executable, "-m", "trainer.ppo", "--connect", self.endpoint, "--run",
-                self.run, "--parent", str(os.getpid())]
 
     def make_batch(self, payloads: list[dict]):
         return batch_from_payloads(payloads)

@@ -12,10 +12,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from agent_node.episode import run_episode
 from agent_node.planners.intentmaipp import IntentMAIPPPlanner, roadmap_tables
 from agent_node.policy.pointer import RoadmapTables
 from agent_node.policy.pointer_checkpoint import LoadedPointer
-from belief_service.episode import run_episode
 from belief_service.scenario import Scenario
 from trainer.ppo_core import Batch, PPOConfig
 from trainer.rollout import REWARDS

@@ -75,8 +75,9 @@ def score_paths(obs: Observation, scenario: Scenario, coords: list[np.ndarray],
     return predicted_traces(base, cand, scenario.mu_th, scenario.beta, virtual, mask)
 
 
-class IntentMAIPPPlanner:
+class IntentMAIPPPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
     needs_roadmap = True
+    learned = True
 
     def __init__(self, policy: LoadedPointer, name: str = "intentmaipp",
                  options: dict[str, str] | None = None, record: str | None = None):
@@ -115,6 +116,9 @@ class IntentMAIPPPlanner:
         old network, so it starts over."""
         self._take(policy)
         self.state = None
+
+    def warm_up(self) -> None:
+        """Nothing is traced or compiled: the first decision costs what the others do."""
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.scenario = scenario
@@ -168,7 +172,7 @@ class IntentMAIPPPlanner:
                            "h": state_before[0][0].numpy().copy(),
                            "c": state_before[1][0].numpy().copy(),
                            "path": action, "logprob": logp}
-        return Plan(path=path, execute=execute,
+        return Plan(path=path, execute=execute, chosen=best,
                     intent=fit_intent(np.vstack(coords), path, obs.distance), info=info)
 
 

@@ -25,6 +25,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from belief_service import atomic
+
 from .checkpoint import (
     CONFIG_FILE,
     MAX_CONFIG_BYTES,
@@ -34,7 +36,6 @@ from .checkpoint import (
     VERSION_CHARS,
     WEIGHTS_FILE,
     CheckpointError,
-    _atomic_write,
     _check_tensors,
     _header_shapes,
     _sha256,
@@ -73,13 +74,13 @@ def save_pointer(directory: str | os.PathLike, net: PointerNet, *,
     check_planning(planning, net.cfg)
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     weights = directory / WEIGHTS_FILE
-    _atomic_write(weights, lambda p: save_file(tensors, p, metadata={"format": "pt"}))
+    atomic.write(weights, lambda p: save_file(tensors, p, metadata={"format": "pt"}))
     sha = _sha256(weights)
     meta = {"schema_version": SCHEMA_VERSION, "kind": KIND, "pointer": net.cfg.to_dict(),
             "planning": planning.to_dict(), "training": dict(training or {}),
             "evaluation": dict(evaluation or {}), "weights_sha256": sha}
     text = json.dumps(meta, indent=2, sort_keys=True) + "\n"
-    _atomic_write(directory / CONFIG_FILE, lambda p: Path(p).write_text(text))
+    atomic.write_text(directory / CONFIG_FILE, text)
     return sha[:VERSION_CHARS]
 
 
