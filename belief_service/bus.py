@@ -21,11 +21,24 @@ import time
 
 import zenoh
 
+from belief_service import auth
 from belief_service.stream import HANG_S  # noqa: F401  (one value for every process)
 from intent_proto import keys
 
 DEFAULT_PORT = 7447
 LEASE_MS = 2000
+# A router joined to other machines' routers (tls/ links) announces a longer lease, so a
+# short partition (a few seconds) delays the traffic between them instead of cutting the
+# link, which would take every token of the other side with it. Its own clients still
+# announce 2 s, so it notices a dead local process as fast as before.
+ROUTER_LINK_LEASE_MS = 10_000
+# zenoh's own cap on a message it takes in (transport/link/rx/max_message_size), so that an
+# oversize payload is dropped on arrival instead of being reassembled and delivered to every
+# subscriber (a 50 MB one once reached them all before the codec refused it). Measured on
+# 1.10: a router with the cap delivers nothing over it. The team's messages are capped at
+# 64 KiB by the codec; training carries rollouts and weights of up to 64 MiB.
+TEAM_MAX_MESSAGE = 1 << 20
+TRAIN_MAX_MESSAGE = (64 << 20) + (1 << 20)
 # Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
 # load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
 HEARTBEAT_S = 0.25
@@ -45,30 +58,60 @@ def endpoint(port: int, host: str = "127.0.0.1") -> str:
     return f"tcp/{host}:{port}"
 
 
-def config(mode: str, listen: list[str] | None = None,
-           connect: list[str] | None = None) -> zenoh.Config:
-    """A zenoh config with scouting off, explicit endpoints and a 2 s lease."""
+def config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,
+           max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Config:
+    """A zenoh config with scouting off, explicit endpoints and a 2 s lease (a router with
+    tls/ links to other routers: ROUTER_LINK_LEASE_MS)."""
+    lease = LEASE_MS
+    if mode == "router" and any(e.startswith("tls/") for e in [*(listen or []),
+                                                               *(connect or [])]):
+        lease = ROUTER_LINK_LEASE_MS
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("listen/endpoints", json.dumps(listen or []))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    c.insert_json5("transport/link/tx/lease", str(lease))
+    c.insert_json5("transport/link/rx/max_message_size", str(max_message))
     return c
 
 
-def open_client(connect: str) -> zenoh.Session:
-    """A client session of the router at `connect` (e.g. tcp/127.0.0.1:7447)."""
+def open_client(connect: str, credentials=None,
+                max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Session:
+    """A client session of the router at `connect` (e.g. tcp/127.0.0.1:7447), as the
+    user of the credential file `credentials` (None: no identity, an --insecure bus)."""
+    c = config("client", connect=[connect], max_message=max_message)
+    if credentials is not None:
+        try:
+            auth.apply_client(c, auth.load_credential(credentials))
+        except auth.AuthError as e:
+            raise BusError(str(e)) from None
     try:
-        return zenoh.open(config("client", connect=[connect]))
+        return zenoh.open(c)
     except zenoh.ZError as e:
-        raise BusError(f"cannot connect to a zenoh router at {connect}: {first_line(e)}") from None
+        why = first_line(e)
+        # A refused login looks the same as no router.
+        why += (f" (no router there, or it refused the credential {credentials})"
+                if credentials is not None else
+                " (no router there, or it wants a login: --credentials FILE)")
+        raise BusError(f"cannot connect to a zenoh router at {connect}: {why}") from None
 
 
-def open_router(port: int, host: str = "127.0.0.1") -> zenoh.Session:
-    """A router session listening on tcp/host:port; BusError if the port is busy."""
+def open_router(port: int, host: str = "127.0.0.1", security=None,
+                listen: list[str] = (), connect: list[str] = (),
+                max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Session:
+    """A router session listening on tcp/host:port (and `listen`), joined to the routers
+    at `connect`; with `security` (a directory of belief_service.auth) it authenticates
+    every client and enforces the run's policy. BusError if a port is busy."""
+    c = config("router", listen=[endpoint(port, host), *listen], connect=list(connect),
+               max_message=max_message)
+    if security is not None:
+        try:
+            auth.apply_router(c, security)
+        except auth.AuthError as e:
+            raise BusError(str(e)) from None
     try:
-        return zenoh.open(config("router", listen=[endpoint(port, host)]))
+        return zenoh.open(c)
     except zenoh.ZError as e:
         raise BusError(first_line(e)) from None
 
@@ -183,6 +226,9 @@ def common_args(parser) -> None:
     parser.add_argument("--team", default="aid", help="team name (key prefix aid/<team>/)")
     parser.add_argument("--connect", default=endpoint(DEFAULT_PORT),
                         help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--credentials", default=None,
+                        help="this process's credential file (mode 0600; the launcher "
+                             "makes one a process) [default: none, an --insecure bus]")
     parser.add_argument("--parent", type=int, default=None,
                         help="exit when this process (the launcher) is gone")
     parser.add_argument("--episode", default=None,
@@ -193,7 +239,8 @@ def common_args(parser) -> None:
 def main(argv=None) -> int:
     """A standalone router, one per machine for multi-machine runs:
 
-        python -m belief_service.bus --listen tcp/0.0.0.0:7447 --connect tcp/OTHER:7447
+        python -m belief_service.bus --security DIR --listen tcp/127.0.0.1:7447 \
+            --listen tls/10.0.0.2:7448 --connect tls/10.0.0.1:7448
     """
     import argparse
 
@@ -204,15 +251,27 @@ def main(argv=None) -> int:
                              f"{endpoint(DEFAULT_PORT)}]")
     parser.add_argument("--connect", action="append", default=[],
                         help="another machine's router to connect to (repeatable)")
+    parser.add_argument("--security", default=None,
+                        help="the run's security directory (python -m belief_service.auth): "
+                             "clients must log in, the policy applies, routers use TLS")
+    parser.add_argument("--insecure", action="store_true",
+                        help="an open bus: anyone who reaches it may publish anything")
     args = parser.parse_args(argv)
+    if (args.security is None) == (not args.insecure):
+        parser.error("give --security DIR, or --insecure for an open bus")
+    if args.insecure:
+        print("router: WARNING --insecure: no authentication, no access control", flush=True)
+    listen = args.listen or [endpoint(DEFAULT_PORT)]
     stop = stop_event()
+    c = config("router", listen=listen, connect=args.connect)
     try:
-        session = zenoh.open(config("router", listen=args.listen or [endpoint(DEFAULT_PORT)],
-                                    connect=args.connect))
-    except zenoh.ZError as e:
-        print(f"router: {first_line(e)}")
+        if args.security is not None:
+            auth.apply_router(c, args.security)
+        session = zenoh.open(c)
+    except (zenoh.ZError, auth.AuthError) as e:
+        print(f"router: {first_line(e)}", flush=True)
         return 2
-    print(f"router listening on {', '.join(args.listen or [endpoint(DEFAULT_PORT)])}", flush=True)
+    print(f"router listening on {', '.join(listen)}", flush=True)
     while not stop.wait(0.5):
         pass
     session.close()

@@ -62,13 +62,15 @@ class Peer:
     done: bool = False  # from the latest held batch, by the engine's own test
     intent: Any = None  # the latest intent (whatever the owner's on_intent keeps)
     intent_seq: int = -1
-    intent_stamp: float = 0.0
+    intent_stamp: float = 0.0  # the sender's wall clock: for latency on one host only
+    intent_arrived: float = 0.0  # our monotonic clock when it arrived: for its age
     odom_distance: float = 0.0
     odom_done: bool = False
     last_odom: float = field(default_factory=time.monotonic)  # arrival of the latest odom
     last_progress: float = 0.0  # monotonic time its latest batch or intent was taken
-    dead: bool = False  # sticky marks, set by TeamStream.mark_gone
-    hung: bool = False
+    dead: bool = False  # sticky mark, set by TeamStream.mark_gone
+    hung: bool = False  # set by mark_gone; cleared when its odometry comes back
+    hung_since: float = 0.0  # monotonic arrival of its last odometry before the silence
 
     @property
     def finished(self) -> bool:
@@ -119,6 +121,9 @@ class TeamStream:
         # second): zenoh delivers in order, so meanwhile a peer's odometry waits behind the
         # flood, or the router drops it for us. Silence then says nothing about the peer.
         self.flooded = -math.inf
+        # [agent, distance, seconds]: peers that went silent past HANG_S and came back (a
+        # partition between machines); receiver time, so no clock is assumed shared.
+        self.silences: list[list] = []
         self._window, self._in_window = -math.inf, 0
 
     # --- zenoh's threads: queue only ---------------------------------------------------------
@@ -327,7 +332,7 @@ class TeamStream:
         elif kind == "measurements":
             self._take_batch(sender, peer, msg)
         else:
-            self._take_intent(sender, peer, msg)
+            self._take_intent(sender, peer, msg, arrived)
 
     def _take_batch(self, sender: int, peer: Peer, msg: ip.MeasurementBatch) -> None:
         if msg.seq < peer.batches:
@@ -351,7 +356,8 @@ class TeamStream:
         peer.distance, peer.batches = msg.distance, msg.seq + 1
         self._hooks[2](sender, peer, msg, decided_at)
 
-    def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent) -> None:
+    def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent,
+                     arrived: float | None = None) -> None:
         if msg.seq <= peer.intent_seq:
             self.counters.count("duplicates")
             return
@@ -365,6 +371,7 @@ class TeamStream:
             self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
         peer.last_progress = time.monotonic()
         peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
+        peer.intent_arrived = time.monotonic() if arrived is None else arrived
         self._hooks[3](sender, peer, msg)
 
     # --- liveness ----------------------------------------------------------------------------
@@ -386,8 +393,9 @@ class TeamStream:
         return "hung" if quiet > HANG_S else None
 
     def mark_gone(self, now: float | None = None) -> list[tuple[int, str]]:
-        """Mark unfinished peers dead or hung for good (the monitor's record); returns
-        the newly marked (id, "dead" | "hung")."""
+        """Mark unfinished peers dead (for good) or hung (until their odometry comes back,
+        as after a partition between machines: the silence goes into `silences`); returns
+        the newly marked (id, "dead" | "hung" | "back")."""
         marked = []
         for j, p in self.peers.items():
             if p.done or p.dead:
@@ -395,5 +403,11 @@ class TeamStream:
             why = self.gone(j, now)
             if why == "dead" or (why == "hung" and not p.hung):
                 setattr(p, why, True)
+                p.hung_since = self.heard(j)
                 marked.append((j, why))
+            elif why is None and p.hung:
+                p.hung = False
+                self.silences.append([j, round(p.distance, 6),
+                                      round(self.heard(j) - p.hung_since, 3)])
+                marked.append((j, "back"))
         return marked

@@ -97,16 +97,21 @@ def stop_all(procs: Iterable[subprocess.Popen], grace: float) -> None:
         killpg(p, signal.SIGKILL)
 
 
-def open_bus(connect: str | None, port: int) -> tuple[zenoh.Session, str]:
-    """Join the router at `connect`, or become one on tcp/127.0.0.1:port (0: a free
-    port); returns the session and the endpoint children connect to. BusError if the
-    port is busy or no router answers."""
+def open_bus(connect: str | None, port: int, credentials: Path | None = None,
+             security: Path | None = None, listen: Iterable[str] = (),
+             max_message: int | None = None) -> tuple[zenoh.Session, str]:
+    """Join the router at `connect` (as the user of `credentials`), or become one on
+    tcp/127.0.0.1:port (0: a free port) and `listen`, enforcing the security directory
+    `security` (belief_service.auth; None: an open bus); returns the session and the
+    endpoint children connect to. BusError if the port is busy or no router answers."""
     from belief_service import bus
 
+    cap = {} if max_message is None else {"max_message": max_message}
     if connect:
-        return bus.open_client(connect), connect
+        return bus.open_client(connect, credentials, **cap), connect
     port = port or bus.free_port()
-    return bus.open_router(port), bus.endpoint(port)
+    return (bus.open_router(port, security=security, listen=list(listen), **cap),
+            bus.endpoint(port))
 
 
 def start_bus_process(args: argparse.Namespace, label: str, log: logging.Logger
@@ -120,7 +125,7 @@ def start_bus_process(args: argparse.Namespace, label: str, log: logging.Logger
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {label} %(message)s")
     stop = bus.stop_event(args.parent)
     try:
-        return stop, bus.open_client(args.connect)
+        return stop, bus.open_client(args.connect, args.credentials)
     except bus.BusError as e:
         log.error("%s", e)
         return stop, None

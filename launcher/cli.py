@@ -138,6 +138,14 @@ def run(
                                           "file"),
     foxglove: Optional[str] = typer.Option(None, help="serve the team live to Foxglove on "
                                            "ws://127.0.0.1:PORT (0 or auto: a free port)"),
+    insecure: bool = typer.Option(False, help="an open bus for debugging: no identities, "
+                                  "no access control (anyone may publish as any agent)"),
+    security: Optional[Path] = typer.Option(None, help="the security directory to use "
+                                            "(python -m belief_service.auth) [default: a "
+                                            "new one in the run directory]"),
+    listen: Optional[list[str]] = typer.Option(None, help="another endpoint for the "
+                                               "router, e.g. tls/10.0.0.1:7448 for the "
+                                               "other machines' routers (repeatable)"),
     scenario_overrides: dict = None,
 ):
     """One episode with every agent a separate process on the zenoh bus."""
@@ -145,7 +153,7 @@ def run(
 
     cfg = parse_run_options(scenario_overrides, agents, planner, planner_for, seed, lockstep,
                             out, port, connect, team, timeout, spawn_agents, order,
-                            order_deadline)
+                            order_deadline, insecure, security, listen)
     cfg.record = record_path(record, "--record") if record is not None else None
     cfg.foxglove = foxglove_port(foxglove, "--foxglove") if foxglove is not None else None
     code = run_command(cfg)
@@ -160,17 +168,22 @@ def swap(
     team: str = typer.Option("aid", help="team name"),
     connect: str = typer.Option("tcp/127.0.0.1:7447", help="router to connect to"),
     timeout: float = typer.Option(30.0, min=0.1, help="seconds to wait for the agent"),
+    credentials: Optional[Path] = typer.Option(
+        None, help="the operator credential (RUN_DIR/security/operator.json)"),
 ):
     """Swap one running agent's checkpoint; it validates it or refuses and keeps the old."""
     from launcher.swap import request_swap
 
     check_team_option(team)
     try:
-        reply = request_swap(connect, team, agent, str(checkpoint.resolve()), timeout)
+        reply = request_swap(connect, team, agent, str(checkpoint.resolve()), timeout,
+                             credentials)
     except Exception as e:  # zenoh cannot connect: say where
         raise bad("--connect", f"cannot reach {connect}: {e}") from None
     if reply is None:
-        typer.echo(f"aid: error: agent {agent} of team {team!r} did not answer", err=True)
+        typer.echo(f"aid: error: agent {agent} of team {team!r} did not answer"
+                   + ("" if credentials else " (a secure run answers only its operator "
+                      "credential: --credentials RUN_DIR/security/operator.json)"), err=True)
         sys.exit(1)
     if not reply.ok:
         typer.echo(f"refused: {reply.reason} (agent {agent} keeps version {reply.version})")
@@ -220,6 +233,8 @@ def spy(
     duration: Optional[float] = typer.Option(None, help="stop after this many seconds"),
     interval: float = typer.Option(1.0, help="seconds between summaries and refreshes"),
     stats: bool = typer.Option(False, "--stats", help="read every agent's stats queryable"),
+    credentials: Optional[Path] = typer.Option(
+        None, help="a credential file: the run's read-only RUN_DIR/security/spy.json"),
 ):
     """Watch the bus: per key the type, rate, bandwidth and latest message, and who is alive."""
     import json
@@ -238,7 +253,7 @@ def spy(
     check_connect(connect)
     try:
         if stats:
-            rows = spy_mod.stats(connect, team or "aid")
+            rows = spy_mod.stats(connect, team or "aid", credentials=credentials)
             if json_out:
                 for r in rows:
                     typer.echo(json.dumps(r))
@@ -254,7 +269,8 @@ def spy(
             spy_mod.check_keyexpr(keyexpr)
         except ValueError as e:
             raise bad("KEYEXPR", str(e)) from None
-        spy_mod.watch(connect, keyexpr, team, duration, echo, json_out, interval)
+        spy_mod.watch(connect, keyexpr, team, duration, echo, json_out, interval,
+                      credentials=credentials)
     except BusError as e:
         raise bad("--connect", str(e)) from None
 

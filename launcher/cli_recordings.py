@@ -37,7 +37,8 @@ def foxglove_port(value: str, param: str) -> int:
     return port
 
 
-def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False) -> dict:
+def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False,
+                   credentials=None) -> dict:
     """`aid record` and `aid view`: the recorder in this process, until Ctrl-C."""
     import json as json_mod
     import threading
@@ -56,7 +57,8 @@ def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False
         signal.signal(signal.SIGINT, lambda *_: stop.set())
         done = serve(connect, team, out, live_port, hz, duration, until_stop, stop=stop,
                      on_ready=lambda info: typer.echo(json_mod.dumps({"event": "ready",
-                                                                      **info})))
+                                                                      **info})),
+                     credentials=credentials)
     except StartError as e:
         raise bad(e.param, str(e)) from None
     typer.echo(json_mod.dumps({"event": "done", **done}))
@@ -74,11 +76,13 @@ def record(
                                            "on ws://127.0.0.1:PORT"),
     hz: float = typer.Option(4.0, help="at most this many drawings of the derived channels "
                              "a second"),
+    credentials: Optional[Path] = typer.Option(None, help="a credential file (the run's "
+                                               "read-only RUN_DIR/security/spy.json)"),
 ):
     """Record a team from the router to MCAP: every bus message and the derived channels."""
     port = foxglove_port(foxglove, "--foxglove") if foxglove is not None else None
     serve_recorder(check_connect(connect), check_team_option(team), record_path(out, "--out"),
-                   port, hz, duration, until_stop)
+                   port, hz, duration, until_stop, credentials)
 
 
 def view(
@@ -87,10 +91,12 @@ def view(
     port: str = typer.Option("8765", help="Foxglove WebSocket port on 127.0.0.1 (0: any)"),
     duration: Optional[float] = typer.Option(None, help="stop after this many seconds"),
     hz: float = typer.Option(4.0, help="at most this many drawings a second"),
+    credentials: Optional[Path] = typer.Option(None, help="a credential file (the run's "
+                                               "read-only RUN_DIR/security/spy.json)"),
 ):
     """Serve a team live to Foxglove (ws://127.0.0.1:PORT): scene, GP grids, score."""
     serve_recorder(check_connect(connect), check_team_option(team), None,
-                   foxglove_port(port, "--port"), hz, duration)
+                   foxglove_port(port, "--port"), hz, duration, credentials=credentials)
 
 
 def replay(

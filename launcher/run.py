@@ -31,7 +31,7 @@ from pathlib import Path
 import zenoh
 
 import intent_proto as ip
-from belief_service import bus, supervise
+from belief_service import auth, bus, supervise
 from belief_service.scenario import Scenario
 from launcher.run_report import print_summary, recorder_ready, summarize
 
@@ -60,6 +60,9 @@ class RunConfig:
     live: bool = True  # rich live progress
     record: Path | None = None  # MCAP file: a recorder child records the team (issue 16)
     foxglove: int | None = None  # port: the recorder child serves Foxglove there (0: any)
+    insecure: bool = False  # an open bus: no identities, no access control (issue 15)
+    security: Path | None = None  # a security directory to use (default: one made per run)
+    listen: list[str] = field(default_factory=list)  # more router endpoints (tls/ for hosts)
     command: list[str] = field(default_factory=lambda: list(sys.argv))
 
 
@@ -99,6 +102,33 @@ class Team:
         self.token: zenoh.LivelinessToken | None = None
         self.endpoint = ""  # the router the children connect to, once open
         self.t_start: float | None = None  # when the start message went out
+        self.security: Path | None = None  # the run's identities (None: --insecure)
+
+    def credential(self, user: str) -> Path | None:
+        """The credential file of one process of the run (None on an --insecure bus)."""
+        return None if self.security is None else self.security / f"{user}.json"
+
+    def make_security(self) -> None:
+        """The run's identities: the given directory (made for this team, by hand or by
+        an earlier run) or a new one in the run directory, with TLS for tls/ endpoints."""
+        cfg = self.cfg
+        if cfg.insecure:
+            return
+        if cfg.connect and cfg.security is None:
+            raise auth.AuthError("joining a router (--connect) needs the security directory "
+                                 "it was started with (its users and policy): give "
+                                 "--security DIR, or --insecure for an open bus")
+        if cfg.security is not None:
+            m = auth.meta(cfg.security)
+            if m.get("team") != cfg.team or m.get("agents", 0) < self.n:
+                raise auth.AuthError(f"{cfg.security} was made for team {m.get('team')!r} "
+                                     f"with {m.get('agents')} agents, not team {cfg.team!r} "
+                                     f"with {self.n}")
+            self.security = Path(cfg.security)
+            return
+        hosts = [e.split("/", 1)[1].rsplit(":", 1)[0].strip("[]") for e in cfg.listen
+                 if e.startswith("tls/")]
+        self.security = auth.make(self.run_dir / "security", cfg.team, self.n, hosts=hosts)
 
     # --- bus ---------------------------------------------------------------------------------
 
@@ -106,7 +136,10 @@ class Team:
         """Start the router (or join --connect) before anything else: a busy port fails
         here, with nothing spawned yet."""
         cfg = self.cfg
-        self.session, self.endpoint = supervise.open_bus(cfg.connect, cfg.port)
+        self.make_security()
+        self.session, self.endpoint = supervise.open_bus(
+            cfg.connect, cfg.port, credentials=self.credential("launcher"),
+            security=self.security, listen=cfg.listen)
         self.claim_team()
         self.alive = bus.Liveliness(self.session, cfg.team)
         self.entities = [
@@ -182,7 +215,9 @@ class Team:
             "order": "lockstep" if cfg.lockstep else cfg.order,
             "order_deadline": cfg.order_deadline,
             "planners": cfg.planners, "team": cfg.team, "endpoint": self.endpoint,
-            "episode": self.episode, "command": cfg.command}, indent=2))
+            "episode": self.episode, "command": cfg.command,
+            "security": "insecure" if self.security is None else str(self.security)},
+            indent=2))
         if cfg.record is not None or cfg.foxglove is not None:  # first: it hears everything
             self._spawn("recorder", "launcher.recorder", [
                 "--exit-on-stop",
@@ -197,9 +232,11 @@ class Team:
     def _spawn(self, name: str, module: str, args: list[str]) -> None:
         log = self.run_dir / "logs" / f"{name}.log"
         # --episode: the children accept control for this episode only.
+        cred = self.credential(name)  # each child gets its own identity, by file
         proc = supervise.spawn_module(module, [
             "--team", self.cfg.team, "--connect", self.endpoint, "--parent", str(os.getpid()),
-            "--episode", self.episode, *args], log)
+            "--episode", self.episode, *(["--credentials", str(cred)] if cred is not None else []),
+            *args], log)
         self.children.append(Child(name, proc, log))
 
     def child(self, name: str) -> Child:
@@ -361,7 +398,15 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
     old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
+        if cfg.insecure:
+            console.print("[bold red]WARNING: --insecure: an open bus. Any process that "
+                          "reaches the router may publish as any agent, stop the episode "
+                          "or read the ground truth.[/]")
         team.open()
+        if team.security is not None:
+            console.print(f"read-only: aid spy --connect {team.endpoint} --credentials "
+                          f"{team.credential('spy')}  (aid swap: --credentials "
+                          f"{team.credential('operator')})")
         team.spawn()
         team.wait_ready()
         if cfg.foxglove is not None:  # where to point Foxglove (the port may be any)

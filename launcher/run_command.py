@@ -3,14 +3,17 @@ the exit code of the run (launcher/run.py)."""
 
 from __future__ import annotations
 
-from belief_service import bus
+from pathlib import Path
+
+from belief_service import auth, bus
 from launcher.run import ORDERS, RunConfig, RunError, TeamBusy, run
 
 
 def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, seed: int,
                       lockstep: bool, out, port: str, connect, team: str, timeout: float,
                       spawn_agents: str | None = None, order: str = "sequential",
-                      order_deadline: float = 2.0) -> RunConfig:
+                      order_deadline: float = 2.0, insecure: bool = False,
+                      security: Path | None = None, listen=None) -> RunConfig:
     """CLI values -> RunConfig; a bad value is a BadParameter naming its flag."""
     from launcher.options import (
         bad,
@@ -53,10 +56,27 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
         raise bad("--order", f"{order!r} is not one of {', '.join(ORDERS)}")
     if not 0.0 < order_deadline <= 600.0:
         raise bad("--order-deadline", f"{order_deadline} is not in (0, 600] seconds")
+    if insecure and security is not None:
+        raise bad("--insecure", "an open bus has no security directory: drop --security")
+    if security is not None and not (Path(security) / auth.META).exists():
+        raise bad("--security", f"{security} is not a security directory (make one with "
+                  "python -m belief_service.auth)")
+    for e in listen or []:
+        if not e.startswith(("tcp/", "tls/")):
+            raise bad("--listen", f"{e!r} is not an endpoint like tls/HOST:PORT")
+    if any(e.startswith(("tls/0.0.0.0:", "tls/[::]:")) for e in listen or []):
+        raise bad("--listen", "a tls/ endpoint needs this machine's address, not a wildcard "
+                  "(the other routers check it against the certificate)")
+    if insecure and any(e.startswith("tls/") for e in listen or []):
+        raise bad("--listen", "a tls/ endpoint needs the run's certificates: drop --insecure "
+                  "(or listen on tcp/)")
+    if connect is not None and listen:
+        raise bad("--listen", "only the launcher's own router listens: drop --connect")
     return RunConfig(scenario=scenario, planners=planners, seed=seed, lockstep=lockstep,
                      order=order, order_deadline=order_deadline, out=out, port=port_n,
                      connect=connect, team=team, timeout=timeout,
-                     spawn=spawn)
+                     spawn=spawn, insecure=insecure, security=security,
+                     listen=list(listen or []))
 
 
 def run_command(cfg: RunConfig) -> int:
@@ -71,6 +91,8 @@ def run_command(cfg: RunConfig) -> int:
         summary = run(cfg)
     except TeamBusy as e:
         raise bad("--team", str(e)) from None
+    except auth.AuthError as e:
+        raise bad("--security", str(e)) from None
     except bus.BusError as e:
         if cfg.connect:
             raise bad("--connect", str(e)) from None

@@ -18,7 +18,7 @@ import zenoh
 import intent_proto as ip
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.critic import Critic
-from belief_service import bus, supervise
+from belief_service import auth, bus, supervise
 from belief_service.scenario import DPPO_SEEDS
 from trainer.dppo_config import TrainConfig, TrainError, run_name
 from trainer.dppo_core import FineTunedChain, Learner
@@ -110,7 +110,15 @@ class Trainer:
     # ---- processes ----
     def open_bus(self) -> None:
         c = self.cfg
-        self.session, self.endpoint = supervise.open_bus(c.connect, c.port)
+        self.security = None
+        if not c.connect:
+            # Our router: a user a worker slot (and spare slots for workers started by
+            # hand), each allowed to put only on its own rollout key (issue 15). Joining
+            # another's router (--connect), its own policy applies; we have no login there.
+            self.security = auth.make(c.out / "security", run=self.run,
+                                      workers=c.workers + auth.HAND_SLOTS)
+        self.session, self.endpoint = supervise.open_bus(
+            c.connect, c.port, security=self.security, max_message=bus.TRAIN_MAX_MESSAGE)
         self.bus_opened = time.monotonic()
         self.inbox = self.make_inbox()
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
@@ -243,7 +251,7 @@ class Trainer:
                 shutil.rmtree(old, ignore_errors=True)
         self.open_bus()
         try:
-            self.workers.start(self.endpoint, self.run)
+            self.workers.start(self.endpoint, self.run, self.security)
             if not self.history:  # the pretrained policy, evaluated the same way
                 row = {"iteration": 0, "version": 0, "wall_s": 0.0}
                 if c.eval_seeds:

@@ -8,7 +8,7 @@ import os
 import subprocess
 from pathlib import Path
 
-from belief_service import supervise
+from belief_service import auth, supervise
 from trainer.dppo_config import TrainError
 
 
@@ -23,18 +23,23 @@ class Workers:
         self.children: list[tuple[int, subprocess.Popen]] = []
         self.respawns = 0
         self.endpoint, self.run = "", ""
+        self.security: Path | None = None
 
-    def start(self, endpoint: str, run: str) -> None:
-        self.endpoint, self.run = endpoint, run
+    def start(self, endpoint: str, run: str, security: Path | None = None) -> None:
+        self.endpoint, self.run, self.security = endpoint, run, security
         for slot in range(self.count):
             self.spawn(slot)
 
     def spawn(self, slot: int) -> None:
         self.logs.mkdir(exist_ok=True)
         init = [] if self.init is None else ["--init", str(self.init)]
+        login = []
+        if self.security is not None:  # its slot's login, and a name the slot may use
+            login = ["--credentials", str(self.security / f"{auth.worker_user(slot)}.json"),
+                     "--name", auth.worker_name(slot)]
         proc = supervise.spawn_module(self.module, [
             "--connect", self.endpoint, "--run", self.run, *init,
-            "--parent", str(os.getpid())], self.logs / f"worker-{slot}.log", mode="a")
+            "--parent", str(os.getpid()), *login], self.logs / f"worker-{slot}.log", mode="a")
         self.children.append((slot, proc))
 
     def watch(self) -> None:
