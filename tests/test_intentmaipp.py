@@ -333,8 +333,10 @@ def test_aid_run_with_intentmaipp_agents_and_a_swap(tmp_path):
     replies = {}
 
     def before_start(t):
-        replies["ok"] = request_swap(endpoint, team, 0, str(b))
-        replies["wrong"] = request_swap(endpoint, team, 1, str(tmp_path / "diff"))
+        op = t.credential("operator")  # only the operator may swap (issue 15)
+        replies["ok"] = request_swap(endpoint, team, 0, str(b), credentials=op)
+        replies["wrong"] = request_swap(endpoint, team, 1, str(tmp_path / "diff"),
+                                        credentials=op)
 
     summary = run(cfg, before_start=before_start)
     assert summary["complete"]
