@@ -183,3 +183,8 @@ def train_dppo_cmd(
              else f"not evaluated -> {out}/last")
     typer.echo(f"dppo: {summary['iterations']} iterations in {summary['wall_time_s']:.0f} s; "
                f"{where}; curves {summary['curves']}")
+
+
+from launcher.train_ppo import train_ppo_cmd  # noqa: E402  (IntentMAIPP's PPO, issue 14)
+
+train_app.command("ppo")(with_scenario_options(train_ppo_cmd))

@@ -115,13 +115,17 @@ class Inbox:
         if seed not in self.seeds or seed in self.received:
             return False, "seed-done"
         try:
-            check_payload(msg.payload, self.ft_steps)
+            self.check(msg.payload)
         except ValueError:
             return False, "invalid"
         atomic.write_bytes(self.dir / f"{seed}-{msg.worker}-{msg.seq}.msg", data)
         self.received[seed] = rid
         self.ids.add(rid)
         return True, ""
+
+    def check(self, payload: dict) -> None:
+        """ValueError unless the payload is a well-formed rollout (PPO's inbox overrides)."""
+        check_payload(payload, self.ft_steps)
 
     def _ack(self, worker: str, seq: int, accepted: bool, reason: str) -> None:
         pub = self.acks.get(worker)

@@ -120,9 +120,23 @@ class Trainer:
         self.session, self.endpoint = supervise.open_bus(
             c.connect, c.port, security=self.security, max_message=bus.TRAIN_MAX_MESSAGE)
         self.bus_opened = time.monotonic()
-        self.inbox = Inbox(self.session, self.run, len(self.chain))
+        self.inbox = self.make_inbox()
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
                                                          congestion_control=bus.BLOCK)
+
+    # Hooks PPO's trainer (trainer/ppo.py) overrides: the inbox's payload check, the batch,
+    # the state and the checkpoints.
+    def make_inbox(self) -> Inbox:
+        return Inbox(self.session, self.run, len(self.chain))
+
+    def make_batch(self, payloads: list[dict]):
+        return batch_from_payloads(payloads)
+
+    def save_state(self) -> None:
+        save_state(self)  # the module's function (trainer/dppo_state.py)
+
+    def save_checkpoints(self, row: dict | None) -> None:
+        save_checkpoints(self, row)
 
     # ---- one iteration ----
     def seeds(self) -> list[int]:
@@ -179,7 +193,7 @@ class Trainer:
                 if received.get(m.payload["seed"]) == f"{m.worker}:{m.seq}"]
         msgs.sort(key=lambda m: m.payload["seed"])  # arrival order must not matter
         payloads = [dict(m.payload) for m in msgs]
-        batch = batch_from_payloads(payloads)
+        batch = self.make_batch(payloads)
         t0 = time.monotonic()
         stats = self.learner.update(batch, self.iteration, self.rng)
         counts = self.inbox.counters.snapshot()
@@ -244,8 +258,8 @@ class Trainer:
                     self.evaluate(row)
                     echo(f"dppo: iteration 0 (pretrained) eval trace {row['eval_trace']:.2f}")
                 self.history.append(row)
-                save_state(self)
-                save_checkpoints(self, row)
+                self.save_state()
+                self.save_checkpoints(row)
                 write_log(self.cfg.out, self.history)
             if self.iteration < c.iterations:
                 self.open_iteration(assign=False)
@@ -259,15 +273,15 @@ class Trainer:
                 self.next_seed += c.episodes_per_iter
                 row["wall_s"] = self.wall()
                 self.history.append(row)
-                save_state(self)  # commit: the iteration's rollouts are no longer needed
+                self.save_state()  # commit: the iteration's rollouts are no longer needed
                 shutil.rmtree(self.cfg.out / "rollouts" / f"it{self.iteration - 1:05d}",
                               ignore_errors=True)
                 if self.iteration < c.iterations:
                     self.open_iteration()  # workers collect while we evaluate
                 if self.eval_due():
                     self.evaluate(row)
-                    save_state(self)
-                save_checkpoints(self, row)
+                    self.save_state()
+                self.save_checkpoints(row)
                 row["iter_s"] = time.monotonic() - last_commit  # the whole cycle, eval included
                 last_commit = time.monotonic()
                 write_log(self.cfg.out, self.history)

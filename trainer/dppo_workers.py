@@ -13,9 +13,12 @@ from trainer.dppo_config import TrainError
 
 
 class Workers:
-    def __init__(self, out: Path, init: Path, count: int):
+    def __init__(self, out: Path, init: Path | None, count: int,
+                 module: str = "trainer.worker"):
+        """module: the worker's entry point (trainer.ppo runs PPO's, which needs no --init)."""
         self.logs = out / "logs"
-        self.init = Path(init).resolve()
+        self.init = None if init is None else Path(init).resolve()
+        self.module = module
         self.count = count
         self.children: list[tuple[int, subprocess.Popen]] = []
         self.respawns = 0
@@ -29,12 +32,13 @@ class Workers:
 
     def spawn(self, slot: int) -> None:
         self.logs.mkdir(exist_ok=True)
+        init = [] if self.init is None else ["--init", str(self.init)]
         login = []
         if self.security is not None:  # its slot's login, and a name the slot may use
             login = ["--credentials", str(self.security / f"{auth.worker_user(slot)}.json"),
                      "--name", auth.worker_name(slot)]
-        proc = supervise.spawn_module("trainer.worker", [
-            "--connect", self.endpoint, "--run", self.run, "--init", str(self.init),
+        proc = supervise.spawn_module(self.module, [
+            "--connect", self.endpoint, "--run", self.run, *init,
             "--parent", str(os.getpid()), *login], self.logs / f"worker-{slot}.log", mode="a")
         self.children.append((slot, proc))
 
