@@ -8,7 +8,8 @@ recorded with `aid bench` before the architecture refactor of issue 17 (the refa
 reproduced all of them exactly); compared exactly (final trace, trace curve, executed
 paths). `aid` was recorded again when issue 13 gave its checkpoint new planning settings
 (DDIM 5 steps x 32 candidates; the bench of docs/BENCHMARKS.md section 10, seeds 0-19; an
-independent run of the refactored tree gave the same seeds 0-9). Made with
+independent run of the refactored tree gave the same seeds 0-9); `intentmaipp` from the
+bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29). Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden DIR/records.jsonl [...]
@@ -31,7 +32,7 @@ OLD = json.loads((HERE / "diffusion_3agents_seeds0-4.json").read_text())
 BENCH_FILE = HERE / "bench_3agents_seeds0-19.json"
 BENCH = json.loads(BENCH_FILE.read_text()) if BENCH_FILE.exists() else {}
 FAST = {"greedy": (0, 1, 2), "random": (0, 1, 2), "rigtree": (0,), "rigtree-pm": (0,),
-        "diffusion-ft": (1,)}
+        "diffusion-ft": (1,), "intentmaipp": (0,)}
 
 
 def golden_entry(rec: dict) -> dict:
