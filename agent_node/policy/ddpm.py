@@ -323,15 +323,7 @@ class DDPM:
             means.append(mean)
             stds.append(std)
 
-        def per_sample(t: Tensor) -> Tensor:
-            return t.view(B, n_samples, *t.shape[1:])
-
-        result = SampleResult(x0=per_sample(x), ks=ks)
-        if return_chain:
-            result.chain = per_sample(torch.stack(chain, dim=1))
-            result.means = per_sample(torch.stack(means, dim=1))
-            result.stds = per_sample(torch.stack(stds, dim=1))
-        return result
+        return _result(x, chain, means, stds, B, n_samples, return_chain, ks)
 
     def _sample_ddim(self, model, cond, n_samples, shape, generator, return_chain, min_std,
                      deterministic, ft_model, ft_cond, steps, eta) -> SampleResult:
@@ -360,13 +352,21 @@ class DDPM:
             means.append(mean)
             stds.append(std)
 
-        def per_sample(t: Tensor) -> Tensor:
-            return t.view(B, n_samples, *t.shape[1:])
+        return _result(x, chain, means, stds, B, n_samples, return_chain,
+                       torch.tensor(ks, device=dev), torch.tensor(k_prevs, device=dev))
 
-        result = SampleResult(x0=per_sample(x), ks=torch.tensor(ks, device=dev),
-                              k_prevs=torch.tensor(k_prevs, device=dev))
-        if return_chain:
-            result.chain = per_sample(torch.stack(chain, dim=1))
-            result.means = per_sample(torch.stack(means, dim=1))
-            result.stds = per_sample(torch.stack(stds, dim=1))
-        return result
+
+def _result(x: Tensor, chain: list[Tensor], means: list[Tensor], stds: list[Tensor], B: int,
+            n_samples: int, return_chain: bool, ks: Tensor,
+            k_prevs: Tensor | None = None) -> SampleResult:
+    """A sampler's output, per condition and sample: (B * n, ...) -> (B, n, ...)."""
+
+    def per_sample(t: Tensor) -> Tensor:
+        return t.view(B, n_samples, *t.shape[1:])
+
+    result = SampleResult(x0=per_sample(x), ks=ks, k_prevs=k_prevs)
+    if return_chain:
+        result.chain = per_sample(torch.stack(chain, dim=1))
+        result.means = per_sample(torch.stack(means, dim=1))
+        result.stds = per_sample(torch.stack(stds, dim=1))
+    return result
