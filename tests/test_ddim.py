@@ -18,7 +18,7 @@ from agent_node.policy.config import PolicyConfig
 from agent_node.policy.critic import Critic
 from agent_node.policy.ddpm import DDPM, ddim_steps
 from agent_node.policy.encoder import ObservationEncoder
-from agent_node.policy.planning import PlanningConfig
+from agent_node.policy.planning import PlanningConfig, PlanningError
 from agent_node.policy.unet import ConditionalUnet1D
 from belief_service.scenario import Scenario
 from trainer import dppo_core as core
@@ -95,13 +95,14 @@ def test_ddim_on_a_toy_problem_against_the_ddpm_chain(steps, eta):
         assert float(out.std()) < float(more.std())
 
 
-def few_step_checkpoint(path, steps=3, eta=0.0, candidates=4):
+def few_step_checkpoint(path, steps=3, eta=0.0, candidates=4, warm=0, warm_level=10):
     torch.manual_seed(0)
     cfg = PolicyConfig.tiny()
     save_checkpoint(path, encoder=ObservationEncoder(cfg),
                     denoiser=ConditionalUnet1D.from_config(cfg), config=cfg,
                     planning=PlanningConfig(candidates=candidates, virtual="mean",
-                                            sampler="ddim", steps=steps, eta=eta))
+                                            sampler="ddim", steps=steps, eta=eta,
+                                            warm_candidates=warm, warm_level=warm_level))
     return path
 
 
@@ -125,11 +126,14 @@ def test_a_few_step_checkpoint_round_trips_and_plans_with_its_steps(tmp_path):
     assert rec6["final_trace"] != rec["final_trace"]
 
 
-def test_dppo_fine_tunes_the_ddim_chain(tmp_path):
+@pytest.mark.parametrize("warm", [0, 2])
+def test_dppo_fine_tunes_the_ddim_chain(tmp_path, warm):
     """The rollout records the DDIM chain's fine-tuned steps (those with k < ft_steps), and
     the trainer's log-probabilities of it equal the worker's; the first minibatch has
-    ratio exactly 1."""
-    policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=4))
+    ratio exactly 1. With warm candidates entering at k = 3 (before the fine-tuned steps)
+    the same holds: their fine-tuned transitions are the policy's like any other's."""
+    policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=4, warm=warm,
+                                                 warm_level=3))
     policy.ft_denoiser = copy.deepcopy(policy.denoiser)
     cfg = core.DPPOConfig(minibatch=4, epochs=2, critic_warmup=0)
     chain = core.FineTunedChain.of(policy.ddpm, "ddim", 4, cfg.ddim_eta)
@@ -150,6 +154,13 @@ def test_dppo_fine_tunes_the_ddim_chain(tmp_path):
     assert st["logprob_gap"] < 1e-4 and st["actor_updated"]
 
 
+def test_dppo_refuses_warm_candidates_entering_inside_the_fine_tuned_steps(tmp_path):
+    policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=4, warm=2,
+                                                 warm_level=2))
+    with pytest.raises(PlanningError, match="warm_level >= ft_steps"):
+        RolloutPlanner(policy, core.DPPOConfig())
+
+
 def test_rollout_chain_of_ddpm_checkpoints_is_unchanged(tmp_path):
     """A DDPM checkpoint's fine-tuned chain is still its last ft_steps consecutive steps."""
     torch.manual_seed(0)
@@ -165,3 +176,69 @@ def test_rollout_chain_of_ddpm_checkpoints_is_unchanged(tmp_path):
     run_episode(SC, 5000, [planner, RolloutPlanner(policy, core.DPPOConfig())],
                 on_decision=lambda i, o, p: seen.append(p))
     assert all(p.info["dppo"]["chain"].shape == (4, 8, 2) for p in seen)
+
+
+def test_warm_candidates_keep_their_guess_at_low_noise_and_forget_it_at_pure_noise():
+    """SDEdit: a guess noised to a low level comes back near itself, one noised to the
+    chain's first (pure-noise) level is drawn from the data distribution like the rest.
+    Data N(0.3, 1): at k = 5 the exact posterior mean of a guess 0.9 is ~0.81, at k = 19
+    ~0.30 (alpha_bar 0.85 and 0.006); standard errors ~0.016 at n = 4000."""
+    ddpm = DDPM(20, clip_sample=10.0)
+    model = GaussianDenoiser(ddpm, m=0.3, s=1.0)
+    cond, g = torch.zeros(1, 1), torch.Generator().manual_seed(0)
+    guess = torch.full((4000, 1, 2), 0.9)
+    for level, near_guess in ((5, True), (19, False)):
+        x0 = ddpm.sample(model, cond, 8000, shape=(1, 2), generator=g, sampler="ddim",
+                         steps=5, warm=(guess, level)).x0[0]
+        fresh, warm = x0[:4000].mean().item(), x0[4000:].mean().item()
+        assert abs(fresh - 0.3) < 0.06
+        assert (warm > 0.7) if near_guess else abs(warm - 0.3) < 0.06, (level, warm)
+    with pytest.raises(ValueError, match="not a step of the chain"):
+        ddpm.sample(model, cond, 4, shape=(1, 2), sampler="ddim", steps=5,
+                    warm=(guess[:2], 7))
+    with pytest.raises(ValueError, match="sampler 'ddim'"):
+        ddpm.sample(model, cond, 4, shape=(1, 2), warm=(guess[:2], 5))
+
+
+def test_warm_start_refines_the_previous_plan_and_is_dropped_on_reset_and_swap(tmp_path):
+    torch.manual_seed(0)
+    cfg = PolicyConfig.tiny()
+    ks = ddim_steps(cfg.denoise_steps, 3)
+    save_checkpoint(tmp_path / "ck", encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg,
+                    planning=PlanningConfig(candidates=4, virtual="mean", sampler="ddim",
+                                            steps=3, warm_candidates=2, warm_level=ks[1]))
+    policy = load_checkpoint(tmp_path / "ck")
+    assert policy.planning.warm_candidates == 2  # round-trips through config.json
+
+    def run(planners):
+        warm: dict[int, list[int]] = {}
+        rec = run_episode(SC, 7, planners, "d",
+                          on_decision=lambda i, o, p: warm.setdefault(i, []).append(
+                              p.info["warm"])).record
+        return rec, warm
+
+    planners = [DiffusionPlanner(policy) for _ in range(2)]
+    rec, warm = run(planners)
+    for per_agent in warm.values():  # fresh at an agent's first decision, warm once moving
+        assert per_agent[0] == 0 and per_agent[1] == 2
+    rec_again, warm_again = run(planners)  # reset drops the last episode's plan
+    assert warm_again == warm and rec_again["final_trace"] == rec["final_trace"]
+    cold, cold_warm = run([DiffusionPlanner(policy, options={"warm_candidates": "0"})
+                           for _ in range(2)])
+    assert {w for v in cold_warm.values() for w in v} == {0}
+    assert cold["final_trace"] != rec["final_trace"]  # the warm candidates changed choices
+    planners[0].swap(policy)
+    assert planners[0].carry is None
+
+
+@pytest.mark.parametrize(("options", "why"), [
+    ({"warm_candidates": "5"}, "exceeds candidates=4"),
+    ({"warm_candidates": "2", "sampler": "ddpm", "steps": "6"}, "needs sampler 'ddim'"),
+    ({"warm_candidates": "2", "warm_level": "4"}, "is not a step of this chain"),
+    ({"warm_candidates": "-1"}, "must be an integer >= 0"),
+])
+def test_invalid_warm_settings_are_refused_with_the_reason(tmp_path, options, why):
+    policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=3))
+    with pytest.raises(PlanningError, match=why):
+        DiffusionPlanner(policy, options=options)

@@ -42,7 +42,8 @@ def test_planning_round_trips_through_config_json(tmp_path):
     tiny(tmp_path / "ck", want)
     meta = json.loads((tmp_path / "ck" / "config.json").read_text())
     assert meta["planning"] == {"candidates": 16, "virtual": "mean", "execute_waypoints": 3,
-                                "sampler": "ddpm", "steps": None, "eta": 0.0}
+                                "sampler": "ddpm", "steps": None, "eta": 0.0,
+                                "warm_candidates": 0, "warm_level": 10}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")

@@ -23,6 +23,7 @@ from agent_node.planners.base import Observation, Plan
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import LoadedPolicy
 from agent_node.policy.encoder import EncoderInput
+from agent_node.policy.planning import PlanningError
 from belief_service.scenario import Scenario
 from trainer.dppo_core import Batch, DPPOConfig, element_log_prob
 
@@ -37,6 +38,12 @@ class RolloutPlanner(DiffusionPlanner):
 
     def __init__(self, policy: LoadedPolicy, cfg: DPPOConfig, **kw):
         super().__init__(policy, name="diffusion-dppo", **kw)
+        plan, ft_steps = self.planning, policy.ddpm.ft_steps
+        if plan.warm_candidates and plan.warm_level < ft_steps:
+            # the entry of a warm candidate would be a jump inside the chain DPPO optimises
+            raise PlanningError(f"DPPO needs warm_level >= ft_steps ({ft_steps}) so that warm "
+                                f"candidates enter before the fine-tuned steps; got "
+                                f"warm_level={plan.warm_level}")
         self.cfg = cfg
         self.builder: ObservationBuilder | None = None  # the episode's, with its tensors
         self.pos_enc_t = self.neighbors_t = None
@@ -64,10 +71,12 @@ class RolloutPlanner(DiffusionPlanner):
         t1 = time.perf_counter()
         plan = self.planning
         eta = self.cfg.ddim_eta  # a DDIM chain explores with DPPO's eta, not the bench's
+        warm = self._warm_guesses(obs.position)
+        self.warmed = 0 if warm is None else len(warm[0])
         out = p.ddpm.sample(p.denoiser, cond, self.candidates, generator=self.generator,
                             ft_model=p.ft_denoiser, ft_cond=ft_cond, return_chain=True,
                             min_std=self.cfg.min_std(scale), sampler=plan.sampler,
-                            steps=plan.steps, eta=eta)
+                            steps=plan.steps, eta=eta, warm=warm)
         self.evaluations = {"encoder": 1 + (p.ft_encoder is not None), "denoiser": len(out.ks)}
         n = p.ddpm.ft_count(plan.sampler, plan.steps)
         chains = out.chain[0, :, -(n + 1):]  # (C, K'+1, T, A)

@@ -88,11 +88,13 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
             ("virtual", virtual)) if v is not None})
         self.device = next(policy.denoiser.parameters()).device
         self.evaluations: dict[str, int] = {}  # network calls of the last decision, by net
+        self.warmed = 0  # candidates of the last decision started from the previous plan
         self._take(policy)
         # The episode's (reset) and its roadmap's tensors (_static, built at first use).
         self.scenario, self.roadmap, self.pos_enc, self.allowed = Scenario(), None, None, None
         self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
         self.generator = torch.Generator(device=self.device)
+        self.carry: tuple[np.ndarray, np.ndarray] | None = None  # (where, deltas) to warm from
 
     def _take(self, policy: LoadedPolicy) -> None:
         planning = policy.planning.with_options(self.overrides)
@@ -127,6 +129,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         settings come with the checkpoint (the spec's overrides still apply)."""
         self._take(policy)
         self.previous = {}
+        self.carry = None  # the old policy's plan is not this one's to refine
         self.roadmap = None  # the attention mask depends on the new config: rebuild
 
     def _fast(self, unet):
@@ -170,6 +173,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(1_000_003 * seed + agent_id)
+        self.carry = None
 
     def _static(self, obs: Observation) -> None:
         """Per-episode tensors: the roadmap's encoding and attention mask, built once."""
@@ -204,19 +208,43 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
                    if p.ft_encoder is not None else None)
         t2 = time.perf_counter()
         plan = self.planning
+        warm = self._warm_guesses(obs.position)
         with torch.backends.mkldnn.flags(enabled=self._onednn()):
             out = p.ddpm.sample(self._fast(p.denoiser), cond, self.candidates,
                                 shape=(p.denoiser.horizon, p.denoiser.action_dim),
                                 generator=self.generator, ft_cond=ft_cond,
                                 ft_model=None if p.ft_denoiser is None else self._fast(
                                     p.ft_denoiser),
-                                sampler=plan.sampler, steps=plan.steps, eta=plan.eta)
+                                sampler=plan.sampler, steps=plan.steps, eta=plan.eta,
+                                warm=warm)
         deltas = (out.x0[0] * p.config.action_scale).double().cpu().numpy()
         t3 = time.perf_counter()
         way = np.clip(obs.position + np.cumsum(deltas, axis=1), 0.0, 1.0)
         # Network evaluations: one batched U-Net call (all candidates) per denoising step.
         self.evaluations = {"encoder": 1 + (p.ft_encoder is not None), "denoiser": len(out.ks)}
+        self.warmed = 0 if warm is None else len(warm[0])
         return way, {"observation": t1 - t0, "encoder": t2 - t1, "denoise": t3 - t2}
+
+    def _warm_guesses(self, position: np.ndarray) -> tuple[torch.Tensor, int] | None:
+        """The previous plan's rest as warm_candidates guesses (normalised deltas), or None:
+        warm starts off, no previous plan, or the agent is not where that plan left it."""
+        W = self.planning.warm_candidates
+        if not W or self.carry is None or not np.allclose(position, self.carry[0], atol=1e-9):
+            return None
+        guess = torch.from_numpy(self.carry[1]).float().to(self.device)
+        return guess.expand(W, *guess.shape), self.planning.warm_level
+
+    def _keep_for_warm(self, position: np.ndarray, path: np.ndarray) -> None:
+        """Remember the chosen path's unexecuted rest, shifted to start where the agent will
+        stand and extended straight by the executed count, to warm-start the next decision."""
+        ta = self.execute_waypoints
+        if not self.planning.warm_candidates or ta >= len(path):
+            self.carry = None
+            return
+        cfg = self.policy.config
+        deltas = np.diff(np.vstack([position[None], path]), axis=0) / cfg.action_scale
+        rest = np.vstack([deltas[ta:], np.repeat(deltas[-1:], ta, axis=0)])
+        self.carry = (path[ta - 1].copy(), np.clip(rest, -cfg.clip_sample, cfg.clip_sample))
 
     def plan(self, obs: Observation) -> Plan:
         sc = self.scenario
@@ -231,9 +259,10 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         pts = np.vstack([obs.position[None], path])
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         execute = float(seg[: self.execute_waypoints].sum())
+        self._keep_for_warm(obs.position, path)
         timings["score"] = time.perf_counter() - t0
         return Plan(path=path, execute=execute, chosen=best,
                     intent=fit_intent(way.reshape(-1, 2), path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
                           "timings": timings, "version": self.policy.version,
-                          "evaluations": self.evaluations})
+                          "evaluations": self.evaluations, "warm": self.warmed})

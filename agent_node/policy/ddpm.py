@@ -279,6 +279,7 @@ class DDPM:
         sampler: str = "ddpm",
         steps: int | None = None,
         eta: float = 0.0,
+        warm: tuple[Tensor, int] | None = None,
     ) -> SampleResult:
         """Draw n_samples action sequences for each of the B conditions cond (B, C).
 
@@ -293,10 +294,16 @@ class DDPM:
         sampler, steps, eta: "ddpm" (all K steps; steps and eta unused) or "ddim" over
             `steps` steps (None: all K) with noise scale eta (0: deterministic but for
             the initial noise and the min_std floor).
+        warm: (guesses (W, T, A), k) for "ddim": the last W samples of each condition are
+            replaced, at the chain's step k, by the guesses noised to level k (SDEdit), so
+            they are refined from there instead of drawn from pure noise.
         """
         if sampler != "ddpm":
             return self._sample_ddim(model, cond, n_samples, shape, generator, return_chain,
-                                     min_std, deterministic, ft_model, ft_cond, steps, eta)
+                                     min_std, deterministic, ft_model, ft_cond, steps, eta,
+                                     warm)
+        if warm is not None:
+            raise ValueError("warm starts need sampler 'ddim'")
         if shape is None:
             shape = (model.horizon, model.action_dim)  # type: ignore[attr-defined]
         B, dev = cond.shape[0], cond.device
@@ -326,7 +333,7 @@ class DDPM:
         return _result(x, chain, means, stds, B, n_samples, return_chain, ks)
 
     def _sample_ddim(self, model, cond, n_samples, shape, generator, return_chain, min_std,
-                     deterministic, ft_model, ft_cond, steps, eta) -> SampleResult:
+                     deterministic, ft_model, ft_cond, steps, eta, warm=None) -> SampleResult:
         """`sample` with sampler="ddim": the same conventions over the DDIM chain."""
         if shape is None:
             shape = (model.horizon, model.action_dim)
@@ -336,8 +343,12 @@ class DDPM:
             ft_cond = cond if ft_cond is None else ft_cond.repeat_interleave(n_samples, dim=0)
         ks, k_prevs = self.chain_steps("ddim", steps)
         x = torch.randn((B * n_samples, *shape), device=dev, generator=generator)
+        if warm is not None and warm[1] not in ks:
+            raise ValueError(f"warm start at step {warm[1]}, not a step of the chain {ks}")
         chain, means, stds = [x], [], []
         for k, k_prev in zip(ks, k_prevs, strict=True):
+            if warm is not None and k == warm[1]:
+                x = self._enter_warm(x, warm[0], k, B, n_samples, generator)
             use_ft = ft_model is not None and k < self.ft_steps
             mean, std = self.ddim_mean_std(ft_model if use_ft else model, x, k, k_prev,
                                            ft_cond if use_ft else cond, eta, min_std)
@@ -354,6 +365,20 @@ class DDPM:
 
         return _result(x, chain, means, stds, B, n_samples, return_chain,
                        torch.tensor(ks, device=dev), torch.tensor(k_prevs, device=dev))
+
+    def _enter_warm(self, x: Tensor, guesses: Tensor, k: int, B: int, n_samples: int,
+                    generator: torch.Generator | None) -> Tensor:
+        """x (B * n, T, A) with each condition's last W samples replaced by the W guesses
+        noised to level k."""
+        W = guesses.shape[0]
+        if not 0 < W <= n_samples:
+            raise ValueError(f"{W} warm guesses for {n_samples} samples per condition")
+        noise = torch.randn((B, *guesses.shape), device=x.device, generator=generator)
+        noisy = self.add_noise(guesses.to(x).expand(B, *guesses.shape).reshape(-1, *x.shape[1:]),
+                               noise.view(-1, *x.shape[1:]), k)
+        x = x.view(B, n_samples, *x.shape[1:]).clone()
+        x[:, n_samples - W:] = noisy.view(B, W, *x.shape[2:])
+        return x.view(B * n_samples, *x.shape[2:])
 
 
 def _result(x: Tensor, chain: list[Tensor], means: list[Tensor], stds: list[Tensor], B: int,

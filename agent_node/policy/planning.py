@@ -5,7 +5,12 @@ trace with virtual measurements of value `virtual` ("zero": the paper's code, "m
 posterior mean), executes the best one's first `execute_waypoints` waypoints, and samples
 with `sampler` over `steps` denoising steps (only "ddpm" over all of the checkpoint's
 `denoise_steps`; "ddim" over `steps` of them, null meaning all, with noise scale `eta`, 0
-for the deterministic DDIM chain).
+for the deterministic DDIM chain). With `warm_candidates` W > 0 (DDIM only), W of the
+candidates start from the previous decision's plan instead of pure noise: its remaining
+waypoints, shifted by the executed ones and extended straight, noised to the chain's step
+`warm_level` and denoised from there (SDEdit-style), so a good plan is refined rather than
+found again; at an episode's first decision, or when the agent is not where the previous plan
+left it, all candidates start from noise.
 
 A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0),
 so `diffusion` and `diffusion-ft` keep their traces. A bench may override any field with a
@@ -34,6 +39,8 @@ class PlanningConfig:
     sampler: str = "ddpm"
     steps: int | None = None  # denoising steps; None: all of the checkpoint's
     eta: float = 0.0  # DDIM's noise scale (0 deterministic, 1 the DDPM posterior's); ddim only
+    warm_candidates: int = 0  # candidates started from the previous plan; ddim only
+    warm_level: int = 10  # the chain step (noise level k) at which they enter
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -53,6 +60,10 @@ class PlanningConfig:
         if self.sampler not in SAMPLERS:
             raise PlanningError(f"planning sampler must be one of {', '.join(SAMPLERS)}, "
                                 f"got {self.sampler!r}")
+        for name in ("warm_candidates", "warm_level"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise PlanningError(f"planning {name} must be an integer >= 0, got {v!r}")
 
     def check_policy(self, horizon: int, denoise_steps: int) -> None:
         """The settings that depend on the model: raise PlanningError if they do not fit."""
@@ -65,6 +76,19 @@ class PlanningConfig:
         if self.sampler == "ddim" and self.steps is not None and self.steps > denoise_steps:
             raise PlanningError(f"planning steps={self.steps} exceeds the checkpoint's "
                                 f"{denoise_steps} denoising steps")
+        if self.warm_candidates > self.candidates:
+            raise PlanningError(f"planning warm_candidates={self.warm_candidates} exceeds "
+                                f"candidates={self.candidates}")
+        if self.warm_candidates and self.sampler != "ddim":
+            raise PlanningError("planning warm_candidates needs sampler 'ddim' (a warm "
+                                "candidate enters the chain part-way)")
+        if self.warm_candidates:
+            from .ddpm import ddim_steps  # the chain's noise levels (ddpm imports no planning)
+
+            ks = ddim_steps(denoise_steps, self.steps or denoise_steps)
+            if self.warm_level not in ks:
+                raise PlanningError(f"planning warm_level={self.warm_level} is not a step of "
+                                    f"this chain (steps {ks})")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -100,7 +124,7 @@ class PlanningConfig:
 
 DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
-               "steps": int, "eta": float}
+               "steps": int, "eta": float, "warm_candidates": int, "warm_level": int}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
