@@ -126,14 +126,15 @@ def test_a_few_step_checkpoint_round_trips_and_plans_with_its_steps(tmp_path):
     assert rec6["final_trace"] != rec["final_trace"]
 
 
-@pytest.mark.parametrize("warm", [0, 2])
-def test_dppo_fine_tunes_the_ddim_chain(tmp_path, warm):
+@pytest.mark.parametrize(("warm", "level"), [(0, 3), (2, 3), (2, 2)])
+def test_dppo_fine_tunes_the_ddim_chain(tmp_path, warm, level):
     """The rollout records the DDIM chain's fine-tuned steps (those with k < ft_steps), and
     the trainer's log-probabilities of it equal the worker's; the first minibatch has
-    ratio exactly 1. With warm candidates entering at k = 3 (before the fine-tuned steps)
-    the same holds: their fine-tuned transitions are the policy's like any other's."""
+    ratio exactly 1. With warm candidates entering at k = 3 (a frozen step) or k = 2 (the
+    first fine-tuned one) the same holds: the chain records the warm entry as the input of
+    that step, so their fine-tuned transitions are the policy's like any other's."""
     policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=4, warm=warm,
-                                                 warm_level=3))
+                                                 warm_level=level))
     policy.ft_denoiser = copy.deepcopy(policy.denoiser)
     cfg = core.DPPOConfig(minibatch=4, epochs=2, critic_warmup=0)
     chain = core.FineTunedChain.of(policy.ddpm, "ddim", 4, cfg.ddim_eta)
@@ -156,8 +157,8 @@ def test_dppo_fine_tunes_the_ddim_chain(tmp_path, warm):
 
 def test_dppo_refuses_warm_candidates_entering_inside_the_fine_tuned_steps(tmp_path):
     policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=4, warm=2,
-                                                 warm_level=2))
-    with pytest.raises(PlanningError, match="warm_level >= ft_steps"):
+                                                 warm_level=0))  # after fine-tuned step 2
+    with pytest.raises(PlanningError, match="warm_level >= 2, the first fine-tuned step"):
         RolloutPlanner(policy, core.DPPOConfig())
 
 

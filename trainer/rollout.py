@@ -38,12 +38,15 @@ class RolloutPlanner(DiffusionPlanner):
 
     def __init__(self, policy: LoadedPolicy, cfg: DPPOConfig, **kw):
         super().__init__(policy, name="diffusion-dppo", **kw)
-        plan, ft_steps = self.planning, policy.ddpm.ft_steps
-        if plan.warm_candidates and plan.warm_level < ft_steps:
-            # the entry of a warm candidate would be a jump inside the chain DPPO optimises
-            raise PlanningError(f"DPPO needs warm_level >= ft_steps ({ft_steps}) so that warm "
-                                f"candidates enter before the fine-tuned steps; got "
-                                f"warm_level={plan.warm_level}")
+        plan = self.planning
+        if plan.warm_candidates:
+            ks, _ = policy.ddpm.chain_steps(plan.sampler, plan.steps)
+            first_ft = max(k for k in ks if k < policy.ddpm.ft_steps)
+            if plan.warm_level < first_ft:
+                # a warm candidate entering later would jump inside the chain DPPO optimises
+                raise PlanningError(f"DPPO needs warm_level >= {first_ft}, the first "
+                                    f"fine-tuned step of this chain, so that warm candidates "
+                                    f"enter before it; got warm_level={plan.warm_level}")
         self.cfg = cfg
         self.builder: ObservationBuilder | None = None  # the episode's, with its tensors
         self.pos_enc_t = self.neighbors_t = None

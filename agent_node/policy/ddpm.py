@@ -349,6 +349,7 @@ class DDPM:
         for k, k_prev in zip(ks, k_prevs, strict=True):
             if warm is not None and k == warm[1]:
                 x = self._enter_warm(x, warm[0], k, B, n_samples, generator)
+                chain[-1] = x  # the chain records what step k actually denoised
             use_ft = ft_model is not None and k < self.ft_steps
             mean, std = self.ddim_mean_std(ft_model if use_ft else model, x, k, k_prev,
                                            ft_cond if use_ft else cond, eta, min_std)
