@@ -10,15 +10,14 @@ import typer
 
 from launcher.options import (
     bad,
-    check_connect,
     make_scenario,
     planner_list,
     planning_option,
-    port_option,
     seeds_option,
     warn_seed_range,
     with_scenario_options,
 )
+from launcher.train_common import common_options, plotted_only, run_trainer
 
 train_app = typer.Typer(help="Train the diffusion policy: behaviour cloning, then DPPO.",
                         no_args_is_help=True)
@@ -137,23 +136,13 @@ def train_dppo_cmd(
 ):
     """DPPO fine-tuning of the last denoising steps: a trainer and rollout workers on zenoh."""
     from trainer.dppo import SCALES, TrainError, make_config, train_dppo
-    from trainer.dppo_log import plot_curves
 
-    if plot_only:
-        if not (out / "train_log.csv").exists():
-            raise bad("--out", f"{out} has no train_log.csv")
-        typer.echo(f"wrote {plot_curves(out)}")
+    if plotted_only(out, plot_only):
         return
-    if scale not in SCALES:
-        raise bad("--scale", f"unknown scale {scale!r} (choose from {', '.join(SCALES)})")
+    seed_list, port_n = common_options(scale, SCALES, eval_seeds, connect, port)
     if init is None:
         raise bad("--init", "give the behaviour-cloned checkpoint to fine-tune")
     planner_list(f"diffusion:{init}", "--init")  # a loadable checkpoint, or say why not
-    seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
-    warn_seed_range(seed_list, range(100, 200), "validation")
-    if connect is not None:
-        check_connect(connect)
-    port_n = port_option(port)
     try:
         cfg = make_config(init, out, make_scenario(scenario_overrides, agents), scale,
                           iterations=iterations, episodes_per_iter=episodes_per_iter,
@@ -167,23 +156,7 @@ def train_dppo_cmd(
                           max_minutes=max_minutes, resume=resume, threads=threads)
     except TrainError as e:
         raise bad(e.param, str(e)) from None
-    from belief_service.bus import BusError
-
-    try:
-        summary = train_dppo(cfg, typer.echo)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: workers are stopped, the state is kept
-        typer.echo(f"dppo: stopped; `--resume` continues the run in {out}", err=True)
-        raise typer.Exit(130) from None
-    except TrainError as e:
-        raise bad(e.param, str(e)) from None
-    except BusError as e:
-        raise bad("--connect" if connect else "--port", str(e)) from None
-    best = summary["best_eval_trace"]
-    where = (f"best validation trace {best:.2f} -> {out}/best" if best != float("inf")
-             else f"not evaluated -> {out}/last")
-    typer.echo(f"dppo: {summary['iterations']} iterations in {summary['wall_time_s']:.0f} s; "
-               f"{where}; curves {summary['curves']}")
-
+    run_trainer("dppo", lambda: train_dppo(cfg, typer.echo), out, connect)
 
 from launcher.train_ppo import train_ppo_cmd  # noqa: E402  (IntentMAIPP's PPO, issue 14)
 

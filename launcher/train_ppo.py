@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from launcher.options import bad, make_scenario, planner_list, seeds_option
+from launcher.options import bad, make_scenario, planner_list
+from launcher.train_common import common_options, plotted_only, run_trainer
 
 
 def train_ppo_cmd(
@@ -54,29 +55,15 @@ def train_ppo_cmd(
     scenario_overrides: dict = None,
 ):
     """PPO training of the IntentMAIPP pointer policy: a trainer and rollout workers on zenoh."""
-    from belief_service.bus import BusError
-    from trainer.dppo_config import TrainError
-    from trainer.dppo_log import plot_curves
     from trainer.ppo import SCALES, PPOTrainConfig, train_ppo
     from trainer.ppo_core import PPOConfig
 
-    if plot_only:
-        if not (out / "train_log.csv").exists():
-            raise bad("--out", f"{out} has no train_log.csv")
-        typer.echo(f"wrote {plot_curves(out)}")
+    if plotted_only(out, plot_only):
         return
-    if scale not in SCALES:
-        raise bad("--scale", f"unknown scale {scale!r} (choose from {', '.join(SCALES)})")
+    seed_list, port_n = common_options(scale, SCALES, eval_seeds, connect, port)
     preset = SCALES[scale]
     if init is not None:
         planner_list(f"intentmaipp:{init}", "--init")  # loadable, or say why not
-    seed_list = [] if eval_seeds.strip() == "none" else seeds_option(eval_seeds, "--eval-seeds")
-    if connect is not None and not connect.startswith(("tcp/", "udp/", "quic/", "tls/")):
-        raise bad("--connect", f"{connect!r} is not an endpoint like tcp/HOST:PORT")
-    try:
-        port_n = 0 if port.strip().lower() == "auto" else int(port)
-    except ValueError:
-        raise bad("--port", f"{port!r} is not a port number or 'auto'") from None
     try:
         ppo = PPOConfig(lr=preset["lr"] if lr is None else lr, clip=clip,
                         epochs=epochs or preset["epochs"],
@@ -96,17 +83,4 @@ def train_ppo_cmd(
                          workers=workers, run=run_name, port=port_n, connect=connect,
                          eval_every=eval_every, eval_seeds=seed_list, max_minutes=max_minutes,
                          resume=resume, threads=threads)
-    try:
-        summary = train_ppo(cfg, typer.echo)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: workers are stopped, the state is kept
-        typer.echo(f"ppo: stopped; `--resume` continues the run in {out}", err=True)
-        raise typer.Exit(130) from None
-    except TrainError as e:
-        raise bad(e.param, str(e)) from None
-    except BusError as e:
-        raise bad("--connect" if connect else "--port", str(e)) from None
-    best = summary["best_eval_trace"]
-    where = (f"best validation trace {best:.2f} -> {out}/best" if best != float("inf")
-             else f"not evaluated -> {out}/last")
-    typer.echo(f"ppo: {summary['iterations']} iterations, {summary['episodes']} episodes in "
-               f"{summary['wall_time_s']:.0f} s; {where}; curves {summary['curves']}")
+    run_trainer("ppo", lambda: train_ppo(cfg, typer.echo), out, connect)

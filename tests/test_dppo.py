@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from procs import children_of
+from procs import acknowledged_ids, children_of, kill_mid_iteration
 
 import intent_proto as ip
 from agent_node.episode import run_episode
@@ -435,34 +435,14 @@ def test_sigkill_mid_iteration_then_resume_loses_nothing(tmp_path):
     args = ("--workers", "1", "--iterations", "2", "--episodes-per-iter", "5",
             "--eval-seeds", "none", "--budget", "1.0")
     proc = aid_dppo(out, init, *args, popen=True)
-    it0 = out / "rollouts" / "it00000"
-    deadline = time.monotonic() + 120
-    try:
-        while not (it0.exists() and len(list(it0.glob("*.msg"))) >= 2):
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    kept = {f.name for f in it0.glob("*.msg")}
+    kept = kill_mid_iteration(proc, out / "rollouts" / "it00000")
     assert 2 <= len(kept) < 5, "the kill was meant to land mid-iteration"
-    for _ in range(100):  # the orphaned worker notices its parent is gone
-        if not spawned_by(proc.pid):
-            break
-        time.sleep(0.1)
-    for pid in spawned_by(proc.pid):
-        os.kill(pid, signal.SIGKILL)
-        pytest.fail(f"worker {pid} outlived its trainer")
 
     r = aid_dppo(out, init, *args, "--resume")
     assert r.returncode == 0, r.stderr + r.stdout
     hist = history(out)
     assert [h["iteration"] for h in hist] == [0, 1, 2]
-    ids_before = {"-".join(n[:-4].split("-")[1:-1]) + ":" + n[:-4].split("-")[-1] for n in kept}
-    assert ids_before <= set(hist[1]["rollouts"])  # acknowledged before the crash, kept
+    assert acknowledged_ids(kept) <= set(hist[1]["rollouts"])  # acknowledged, so kept
     assert hist[1]["seeds"] == list(range(5000, 5005)) and hist[1]["episodes"] == 5
     assert hist[2]["seeds"] == list(range(5005, 5010))
     assert [int(x["iteration"]) for x in log_rows(out)] == [0, 1, 2]  # no row twice

@@ -7,17 +7,14 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from procs import children_of
+from procs import acknowledged_ids, kill_mid_iteration
 
 from agent_node.episode import run_episode
 from agent_node.observation import laplacian_encoding
@@ -268,34 +265,14 @@ def test_killed_and_resumed_training_loses_no_acknowledged_rollout(tmp_path):
     args = ("--workers", "1", "--iterations", "2", "--episodes-per-iter", "3",
             "--eval-seeds", "none", "--budget", "0.4")
     proc = aid_ppo(out, init, *args, popen=True)
-    it0 = out / "rollouts" / "it00000"
-    deadline = time.monotonic() + 120
-    try:
-        while not (it0.exists() and len(list(it0.glob("*.msg"))) >= 2):
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    kept = {f.name for f in it0.glob("*.msg")}
+    kept = kill_mid_iteration(proc, out / "rollouts" / "it00000")
     assert len(kept) == 2, "the kill was meant to land mid-iteration"
-    for _ in range(100):  # the orphaned worker notices its parent is gone
-        if not children_of(proc.pid):
-            break
-        time.sleep(0.1)
-    for pid in children_of(proc.pid):
-        os.kill(pid, signal.SIGKILL)
-        pytest.fail(f"worker {pid} outlived its trainer")
 
     r = aid_ppo(out, init, *args, "--resume")
     assert r.returncode == 0, r.stderr + r.stdout
     hist = history(out)
     assert [h["iteration"] for h in hist] == [0, 1, 2]
-    ids_before = {"-".join(n[:-4].split("-")[1:-1]) + ":" + n[:-4].split("-")[-1] for n in kept}
-    assert ids_before <= set(hist[1]["rollouts"])  # acknowledged before the crash, kept
+    assert acknowledged_ids(kept) <= set(hist[1]["rollouts"])  # acknowledged, so kept
     assert hist[1]["seeds"] == list(range(5000, 5003)) and hist[1]["episodes"] == 3
     assert hist[2]["seeds"] == list(range(5003, 5006))
     rows = list(csv.DictReader(open(out / "train_log.csv")))

@@ -154,7 +154,10 @@ def save_checkpoint(
     return sha[:VERSION_CHARS]
 
 
-def _read_meta(directory: Path) -> dict[str, Any]:
+def read_config(directory: Path, required: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A checkpoint directory's config.json, checked before anything is built from it: the
+    files exist and are within their caps, the JSON is an object of this schema version and
+    has the `required` keys. Shared by every kind of checkpoint (the pointer's too)."""
     if not directory.is_dir():
         raise CheckpointError(f"checkpoint directory {directory} does not exist")
     for name, cap in ((CONFIG_FILE, MAX_CONFIG_BYTES), (WEIGHTS_FILE, MAX_WEIGHTS_BYTES)):
@@ -174,10 +177,14 @@ def _read_meta(directory: Path) -> dict[str, Any]:
         raise CheckpointError(
             f"unknown checkpoint schema_version {version!r} (this code reads {SCHEMA_VERSION})"
         )
-    for key in ("policy", "weights_sha256", "has_ft_denoiser"):
+    for key in required:
         if key not in meta:
             raise CheckpointError(f"{directory / CONFIG_FILE} lacks {key!r}")
     return meta
+
+
+def _read_meta(directory: Path) -> dict[str, Any]:
+    return read_config(directory, ("policy", "weights_sha256", "has_ft_denoiser"))
 
 
 def _check_tensors(found: dict[str, torch.Size], expected: dict[str, torch.Size]) -> None:

@@ -29,9 +29,7 @@ from belief_service import atomic
 
 from .checkpoint import (
     CONFIG_FILE,
-    MAX_CONFIG_BYTES,
     MAX_PARAMETERS,
-    MAX_WEIGHTS_BYTES,
     SCHEMA_VERSION,
     VERSION_CHARS,
     WEIGHTS_FILE,
@@ -39,6 +37,7 @@ from .checkpoint import (
     _check_tensors,
     _header_shapes,
     _sha256,
+    read_config,
 )
 from .planning import PlanningConfig, PlanningError
 from .pointer import PointerConfig, PointerNet
@@ -85,23 +84,7 @@ def save_pointer(directory: str | os.PathLike, net: PointerNet, *,
 
 
 def _read_meta(directory: Path) -> dict[str, Any]:
-    if not directory.is_dir():
-        raise CheckpointError(f"checkpoint directory {directory} does not exist")
-    for name, cap in ((CONFIG_FILE, MAX_CONFIG_BYTES), (WEIGHTS_FILE, MAX_WEIGHTS_BYTES)):
-        f = directory / name
-        if not f.is_file():
-            raise CheckpointError(f"checkpoint {directory} has no {name}")
-        if f.stat().st_size > cap:
-            raise CheckpointError(f"{f} is {f.stat().st_size} bytes, over the cap of {cap}")
-    try:
-        meta = json.loads((directory / CONFIG_FILE).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{directory / CONFIG_FILE} is not valid JSON: {e}") from e
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"{directory / CONFIG_FILE} must hold a JSON object")
-    if meta.get("schema_version") != SCHEMA_VERSION:
-        raise CheckpointError(f"unknown checkpoint schema_version {meta.get('schema_version')!r}"
-                              f" (this code reads {SCHEMA_VERSION})")
+    meta = read_config(directory)
     if meta.get("kind") != KIND:
         raise CheckpointError(f"{directory} is not an intentmaipp checkpoint (kind "
                               f"{meta.get('kind')!r}; a diffusion checkpoint has none)")
