@@ -8,7 +8,9 @@ recorded with `aid bench` before the architecture refactor of issue 17 (the refa
 reproduced all of them exactly); compared exactly (final trace, trace curve, executed
 paths). `aid` was recorded again when issue 13 gave its checkpoint new planning settings
 (DDIM 5 steps x 32 candidates; the bench of docs/BENCHMARKS.md section 10, seeds 0-19; an
-independent run of the refactored tree gave the same seeds 0-9); `intentmaipp` from the
+independent run of the refactored tree gave the same seeds 0-9), and again when session 5
+warm-started 16 of its candidates (section 12, seeds 0-19 of the 0-99 bench, in which every
+other planner reproduced this file exactly); `intentmaipp` from the
 bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29). Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
