@@ -25,7 +25,7 @@ from agent_node.policy.checkpoint import LoadedPolicy
 from agent_node.policy.encoder import EncoderInput
 from agent_node.policy.planning import PlanningError
 from belief_service.scenario import Scenario
-from trainer.dppo_core import Batch, DPPOConfig, element_log_prob
+from trainer.dppo_core import Batch, DPPOConfig, FineTunedChain, element_log_prob
 
 REWARD_SCALE = 5.0
 PAYLOAD_KEYS = ("node_feats", "agent_feats", "agent", "chains", "logprobs", "rewards", "dones",
@@ -40,8 +40,7 @@ class RolloutPlanner(DiffusionPlanner):
         super().__init__(policy, name="diffusion-dppo", **kw)
         plan = self.planning
         if plan.warm_candidates:
-            ks, _ = policy.ddpm.chain_steps(plan.sampler, plan.steps)
-            first_ft = max(k for k in ks if k < policy.ddpm.ft_steps)
+            first_ft = FineTunedChain.of(policy.ddpm, plan.sampler, plan.steps).ks[0]
             if plan.warm_level < first_ft:
                 # a warm candidate entering later would jump inside the chain DPPO optimises
                 raise PlanningError(f"DPPO needs warm_level >= {first_ft}, the first "
