@@ -97,9 +97,18 @@ def collect(
     sc = make_scenario(scenario_overrides, agents)  # names --agents when it is below 1
     with Progress(disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("collect", total=len(seed_list))
+        written = 0
+
+        def advance(n: int) -> None:  # a log line per shard where no bar is drawn
+            nonlocal written
+            written += n
+            prog.advance(task, n)
+            if not sys.stdout.isatty():
+                typer.echo(f"collect: {written} episodes written to {out}", err=True)
+
         try:
             result = run_collect(out, expert, sc, seed_list, workers, max_minutes,
-                                 shard_size, lambda n: prog.advance(task, n))
+                                 shard_size, advance)
         except ValueError as e:
             raise bad("--out", str(e)) from None
     typer.echo(f"collected {result['collected']} episodes, skipped {result['skipped']} "

@@ -74,8 +74,13 @@ def train_bc_cmd(
             TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]
     with Progress(*cols, disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("bc", total=steps, loss=float("nan"))
-        summary = train_bc(data, out, cfg, resume,
-                           lambda s, loss: prog.update(task, completed=s, loss=loss))
+
+        def advance(step: int, loss: float) -> None:  # log lines where no bar is drawn
+            prog.update(task, completed=step, loss=loss)
+            if not sys.stdout.isatty() and (step % 50 == 0 or step == steps):
+                typer.echo(f"bc: step {step}/{steps} loss {loss:.4f}", err=True)
+
+        summary = train_bc(data, out, cfg, resume, advance)
     typer.echo(f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; best "
                f"validation trace {summary['best_eval_trace']:.2f} -> {out}/best")
 

@@ -104,12 +104,14 @@ def test_collect_train_bench_round_trip(tmp_path):
     r = aid("collect", "--seeds", "1000-1001", "--agents", "2", "--budget", "0.6",
             "--workers", "1", "--out", str(data))
     assert r.returncode == 0, r.stderr
+    assert "collect: 2 episodes written" in r.stderr  # progress where no bar is drawn
     r = aid("collect", "--seeds", "1000-1002", "--agents", "2", "--budget", "0.6",
             "--workers", "1", "--out", str(data))
     assert "skipped 2" in r.stdout, r.stdout
     r = aid("train", "bc", "--data", str(data), "--out", str(out), "--preset", "tiny",
             "--steps", "6", "--batch", "8", "--eval-every", "3", "--eval-seeds", "100")
     assert r.returncode == 0, r.stderr
+    assert "bc: step 6/6 loss" in r.stderr
     assert (out / "best" / "model.safetensors").exists()
     log = (out / "train_log.csv").read_text().splitlines()
     assert log[0].startswith("step") and len(log) == 3
