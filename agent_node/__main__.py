@@ -31,6 +31,7 @@ def main(argv=None) -> int:
         parse_spec(args.planner)
     except ValueError as e:
         parser.error(str(e))
+    supervise.keep_freed_memory()  # started by hand, not by `aid run`: tune it here
     stop, session = supervise.start_bus_process(args, f"agent {args.id} %(levelname)s", log)
     if session is None:
         return 1

@@ -16,8 +16,11 @@ SQRT3 = np.sqrt(3.0)
 
 def matern32(a: np.ndarray, b: np.ndarray, length_scale: float, prior_var: float = 1.0):
     """Matern 3/2 covariance between point sets a (n,2) and b (m,2)."""
-    d = a[:, None, :] - b[None, :, :]
-    r = SQRT3 * np.sqrt(np.einsum("ijk,ijk->ij", d, d)) / length_scale
+    # Per coordinate rather than one (n, m, 2) difference: the same operations in the same
+    # order (bit-identical results), with no (n, m, 2) temporary: 2-3x faster at 256 x 900.
+    dx = a[:, 0, None] - b[None, :, 0]
+    dy = a[:, 1, None] - b[None, :, 1]
+    r = SQRT3 * np.sqrt(dx * dx + dy * dy) / length_scale
     return prior_var * (1.0 + r) * np.exp(-r)
 
 

@@ -1,5 +1,6 @@
 """Process supervision, one way for every command that runs other processes (`aid run`,
-`aid train`, the benches): one BLAS/OpenMP/torch thread per process, children spawned in
+`aid train`, the benches): one BLAS/OpenMP/torch thread per process, freed memory kept for
+reuse (keep_freed_memory), children spawned in
 their own process group, stopped politely then by signal, and the bus opened as a router
 or a client. Zenoh is imported only when the bus is opened.
 
@@ -9,6 +10,8 @@ Children are spawned, never forked: a forked child's zenoh session is broken.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
@@ -26,13 +29,43 @@ if TYPE_CHECKING:
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
 KILL_WAIT_S = 2.0  # after each signal, how long the children get to exit
+# glibc hands freed blocks above these sizes back to the kernel. A decision allocates and
+# frees arrays of a few MB (the scoring's 256 x 900 kernels, the U-Net's activations), and
+# on a VM that faults fresh pages in slowly, getting them back costs more than the
+# arithmetic: np.exp of a new 256 x 900 temporary took 7-9 ms against 1 ms with these
+# (2-core Firecracker VM, docs/BENCHMARKS.md section 14). Kept memory is reused, never lost:
+# a process stays at its peak, as it would without page reporting.
+MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": 32 << 20,  # glibc's maximum on 64-bit
+              "MALLOC_TRIM_THRESHOLD_": 256 << 20, "MALLOC_TOP_PAD_": 16 << 20}
+_MALLOPT = {"MALLOC_TRIM_THRESHOLD_": -1, "MALLOC_TOP_PAD_": -2, "MALLOC_MMAP_THRESHOLD_": -3}
+
+
+def keep_freed_memory() -> bool:
+    """Keep freed memory for reuse (MALLOC_ENV) in this process, and, through the
+    environment, in the children it starts. A value already in the environment wins. Returns
+    False where the C library has no mallopt (not glibc): nothing to tune there."""
+    for name, value in MALLOC_ENV.items():
+        os.environ.setdefault(name, str(value))
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    ok = True
+    for name, option in _MALLOPT.items():
+        try:
+            ok &= mallopt(option, int(os.environ[name])) == 1
+        except ValueError:  # a user's value glibc would not read either: leave it to glibc
+            ok = False
+    return ok
 
 
 def pin_env() -> None:
     """Pin BLAS/OpenMP to one thread in this process's environment (inherited by its
-    children); it must run before numpy is first imported to hold here too."""
+    children); it must run before numpy is first imported to hold here too. Freed memory
+    is kept for reuse as well (keep_freed_memory)."""
     for v in THREAD_VARS:
         os.environ[v] = "1"
+    keep_freed_memory()
 
 
 def pin_threads() -> None:
@@ -50,7 +83,8 @@ def pin_threads() -> None:
 
 def child_env() -> dict[str, str]:
     """A child's environment: ours, one thread, unbuffered output (its log is live)."""
-    return {**os.environ, "PYTHONUNBUFFERED": "1", **{v: "1" for v in THREAD_VARS}}
+    return {**{k: str(v) for k, v in MALLOC_ENV.items()}, **os.environ,
+            "PYTHONUNBUFFERED": "1", **{v: "1" for v in THREAD_VARS}}
 
 
 def spawn_module(module: str, args: list[str], log: Path, mode: str = "w") -> subprocess.Popen:

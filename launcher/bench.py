@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
-from belief_service.supervise import THREAD_VARS, pin_env, pin_threads
+from belief_service.supervise import MALLOC_ENV, THREAD_VARS, pin_env, pin_threads
 
 
 def run_one(spec: str, agents: int, seed: int, scenario: dict) -> dict:
@@ -156,5 +156,6 @@ def write_outputs(out: Path, records: list[dict], summary: dict, command: list[s
     meta = {"command": command, "git_revision": git_revision(),
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "threads": {"per_worker": 1, "vars": list(THREAD_VARS), "torch": 1},
+            "allocator": {k: os.environ.get(k) for k in MALLOC_ENV},
             "workers": workers, "machine": machine(), "summary": summary}
     (out / "bench.json").write_text(json.dumps(meta, indent=2))

@@ -55,7 +55,8 @@ def bus_episode(sc: Scenario, spec: str, seed: int, order: str, out: Path,
     cfg = RunConfig(scenario=sc, planners={i: spec for i in range(sc.agents)}, seed=seed,
                     lockstep=order == "lockstep",
                     order="sequential" if order == "lockstep" else order,
-                    order_deadline=deadline, out=out, port=0, team=f"bb{seed}", timeout=900,
+                    order_deadline=deadline, out=out, port=0, team=f"bb{seed}",
+                    timeout=max(900.0, 40.0 * sc.agents),  # 50 agents: ~9 min here
                     live=False, command=sys.argv)
     t0 = time.perf_counter()
     summary = run(cfg, console=_quiet())

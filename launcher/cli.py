@@ -290,10 +290,12 @@ for command in (cli_recordings.record, cli_recordings.view, cli_recordings.repla
 
 def main() -> None:
     """Entry point: usage errors become one line naming the argument, exit code 2."""
-    if sys.argv[1:2] != ["train"]:  # one BLAS thread: measured faster here, and fair
-        from belief_service.supervise import pin_env
+    from belief_service.supervise import keep_freed_memory, pin_env
 
+    if sys.argv[1:2] != ["train"]:  # one BLAS thread: measured faster here, and fair
         pin_env()
+    else:
+        keep_freed_memory()
     try:
         sys.exit(app(standalone_mode=False) or 0)
     except typer.Exit as e:

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,6 +84,19 @@ def test_two_measurements_by_hand():
     m, v = gp.predict(p[None])
     assert m[0] == pytest.approx(mean, abs=1e-12)
     assert v[0] == pytest.approx(var, abs=1e-12)
+
+
+def test_kernel_is_bit_identical_to_the_broadcast_form():
+    # matern32 computes per coordinate for speed; every bench trace in tests/golden was
+    # recorded with the (n, m, 2) broadcast form, so the two must agree bit for bit, also
+    # at zero distance and for points that share a coordinate.
+    rng = np.random.default_rng(7)
+    a = np.vstack([rng.random((300, 2)), grid_points(5), [[0.5, 0.1], [0.5, 0.9]]])
+    b = np.vstack([grid_points(30), rng.random((50, 2)), a[:7]])
+    for ls, pv in ((LS, 1.0), (0.1, 2.5)):
+        d = a[:, None, :] - b[None, :, :]
+        r = np.sqrt(3.0) * np.sqrt(np.einsum("ijk,ijk->ij", d, d)) / ls
+        assert np.array_equal(matern32(a, b, ls, pv), pv * (1.0 + r) * np.exp(-r))
 
 
 @pytest.mark.parametrize("mode", ["zero", "mean"])
@@ -252,3 +268,43 @@ def test_bench_writes_records_and_summary(tmp_path):
     assert row["vs_baseline"]["seeds"] == 3
     lo, hi = row["vs_baseline"]["trace_diff_ci95"]
     assert lo <= row["vs_baseline"]["trace_diff_mean"] <= hi
+
+
+FAULTS = """
+import resource, sys
+import numpy as np
+if sys.argv[1] == "tuned":
+    from belief_service.supervise import keep_freed_memory
+    assert keep_freed_memory()
+x = np.random.default_rng(0).random((256, 900))  # a 1.8 MB array: the scoring's kernel size
+np.exp(x - 0.5)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    np.exp(x - 0.5)  # a temporary and a result, freed at once
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="tunes glibc's malloc: glibc only")
+def test_freed_memory_is_kept_for_reuse():
+    # Untuned, glibc returns each freed multi-MB block to the kernel and the next one faults
+    # its pages in again (hundreds of faults a call); tuned, the blocks are reused.
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    root = Path(__file__).resolve().parent.parent
+    faults = {mode: int(subprocess.run([sys.executable, "-c", FAULTS, mode], env=env, cwd=root,
+                                       capture_output=True, text=True, check=True).stdout)
+              for mode in ("plain", "tuned")}
+    assert faults["plain"] > 50 * 200, faults
+    assert faults["tuned"] < 50 * 20, faults
+
+
+def test_children_inherit_the_allocator_settings_and_a_users_value_wins(monkeypatch):
+    from belief_service import supervise
+
+    monkeypatch.setenv("MALLOC_TOP_PAD_", "4096")
+    assert supervise.child_env()["MALLOC_TOP_PAD_"] == "4096"
+    assert supervise.child_env()["MALLOC_TRIM_THRESHOLD_"] == str(256 << 20)
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    supervise.keep_freed_memory()
+    assert os.environ["MALLOC_TRIM_THRESHOLD_"] == str(256 << 20)
+    assert os.environ["MALLOC_TOP_PAD_"] == "4096"
