@@ -167,3 +167,19 @@ def test_planners_and_learning_load_no_zenoh():
             "assert not bad, bad\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_an_agent_without_a_learned_planner_loads_no_torch():
+    """A `greedy` or `rigtree` agent process never loads torch (~100 MB a process, which a
+    50-agent team pays 50 times): the node, the spec check (options included) and the
+    builtin planners stay torch-free; a learned planner loads it."""
+    code = ("import sys\n"
+            "from agent_node.node import AgentNode\n"
+            "from agent_node.planners import make_planner, parse_spec\n"
+            "parse_spec('aid@candidates=8,virtual=mean')\n"
+            "for name in ('greedy', 'rigtree', 'rigtree-pm', 'random'): make_planner(name)\n"
+            "assert 'torch' not in sys.modules, 'torch loaded'\n"
+            "make_planner('diffusion')\n"
+            "assert 'torch' in sys.modules\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
