@@ -56,7 +56,7 @@ def bus_episode(sc: Scenario, spec: str, seed: int, order: str, out: Path,
                     lockstep=order == "lockstep",
                     order="sequential" if order == "lockstep" else order,
                     order_deadline=deadline, out=out, port=0, team=f"bb{seed}",
-                    timeout=max(900.0, 40.0 * sc.agents),  # 50 agents: ~9 min here
+                    timeout=max(900.0, 40.0 * sc.agents),  # 50 agents took 11.5 min here
                     live=False, command=sys.argv)
     t0 = time.perf_counter()
     summary = run(cfg, console=_quiet())
