@@ -1,4 +1,4 @@
-"""`aid train bc` and `aid train dppo`: flags to a config, then trainer.bc / trainer.dppo."""
+"""`aid train bc`, `aid train distill` and `aid train dppo`: flags to a config, then the trainer."""
 
 from __future__ import annotations
 
@@ -83,6 +83,70 @@ def train_bc_cmd(
         summary = train_bc(data, out, cfg, resume, advance)
     typer.echo(f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; best "
                f"validation trace {summary['best_eval_trace']:.2f} -> {out}/best")
+
+
+@train_app.command("distill")
+def train_distill_cmd(
+    teacher: Path = typer.Option(..., help="behaviour-cloned checkpoint to distil"),
+    data: Path = typer.Option(..., help="expert data directory from `aid collect`"),
+    out: Path = typer.Option(..., help="output directory (best/, last/, train_log.csv)"),
+    channels: str = typer.Option("16,32", help="the student U-Net's channel widths"),
+    steps: int = typer.Option(2000, min=1, help="optimizer steps"),
+    batch: int = typer.Option(256, min=1, help="observations per step"),
+    n_noise: int = typer.Option(4, min=1, help="noise draws per observation"),
+    lr: float = typer.Option(1e-3, help="peak AdamW learning rate"),
+    warmup: int = typer.Option(100, min=0, help="linear warm-up steps before the cosine"),
+    eval_every: int = typer.Option(500, min=1, help="steps between evaluations"),
+    eval_seeds: str = typer.Option("100-107", help="validation seeds (100-199); 'none': "
+                                   "keep the lowest validation loss instead"),
+    device: str = typer.Option("cpu", help="cpu or cuda"),
+    threads: int = typer.Option(2, min=1, help="torch threads"),
+    resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),
+    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+):
+    """Distil a checkpoint's denoiser into a narrower U-Net (same encoder, same planning)."""
+    import torch
+
+    from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
+    from agent_node.policy.config import PolicyConfig
+    from trainer.distill import DistillConfig, distill
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise bad("--device", "CUDA is not available on this machine")
+    if not (data / "config.json").exists():
+        raise bad("--data", f"{data} holds no expert data (run `aid collect` first)")
+    try:
+        widths = tuple(int(c) for c in channels.split(","))
+    except ValueError:
+        raise bad("--channels", f"expected comma-separated integers, got {channels!r}") from None
+    try:
+        start = load_checkpoint(teacher)
+    except CheckpointError as e:
+        raise bad("--teacher", str(e)) from None
+    if start.ft_denoiser is not None or start.ft_encoder is not None:
+        raise bad("--teacher", f"{teacher} is fine-tuned (two denoisers); distil a "
+                  "behaviour-cloned checkpoint")
+    try:
+        PolicyConfig.from_dict(start.config.to_dict() | {"unet_channels": list(widths)})
+    except ValueError as e:
+        raise bad("--channels", str(e)) from None
+    seed_list = [] if eval_seeds == "none" else seeds_option(eval_seeds, "--eval-seeds")
+    if seed_list:
+        warn_seed_range(seed_list, range(100, 200), "validation")
+    torch.set_num_threads(threads)
+    cfg = DistillConfig(channels=widths, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
+                        warmup=warmup, eval_every=eval_every, eval_seeds=seed_list,
+                        device=device, max_minutes=max_minutes)
+
+    def advance(step: int, loss: float) -> None:
+        if step % 50 == 0 or step == steps:
+            typer.echo(f"distill: step {step}/{steps} loss {loss:.5f}", err=True)
+
+    summary = distill(teacher, data, out, cfg, resume, advance)
+    typer.echo(f"distilled {summary['steps']} steps in {summary['wall_time_s']:.0f} s "
+               f"({summary['student_parameters']} U-Net parameters, the teacher's "
+               f"{summary['teacher_parameters']}); best {summary['best_eval_trace']:.4g} "
+               f"-> {out}/best")
 
 
 @train_app.command("dppo")

@@ -1,0 +1,221 @@
+"""Distilling a diffusion policy's denoiser into a narrower U-Net (issue 13).
+
+Most of an `aid` decision is U-Net calls, so a narrower U-Net is the direct way to a
+cheaper decision. The student keeps the teacher's encoder (shared, frozen) and learns the
+teacher's noise prediction at noised expert actions: eps_s(x_k, k, c) ~ eps_t(x_k, k, c),
+k uniform over the whole schedule, so every sampler the checkpoint offers stays usable.
+The teacher's output is a lower-variance target than the drawn noise (behaviour
+cloning's), and with the encoder frozen the condition of every sample is computed once:
+a step costs one teacher and one student pass over the batch. The student checkpoint
+keeps the teacher's planning block, and is evaluated (and kept at its best) through the
+bench engine like `aid train bc`'s.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.policy.unet import ConditionalUnet1D
+from belief_service import atomic
+from trainer.bc import Batches, evaluate
+from trainer.expert_data import ExpertData
+
+
+@dataclass
+class DistillConfig:
+    channels: tuple[int, ...] = (16, 32)  # the student's U-Net widths
+    steps: int = 2000
+    batch: int = 256  # observations a step
+    n_noise: int = 4  # (k, eps) draws per observation
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup: int = 100
+    ema_decay: float = 0.995
+    eval_every: int = 500
+    eval_seeds: list[int] = field(default_factory=lambda: list(range(100, 108)))
+    eval_agents: int = 3
+    val_fraction: float = 0.05
+    seed: int = 0
+    device: str = "cpu"
+    max_minutes: float | None = None
+
+
+def lr_at(step: int, cfg: DistillConfig) -> float:
+    """Linear warm-up, then cosine decay to zero at cfg.steps."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+@torch.no_grad()
+def encode_all(encoder, batches: Batches, idx: np.ndarray, chunk: int = 256):
+    """Conditions (N, C) and normalised target actions (N, T, A) of samples idx."""
+    encoder.eval()
+    conds, x0s = [], []
+    for i in range(0, len(idx), chunk):
+        inp, x0 = batches(idx[i:i + chunk])
+        conds.append(encoder(inp))
+        x0s.append(x0)
+    return torch.cat(conds), torch.cat(x0s)
+
+
+def conditions(cache: Path, teacher, data: ExpertData, mu_th: float, is_val: np.ndarray,
+               device: str):
+    """Training and held-out (cond, x0), encoded once and cached beside the run: a resume
+    reuses them when the teacher and the samples are the same (encoding takes minutes)."""
+    key = {"teacher": teacher.version, "samples": len(data), "val": int(is_val.sum())}
+    if cache.exists():
+        st = torch.load(cache, map_location=device, weights_only=True)
+        if st.get("key") == key:
+            return st["cond"], st["x0"], st["val_cond"], st["val_x0"]
+    batches = Batches(data, teacher.config, mu_th, device)
+    cond, x0 = encode_all(teacher.encoder, batches, np.flatnonzero(~is_val))
+    val_cond, val_x0 = encode_all(teacher.encoder, batches, np.flatnonzero(is_val)[:1024])
+    blob = {"key": key, "cond": cond, "x0": x0, "val_cond": val_cond, "val_x0": val_x0}
+    atomic.write(cache, lambda tmp: torch.save(blob, tmp))
+    return cond, x0, val_cond, val_x0
+
+
+def noised(ddpm, x0: torch.Tensor, n_noise: int, generator: torch.Generator | None = None):
+    """n_noise (x_k, k, eps) draws for every row of x0, k uniform over the schedule."""
+    x0 = x0.repeat_interleave(n_noise, dim=0)
+    k = torch.randint(0, ddpm.n_steps, (len(x0),), device=x0.device, generator=generator)
+    eps = torch.randn(x0.shape, device=x0.device, dtype=x0.dtype, generator=generator)
+    return ddpm.add_noise(x0, eps, k), k, eps
+
+
+@torch.no_grad()
+def val_losses(ddpm, teacher, student, cond, x0, n_noise: int = 4) -> tuple[float, float]:
+    """(student - teacher MSE, student - drawn noise MSE) on held-out samples, fixed draws."""
+    student.eval()
+    g = torch.Generator(device=x0.device).manual_seed(0)
+    x_k, k, eps = noised(ddpm, x0, n_noise, g)
+    c = cond.repeat_interleave(n_noise, dim=0)
+    pred = student(x_k, k, c)
+    return float(F.mse_loss(pred, teacher(x_k, k, c))), float(F.mse_loss(pred, eps))
+
+
+def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
+            resume: bool = False, progress=None) -> dict:
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    teacher = load_checkpoint(teacher_dir, cfg.device)
+    if teacher.ft_denoiser is not None or teacher.ft_encoder is not None:
+        raise ValueError(f"{teacher_dir} is fine-tuned (it samples with two denoisers); "
+                         "distil a behaviour-cloned checkpoint")
+    student_cfg = dataclasses.replace(teacher.config, unet_channels=tuple(cfg.channels))
+    student = ConditionalUnet1D.from_config(student_cfg).to(cfg.device)
+    ema = copy.deepcopy(student)
+    planning = teacher.planning if "planning" in teacher.meta else None  # none: none
+    ddpm = teacher.ddpm
+    data = ExpertData.load(data_dir)
+    mu_th = float(data.config.get("scenario", {}).get("mu_th", 0.4))
+    out.mkdir(parents=True, exist_ok=True)
+
+    # Whole episodes held out, as in behaviour cloning; every condition computed once.
+    n_ep = len(data.seeds)
+    val_eps = rng.choice(n_ep, size=max(1, int(n_ep * cfg.val_fraction)), replace=False)
+    is_val = np.isin(data.episode, val_eps)
+    t0 = time.time()
+    cond, x0, val_cond, val_x0 = conditions(out / "conditions.pt", teacher, data, mu_th,
+                                            is_val, cfg.device)
+    encode_s = time.time() - t0
+
+    # The teacher's own behaviour-cloning loss: the floor the student's val_noise nears.
+    _, teacher_noise = val_losses(ddpm, teacher.denoiser, teacher.denoiser, val_cond, val_x0)
+    opt = torch.optim.AdamW(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step, best, started = 0, math.inf, time.time()
+    state_file = out / "train_state.pt"
+    if resume and state_file.exists():
+        st = torch.load(state_file, map_location=cfg.device, weights_only=True)
+        student.load_state_dict(st["student"])
+        ema.load_state_dict(st["ema"])
+        opt.load_state_dict(st["optimizer"])
+        step, best = int(st["step"]), float(st["best"])
+        started -= float(st.get("wall_s", 0.0))  # wall time counts across resumes
+    gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + step)
+    log_path = out / "train_log.csv"
+    new_log = not (resume and log_path.exists())
+    log = open(log_path, "w" if new_log else "a", newline="")
+    writer = csv.writer(log)
+    if new_log:
+        writer.writerow(["step", "wall_s", "lr", "loss", "val_distill", "val_noise",
+                         "eval_trace", "best"])
+    deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else None
+    summary = {"method": "distill", "teacher": str(teacher_dir),
+               "teacher_version": teacher.version, "data": str(data_dir),
+               "samples": len(data), "episodes": n_ep, "expert": data.config.get("expert"),
+               "student_parameters": sum(p.numel() for p in student.parameters()),
+               "teacher_parameters": sum(p.numel() for p in teacher.denoiser.parameters()),
+               "encode_s": round(encode_s, 1), "teacher_val_noise": teacher_noise,
+               "config": cfg.__dict__ | {"channels": list(cfg.channels)}}
+    losses: list[float] = []
+    try:
+        while step < cfg.steps:
+            student.train()
+            idx = torch.from_numpy(rng.integers(0, len(x0), size=cfg.batch)).to(cfg.device)
+            x_k, k, _ = noised(ddpm, x0[idx], cfg.n_noise, gen)
+            c = cond[idx].repeat_interleave(cfg.n_noise, dim=0)
+            with torch.no_grad():
+                target = teacher.denoiser(x_k, k, c)
+            loss = F.mse_loss(student(x_k, k, c), target)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
+            opt.step()
+            with torch.no_grad():  # EMA: what gets evaluated and saved
+                decay = min(cfg.ema_decay, (1 + step) / (10 + step))
+                for p, q in zip(student.parameters(), ema.parameters(), strict=True):
+                    q.mul_(decay).add_(p.detach(), alpha=1 - decay)
+            step += 1
+            losses.append(loss.item())
+            if progress is not None:
+                progress(step, losses[-1])
+            out_of_time = deadline is not None and time.time() > deadline
+            if step % cfg.eval_every == 0 or step == cfg.steps or out_of_time:
+                vd, vn = val_losses(ddpm, teacher.denoiser, ema, val_cond, val_x0)
+                training = {**summary, "steps": step, "wall_time_s": time.time() - started,
+                            "train_loss": float(np.mean(losses)), "val_distill": vd,
+                            "val_noise": vn}
+                kw = dict(encoder=teacher.encoder, denoiser=ema, config=student_cfg,
+                          training=training, planning=planning)
+                save_checkpoint(out / "last", **kw)
+                ev = evaluate(out / "last", cfg.eval_seeds, cfg.eval_agents) \
+                    if cfg.eval_seeds else None
+                score = ev["trace_mean"] if ev else vd
+                if score < best:
+                    best = score
+                    save_checkpoint(out / "best", **kw,
+                                    evaluation={"validation": ev} if ev else {})
+                writer.writerow([step, round(time.time() - started, 1), lr_at(step, cfg),
+                                 training["train_loss"], vd, vn,
+                                 ev["trace_mean"] if ev else "", best])
+                log.flush()
+                losses = []
+                state = {"student": student.state_dict(), "ema": ema.state_dict(),
+                         "optimizer": opt.state_dict(), "step": step, "best": best,
+                         "wall_s": time.time() - started}
+                atomic.write(state_file, lambda tmp, st=state: torch.save(st, tmp))
+            if out_of_time:
+                break
+    finally:
+        log.close()
+    summary.update({"steps": step, "best_eval_trace": best,
+                    "wall_time_s": time.time() - started})
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
