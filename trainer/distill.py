@@ -119,7 +119,7 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
     student_cfg = dataclasses.replace(teacher.config, unet_channels=tuple(cfg.channels))
     student = ConditionalUnet1D.from_config(student_cfg).to(cfg.device)
     ema = copy.deepcopy(student)
-    planning = teacher.planning if "planning" in teacher.meta else None  # none: none
+    planning = teacher.planning if "planning" in teacher.meta else None  # keep "no block"
     ddpm = teacher.ddpm
     data = ExpertData.load(data_dir)
     mu_th = float(data.config.get("scenario", {}).get("mu_th", 0.4))
@@ -146,6 +146,8 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
         opt.load_state_dict(st["optimizer"])
         step, best = int(st["step"]), float(st["best"])
         started -= float(st.get("wall_s", 0.0))  # wall time counts across resumes
+    # Draws depend on the step reached, so a resumed run does not replay its first batches.
+    rng = np.random.default_rng(cfg.seed + 1 + step)
     gen = torch.Generator(device=cfg.device).manual_seed(cfg.seed + step)
     log_path = out / "train_log.csv"
     new_log = not (resume and log_path.exists())
