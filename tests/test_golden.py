@@ -13,7 +13,8 @@ warm-started 16 of its candidates (section 12, seeds 0-19 of the 0-99 bench, in 
 other planner reproduced this file exactly); `intentmaipp` from the
 bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29); `diffusion-im` from the
 bench of section 13 (seeds 0-19 of its 0-99, in which `greedy` and `intentmaipp`
-reproduced this file exactly). Made with
+reproduced this file exactly); `aid-fast` from the bench of section 15 (seeds 0-19 of its
+0-99, in which `rigtree` reproduced this file exactly). Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden DIR/records.jsonl [...]
@@ -36,7 +37,7 @@ OLD = json.loads((HERE / "diffusion_3agents_seeds0-4.json").read_text())
 BENCH_FILE = HERE / "bench_3agents_seeds0-19.json"
 BENCH = json.loads(BENCH_FILE.read_text()) if BENCH_FILE.exists() else {}
 FAST = {"greedy": (0, 1, 2), "random": (0, 1, 2), "rigtree": (0,), "rigtree-pm": (0,),
-        "diffusion-ft": (1,), "diffusion-im": (0,), "intentmaipp": (0,)}
+        "diffusion-ft": (1,), "diffusion-im": (0,), "intentmaipp": (0,), "aid-fast": (0,)}
 
 
 def golden_entry(rec: dict) -> dict:

@@ -35,7 +35,7 @@ warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
 # the paper's rows: AID cloned from RIG-tree (PT, PT + FT) and from IntentMAIPP (PT); `aid` is
 # the project's best learned planner (docs/MODEL_CARD.md)
-BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "aid")}
+BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "aid", "aid-fast")}
 ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
 
 
