@@ -60,6 +60,15 @@ def lr_at(step: int, cfg: BCConfig) -> float:
     return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
+@torch.no_grad()
+def ema_update(pairs, step: int, max_decay: float) -> None:
+    """EMA of the weights (what gets evaluated and saved), its decay ramping up early."""
+    decay = min(max_decay, (1 + step) / (10 + step))
+    for model, ema in pairs:
+        for p, q in zip(model.parameters(), ema.parameters(), strict=True):
+            q.mul_(decay).add_(p.detach(), alpha=1 - decay)
+
+
 class Batches:
     """Model inputs for sample indices: frames, per-episode roadmap tensors, actions."""
 
@@ -165,11 +174,7 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 1.0)
             opt.step()
-            with torch.no_grad():  # EMA: what gets evaluated and saved
-                decay = min(cfg.ema_decay, (1 + step) / (10 + step))
-                for m, e in ((encoder, ema_enc), (denoiser, ema_den)):
-                    for p, q in zip(m.parameters(), e.parameters(), strict=True):
-                        q.mul_(decay).add_(p.detach(), alpha=1 - decay)
+            ema_update(((encoder, ema_enc), (denoiser, ema_den)), step, cfg.ema_decay)
             step += 1
             losses.append(loss.item())
             if progress is not None:

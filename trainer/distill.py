@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.unet import ConditionalUnet1D
 from belief_service import atomic
-from trainer.bc import Batches, evaluate
+from trainer.bc import Batches, ema_update, evaluate, lr_at  # lr_at reads steps, warmup, lr
 from trainer.expert_data import ExpertData
 
 
@@ -50,14 +50,6 @@ class DistillConfig:
     seed: int = 0
     device: str = "cpu"
     max_minutes: float | None = None
-
-
-def lr_at(step: int, cfg: DistillConfig) -> float:
-    """Linear warm-up, then cosine decay to zero at cfg.steps."""
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
 @torch.no_grad()
@@ -180,10 +172,7 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
             loss.backward()
             torch.nn.utils.clip_grad_norm_(student.parameters(), 1.0)
             opt.step()
-            with torch.no_grad():  # EMA: what gets evaluated and saved
-                decay = min(cfg.ema_decay, (1 + step) / (10 + step))
-                for p, q in zip(student.parameters(), ema.parameters(), strict=True):
-                    q.mul_(decay).add_(p.detach(), alpha=1 - decay)
+            ema_update(((student, ema),), step, cfg.ema_decay)
             step += 1
             losses.append(loss.item())
             if progress is not None:
