@@ -97,8 +97,9 @@ def train_distill_cmd(
     lr: float = typer.Option(1e-3, help="peak AdamW learning rate"),
     warmup: int = typer.Option(100, min=0, help="linear warm-up steps before the cosine"),
     eval_every: int = typer.Option(500, min=1, help="steps between evaluations"),
-    eval_seeds: str = typer.Option("100-107", help="validation seeds (100-199); 'none': "
-                                   "keep the lowest validation loss instead"),
+    eval_seeds: str = typer.Option("100-119", help="validation seeds (100-199; 8 chose the "
+                                   "wrong checkpoint once); 'none': keep the lowest "
+                                   "validation loss instead"),
     device: str = typer.Option("cpu", help="cpu or cuda"),
     threads: int = typer.Option(2, min=1, help="torch threads"),
     resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),

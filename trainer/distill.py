@@ -44,7 +44,7 @@ class DistillConfig:
     warmup: int = 100
     ema_decay: float = 0.995
     eval_every: int = 500
-    eval_seeds: list[int] = field(default_factory=lambda: list(range(100, 108)))
+    eval_seeds: list[int] = field(default_factory=lambda: list(range(100, 120)))
     eval_agents: int = 3
     val_fraction: float = 0.05
     seed: int = 0
