@@ -43,7 +43,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
     meta = json.loads((tmp_path / "ck" / "config.json").read_text())
     assert meta["planning"] == {"candidates": 16, "virtual": "mean", "execute_waypoints": 3,
                                 "sampler": "ddpm", "steps": None, "eta": 0.0,
-                                "warm_candidates": 0, "warm_level": 10}
+                                "warm_candidates": 0, "warm_level": 10, "kernels": "conv"}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -62,6 +62,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
     ({"sampler": "ddim", "eta": 1.5}, "eta must be a number in [0, 1]"),
     ({"execute_waypoints": 9}, "exceeds the policy's horizon of 8"),
     ({"candidate": 5}, "unknown keys ['candidate']"),
+    ({"kernels": "onnx"}, "kernels must be one of conv, gemm"),
 ])
 def test_invalid_planning_is_refused_with_the_reason(tmp_path, block, reason):
     tiny(tmp_path / "ck")

@@ -62,6 +62,17 @@ class PPOTrainConfig(dppo_config.TrainConfig):
     pointer: str = "cpu"
 
 
+def _after_init_seeds(meta: dict, default: int) -> int:
+    """A run continued from a trained checkpoint goes on with the training seeds after the
+    ones it was trained on (its config's training.seeds "a-b"), so no episode is replayed."""
+    seeds = str((meta.get("training") or {}).get("seeds", ""))
+    try:
+        last = int(seeds.rsplit("-", 1)[-1])
+    except ValueError:
+        return default
+    return max(default, last + 1)
+
+
 class PPOInbox(dppo_inbox.Inbox):
     def check(self, payload: dict) -> None:
         check_payload(payload, self.ft_steps)  # here ft_steps holds the hops of a path
@@ -80,12 +91,15 @@ class PPOTrainer(dppo_trainer.Trainer):
             start = load_pointer(cfg.init)
             self.net, self.planning = copy.deepcopy(start.net), start.planning
             self.base_version = start.version
+            first_seed = _after_init_seeds(start.meta, cfg.first_seed)
         else:
             self.net = PointerNet(getattr(PointerConfig, cfg.pointer)())
             self.planning, self.base_version = PLANNING, f"scratch-{cfg.pointer}"
+            first_seed = cfg.first_seed
         self.base = types.SimpleNamespace(version=self.base_version)
         self.learner = Learner(self.net, cfg.ppo, cfg.scenario.mu_th)
-        self.iteration, self.next_seed, self.elapsed = 0, cfg.first_seed, 0.0
+        self.iteration, self.next_seed, self.elapsed = 0, first_seed, 0.0
+        self.first_seed = first_seed
         self.rng = np.random.default_rng(cfg.seed)
         self.history: list[dict] = []
         self.best = math.inf
@@ -183,7 +197,7 @@ class PPOTrainer(dppo_trainer.Trainer):
                 "episodes": sum(h["episodes"] for h in done),
                 "decisions": sum(h["decisions"] for h in done),
                 "optimizer_updates": self.learner.updates, "agents": c.scenario.agents,
-                "seeds": f"{c.first_seed}-{self.next_seed - 1}",
+                "seeds": f"{self.first_seed}-{self.next_seed - 1}",
                 "init": None if c.init is None else str(c.init),
                 "base_version": self.base_version, "ppo": c.ppo.to_dict(),
                 "scenario": c.scenario.model_dump(), "wall_time_s": self.wall(),

@@ -27,6 +27,7 @@ from agent_node.observation import build_frame, laplacian_encoding
 from agent_node.planners.base import Observation, Plan, peer_virtual_points
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
+from agent_node.policy.unet_gemm import GemmUnet
 from belief_service.metric import VirtualValue, predicted_traces, with_virtual
 from belief_service.scenario import Scenario
 
@@ -49,7 +50,7 @@ def resolve_checkpoint(name: str, ckpt: str | None) -> Path:
     return Path(ckpt) if ckpt else checkpoint_root() / BUNDLED[name]
 
 
-_TRACED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # unet -> {batch: traced}
+_TRACED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # unet -> {(batch, kernels): fast}
 _POLICIES: dict[tuple, LoadedPolicy] = {}
 
 
@@ -137,30 +138,44 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
     def _fast(self, unet):
         """The U-Net traced and frozen for this batch size: at 5 candidates x 8 steps a
         denoising call is all call overhead, and tracing (with oneDNN off for convolutions
-        this small) measured 2-2.5x faster here. Traced once per module per process (each
-        trace keeps compiled graphs alive: tracing per episode grew a bench worker to 11 GB).
-        Falls back to the module if tracing fails."""
+        this small) measured 2-2.5x faster here. With planning kernels "gemm", the GEMM
+        re-layout of the same weights (agent_node/policy/unet_gemm.py), its body traced.
+        Traced once per module, batch and kernels per process (each trace keeps compiled
+        graphs alive: tracing per episode grew a bench worker to 11 GB). Falls back to the
+        module if tracing fails."""
         if self.device.type != "cpu":
             return unet
+        kernels = self.planning.kernels
         cache = _TRACED.setdefault(unet, {})
-        if self.candidates not in cache:
-            x = torch.zeros(self.candidates, unet.horizon, unet.action_dim)
-            k = torch.zeros(self.candidates, dtype=torch.long)
-            c = torch.zeros(self.candidates, self.policy.config.cond_dim)
+        key = (self.candidates, kernels)
+        if key not in cache:
+            B, cond_dim = self.candidates, self.policy.config.cond_dim
+            x = torch.zeros(B, unet.horizon, unet.action_dim)
+            k = torch.zeros(B, dtype=torch.long)
+            c = torch.zeros(B, cond_dim)
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    cache[self.candidates] = torch.jit.freeze(torch.jit.trace(unet.eval(),
-                                                                              (x, k, c)))
+                    if kernels == "gemm":
+                        gemm = GemmUnet(unet.eval())
+                        with torch.backends.mkldnn.flags(enabled=False):
+                            body = torch.jit.freeze(torch.jit.trace(
+                                gemm.body, (x, *gemm.film_terms(k[:1], c[:1]))))
+                        cache[key] = GemmUnet(unet, body).eval()
+                    else:
+                        cache[key] = torch.jit.freeze(torch.jit.trace(unet.eval(), (x, k, c)))
             except Exception:  # an exotic module tracing cannot follow: run it as it is
-                cache[self.candidates] = unet
-        return cache[self.candidates]
+                cache[key] = GemmUnet(unet).eval() if kernels == "gemm" else unet
+        return cache[key]
 
     def _onednn(self) -> bool:
         """oneDNN convolutions on CPU only from ONEDNN_MIN_BATCH candidates: below it they
         are slower than the default kernels (measured 2-2.5x at 5), above it faster (the
         bundled U-Net at batch 16 / 32 / 64: 12 / 16 / 22 ms against 27 / 44 / 79 ms on one
-        loaded thread). `diffusion` and `diffusion-ft` sample 5, so they keep their traces."""
+        loaded thread). `diffusion` and `diffusion-ft` sample 5, so they keep their traces.
+        The "gemm" kernels have no convolutions (and were traced with oneDNN off)."""
+        if self.device.type == "cpu" and self.planning.kernels == "gemm":
+            return False
         return self.device.type != "cpu" or self.candidates >= ONEDNN_MIN_BATCH
 
     def warm_up(self) -> None:

@@ -10,7 +10,11 @@ candidates start from the previous decision's plan instead of pure noise: its re
 waypoints, shifted by the executed ones and extended straight, noised to the chain's step
 `warm_level` and denoised from there (SDEdit-style), so a good plan is refined rather than
 found again; at an episode's first decision, or when the agent is not where the previous plan
-left it, all candidates start from noise.
+left it, all candidates start from noise. `kernels` picks how the U-Net runs on CPU: "conv"
+(torch's convolutions, what every result before session 9 used) or "gemm" (the same weights
+re-laid out as one GEMM a convolution, FiLM once a step: agent_node/policy/unet_gemm.py;
+equal to float32 rounding, so traces agree statistically, not bit for bit); on a GPU both
+run the convolutions.
 
 A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0),
 so `diffusion` and `diffusion-ft` keep their traces. A bench may override any field with a
@@ -25,6 +29,7 @@ from typing import Any
 
 VIRTUAL_MODES = ("zero", "mean")
 SAMPLERS = ("ddpm", "ddim")
+KERNELS = ("conv", "gemm")
 
 
 class PlanningError(ValueError):
@@ -41,6 +46,7 @@ class PlanningConfig:
     eta: float = 0.0  # DDIM's noise scale (0 deterministic, 1 the DDPM posterior's); ddim only
     warm_candidates: int = 0  # candidates started from the previous plan; ddim only
     warm_level: int = 10  # the chain step (noise level k) at which they enter
+    kernels: str = "conv"  # the U-Net's CPU implementation: "conv" or "gemm"
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -60,6 +66,9 @@ class PlanningConfig:
         if self.sampler not in SAMPLERS:
             raise PlanningError(f"planning sampler must be one of {', '.join(SAMPLERS)}, "
                                 f"got {self.sampler!r}")
+        if self.kernels not in KERNELS:
+            raise PlanningError(f"planning kernels must be one of {', '.join(KERNELS)}, "
+                                f"got {self.kernels!r}")
         for name in ("warm_candidates", "warm_level"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -124,7 +133,8 @@ class PlanningConfig:
 
 DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
-               "steps": int, "eta": float, "warm_candidates": int, "warm_level": int}
+               "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
+               "kernels": str}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:

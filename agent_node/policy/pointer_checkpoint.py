@@ -53,6 +53,8 @@ def check_planning(planning: PlanningConfig, cfg: PointerConfig) -> None:
                             f"the {cfg.hops} hops of a sampled path")
     if planning.steps is not None:
         raise PlanningError("planning steps: intentmaipp has no denoising steps")
+    if planning.kernels != "conv":
+        raise PlanningError("planning kernels: intentmaipp has no U-Net")
 
 
 @dataclass
