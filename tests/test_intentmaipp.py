@@ -323,3 +323,11 @@ def test_aid_run_with_intentmaipp_agents_and_a_swap(tmp_path):
               for i in (0, 1)}
     assert {d["version"] for d in tracks[0]["decisions"]} == {vb}
     assert {d["version"] for d in tracks[1]["decisions"]} == {va}
+
+
+def test_a_run_from_a_trained_checkpoint_goes_on_with_new_seeds():
+    from trainer.ppo import _after_init_seeds
+
+    assert _after_init_seeds({"training": {"seeds": "5000-5399"}}, 5000) == 5400
+    assert _after_init_seeds({}, 5000) == 5000  # untrained (or hand-made): the first seed
+    assert _after_init_seeds({"training": {"seeds": "odd"}}, 5000) == 5000
