@@ -56,12 +56,30 @@ def predicted_traces(gp: GP, candidates: np.ndarray, mu_th: float, beta: float,
     C, m, _ = cand.shape
     if mask is None:
         mask = np.ones((C, m), dtype=bool)
+    if mode == "mean" and beta >= 0:
+        # The mean stays and the variance only falls, so a grid point of no interest now is
+        # of none after: score on the others. Exact, the pruned terms being 0.
+        keep = np.flatnonzero(high_interest(gp.grid_mean, gp.grid_var, mu_th, beta))
+        if len(keep) < len(gp.grid):
+            return _traces_on(gp, cand, mask, mode, mu_th, beta, keep)
+    return _traces_on(gp, cand, mask, mode, mu_th, beta, None)
+
+
+def _traces_on(gp: GP, cand: np.ndarray, mask: np.ndarray, mode: VirtualValue, mu_th: float,
+               beta: float, keep: np.ndarray | None) -> np.ndarray:
+    """predicted_traces over the grid points `keep` (None: all); the sums run over a full
+    grid row, zeros elsewhere, so they add in the same order as over the whole grid."""
+    C, m, _ = cand.shape
+    grid, Vg = gp.grid, gp.Vg
+    grid_var, grid_mean = gp.grid_var, gp.grid_mean
+    if keep is not None:
+        grid, Vg, grid_var, grid_mean = grid[keep], Vg[:, keep], grid_var[keep], grid_mean[keep]
     # Candidates share tree prefixes: work on the unique points once.
     flat = cand.reshape(-1, 2)
     uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
     inverse = inverse.reshape(C, m)
     Vu = gp.cross(uniq)  # (n, U)
-    Kug = gp.kernel(uniq, gp.grid) - Vu.T @ gp.Vg  # posterior cross-covariance (U, G)
+    Kug = gp.kernel(uniq, grid) - Vu.T @ Vg  # posterior cross-covariance (U, G)
     Kuu = gp.kernel(uniq, uniq) - Vu.T @ Vu
     mu_u = Vu.T @ gp.w
 
@@ -70,17 +88,21 @@ def predicted_traces(gp: GP, candidates: np.ndarray, mu_th: float, beta: float,
     S = S + noise[:, :, None] * np.eye(m)[None]
     Linv = np.linalg.inv(np.linalg.cholesky(S))  # (C, m, m), m is small
     A = Linv @ Kug[inverse]  # (C, m, G)
-    var = gp.grid_var[None, :] - np.einsum("cmg,cmg->cg", A, A)
+    var = grid_var[None, :] - np.einsum("cmg,cmg->cg", A, A)
     if mode == "zero":
         resid = np.where(mask, -mu_u[inverse], 0.0)  # value 0 minus current mean
-        mean = gp.grid_mean[None, :] + np.einsum("cmg,cm->cg", A,
-                                                 np.einsum("cij,cj->ci", Linv, resid))
+        mean = grid_mean[None, :] + np.einsum("cmg,cm->cg", A,
+                                              np.einsum("cij,cj->ci", Linv, resid))
     elif mode == "mean":
-        mean = np.broadcast_to(gp.grid_mean, var.shape)
+        mean = np.broadcast_to(grid_mean, var.shape)
     else:
         raise ValueError(f"unknown virtual value mode {mode!r}")
-    interest = high_interest(mean, var, mu_th, beta)
-    return np.where(interest, np.maximum(var, 0.0), 0.0).sum(axis=1)
+    terms = np.where(high_interest(mean, var, mu_th, beta), np.maximum(var, 0.0), 0.0)
+    if keep is not None:
+        full = np.zeros((C, len(gp.grid)))
+        full[:, keep] = terms
+        terms = full
+    return terms.sum(axis=1)
 
 
 def predicted_trace_naive(X, y, candidate: np.ndarray, grid: np.ndarray, length_scale: float,

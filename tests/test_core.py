@@ -115,6 +115,12 @@ def test_vectorised_predicted_trace_equals_naive_refit(mode):
     Xp, yp = np.vstack([X, peers]), np.concatenate([y, pv])
     naive = [predicted_trace_naive(Xp, yp, c, grid, LS, NOISE, 0.4, 1.0, mode) for c in cands]
     np.testing.assert_allclose(fast, naive, atol=1e-8)
+    if mode == "mean":  # scored on the grid points that can still be of interest only
+        from belief_service.metric import _traces_on, high_interest
+
+        assert not high_interest(base.grid_mean, base.grid_var, 0.4, 1.0).all()
+        whole = _traces_on(base, cands, np.ones((12, 4), bool), mode, 0.4, 1.0, None)
+        np.testing.assert_allclose(fast, whole, rtol=1e-14, atol=0)
     # Padding: a candidate of 2 points padded to 4 scores like the 2-point candidate.
     mask = np.ones((12, 4), bool)
     mask[5, 2:] = False
