@@ -27,8 +27,9 @@ def test_gemm_convolution_equals_conv1d(c_in, c_out, kernel, stride, pad):
     torch.manual_seed(0)
     conv = nn.Conv1d(c_in, c_out, kernel, stride=stride, padding=pad)
     x = torch.randn(7, c_in, 8)
-    with torch.no_grad():
-        torch.testing.assert_close(GemmConv1d(conv)(x), conv(x), atol=TOL, rtol=0)
+    with torch.no_grad():  # the GEMM layout is time-major: (B, T, C)
+        torch.testing.assert_close(GemmConv1d(conv)(x.transpose(1, 2)),
+                                   conv(x).transpose(1, 2), atol=TOL, rtol=0)
 
 
 def test_gemm_transposed_convolution_equals_conv_transpose1d():
@@ -36,7 +37,8 @@ def test_gemm_transposed_convolution_equals_conv_transpose1d():
     conv = nn.ConvTranspose1d(6, 5, 4, stride=2, padding=1)
     x = torch.randn(3, 6, 4)
     with torch.no_grad():
-        torch.testing.assert_close(GemmConvTranspose1d(conv)(x), conv(x), atol=TOL, rtol=0)
+        torch.testing.assert_close(GemmConvTranspose1d(conv)(x.transpose(1, 2)),
+                                   conv(x).transpose(1, 2), atol=TOL, rtol=0)
     with pytest.raises(ValueError, match="kernel 4, stride 2, padding 1"):
         GemmConvTranspose1d(nn.ConvTranspose1d(6, 5, 3, stride=2, padding=1))
 

@@ -4,8 +4,9 @@ At planning sizes (tens of candidates, horizon 8) a U-Net call is dominated by p
 not arithmetic: oneDNN spends ~360 us on a 1-D convolution of 2M multiply-adds. Two changes,
 the same function to float32 rounding (tests/test_unet_gemm.py):
 
-- every convolution is one GEMM over an im2col copy (`torch.addmm`), the transposed
-  up-sampling convolution too (one GEMM, then its taps overlap-added);
+- activations are time-major, (B, T, C), so every convolution is one GEMM (`torch.addmm`)
+  over an im2col copy made of contiguous runs of C; the transposed up-sampling convolution
+  too (one GEMM, then its taps overlap-added). GroupNorm runs on a transposed view;
 - FiLM is computed once a denoising step, not once a candidate: in the planner every
   candidate shares the observation and the step, so the 9 FiLM layers become one GEMM on a
   single row (`film_terms`), broadcast over the batch.
@@ -32,8 +33,8 @@ def _mish(h: Tensor) -> Tensor:
 
 
 class GemmConv1d(nn.Module):
-    """nn.Conv1d (any kernel, stride, zero padding) as im2col + one addmm, (B, C, T) in and
-    out."""
+    """nn.Conv1d (any kernel, stride, zero padding) as im2col + one addmm, on time-major
+    activations: (B, T, C) -> (B, T', O)."""
 
     def __init__(self, conv: nn.Conv1d):
         super().__init__()
@@ -41,26 +42,27 @@ class GemmConv1d(nn.Module):
             raise ValueError("GemmConv1d supports plain convolutions only")
         out_c, in_c, kernel = conv.weight.shape
         self.kernel, self.stride, self.pad = kernel, conv.stride[0], int(conv.padding[0])
-        self.weight = _frozen(conv.weight.reshape(out_c, in_c * kernel).t())  # (C*K, O)
+        # rows in the order of an im2col window: tap-major, then channel
+        self.weight = _frozen(conv.weight.permute(2, 1, 0).reshape(kernel * in_c, out_c))
         self.bias = _frozen(conv.bias if conv.bias is not None else torch.zeros(out_c))
 
-    def forward(self, h: Tensor) -> Tensor:
-        B, C, _ = h.shape
+    def forward(self, h: Tensor) -> Tensor:  # (B, T, C) -> (B, T', O)
+        B, _, C = h.shape
         if self.kernel == 1 and self.stride == 1:
-            cols = h.transpose(1, 2).reshape(-1, C)
-            T = h.shape[2]
+            cols = h.reshape(-1, C)
+            T = h.shape[1]
         else:
             if self.pad:
-                h = F.pad(h, (self.pad, self.pad))
-            win = h.unfold(2, self.kernel, self.stride)  # (B, C, T', K), a view
-            T = win.shape[2]
-            cols = win.transpose(1, 2).reshape(B * T, C * self.kernel)
-        out = torch.addmm(self.bias, cols, self.weight)  # (B*T', O)
-        return out.view(B, T, -1).transpose(1, 2).contiguous()
+                h = F.pad(h, (0, 0, self.pad, self.pad))
+            win = h.unfold(1, self.kernel, self.stride)  # (B, T', C, K), a view
+            T = win.shape[1]
+            cols = win.transpose(2, 3).reshape(B * T, self.kernel * C)
+        return torch.addmm(self.bias, cols, self.weight).view(B, T, -1)
 
 
 class GemmConvTranspose1d(nn.Module):
-    """nn.ConvTranspose1d(C, O, 4, stride=2, padding=1), the U-Net's up-sampler, as one GEMM:
+    """nn.ConvTranspose1d(C, O, 4, stride=2, padding=1), the U-Net's up-sampler, as one GEMM
+    on (B, T, C) -> (B, 2T, O):
     input step t feeds outputs 2t - 1 + j for taps j = 0..3, so output 2m sums taps (m, 1)
     and (m - 1, 3), output 2m + 1 taps (m, 2) and (m + 1, 0)."""
 
@@ -75,12 +77,12 @@ class GemmConvTranspose1d(nn.Module):
                             else torch.zeros(out_c, 1))
 
     def forward(self, h: Tensor) -> Tensor:
-        B, C, T = h.shape
-        taps = (h.transpose(1, 2).reshape(B * T, C) @ self.weight).view(B, T, 4, self.out_c)
+        B, T, C = h.shape
+        taps = (h.reshape(B * T, C) @ self.weight).view(B, T, 4, self.out_c)
         even = taps[:, :, 1] + F.pad(taps[:, :-1, 3], (0, 0, 1, 0))
         odd = taps[:, :, 2] + F.pad(taps[:, 1:, 0], (0, 0, 0, 1))
         out = torch.stack([even, odd], dim=2).view(B, 2 * T, self.out_c)
-        return out.transpose(1, 2) + self.bias
+        return out + self.bias[:, 0]
 
 
 class GemmConvBlock(nn.Module):
@@ -94,8 +96,9 @@ class GemmConvBlock(nn.Module):
         self.norm_weight, self.norm_bias = _frozen(norm.weight), _frozen(norm.bias)
 
     def forward(self, h: Tensor) -> Tensor:
-        h = F.group_norm(self.conv(h), self.groups, self.norm_weight, self.norm_bias, self.eps)
-        return _mish(h)
+        h = F.group_norm(self.conv(h).transpose(1, 2), self.groups, self.norm_weight,
+                         self.norm_bias, self.eps)
+        return _mish(h).transpose(1, 2)
 
 
 class GemmResidualBlock(nn.Module):
@@ -111,7 +114,7 @@ class GemmResidualBlock(nn.Module):
 
 class GemmUnetBody(nn.Module):
     """The U-Net below its FiLM: (x (B, T, A), scales, biases) -> eps (B, T, A), with the
-    i-th residual block modulated by scales[i], biases[i], each (1 or B, c_i, 1)."""
+    i-th residual block modulated by scales[i], biases[i], each (1 or B, 1, c_i)."""
 
     def __init__(self, unet: ConditionalUnet1D):
         super().__init__()
@@ -127,7 +130,7 @@ class GemmUnetBody(nn.Module):
         self.final_conv = GemmConv1d(unet.final[1])
 
     def forward(self, x: Tensor, scales: list[Tensor], biases: list[Tensor]) -> Tensor:
-        h = x.transpose(1, 2)
+        h = x
         i, skips = 0, []
         for res1, res2, downsample in self.down:
             h = res2(res1(h, scales[i], biases[i]), scales[i + 1], biases[i + 1])
@@ -138,11 +141,11 @@ class GemmUnetBody(nn.Module):
             h = block(h, scales[i], biases[i])
             i += 1
         for res1, res2, upsample in self.up:
-            h = torch.cat([h, skips.pop()], dim=1)
+            h = torch.cat([h, skips.pop()], dim=2)
             h = res2(res1(h, scales[i], biases[i]), scales[i + 1], biases[i + 1])
             i += 2
             h = upsample(h)
-        return self.final_conv(self.final_block(h)).transpose(1, 2)
+        return self.final_conv(self.final_block(h))
 
 
 def residual_blocks(unet: ConditionalUnet1D) -> list[ConditionalResidualBlock1D]:
@@ -169,13 +172,13 @@ class GemmUnet(nn.Module):
         self.body = body if body is not None else GemmUnetBody(unet)
 
     def film_terms(self, k: Tensor, cond: Tensor) -> tuple[list[Tensor], list[Tensor]]:
-        """k (R,), cond (R, C) -> per residual block, scale and bias of shape (R, c, 1)."""
+        """k (R,), cond (R, C) -> per residual block, scale and bias of shape (R, 1, c)."""
         film = _mish(torch.cat([self.step_encoder(k), cond], dim=-1))
         terms = torch.addmm(self.film_bias, film, self.film_weight)
         scales, biases, at = [], [], 0
         for c in self.sizes:
-            scales.append(terms[:, at:at + c, None])
-            biases.append(terms[:, at + c:at + 2 * c, None])
+            scales.append(terms[:, None, at:at + c])
+            biases.append(terms[:, None, at + c:at + 2 * c])
             at += 2 * c
         return scales, biases
 
