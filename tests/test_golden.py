@@ -14,7 +14,9 @@ other planner reproduced this file exactly); `intentmaipp` from the
 bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29); `diffusion-im` from the
 bench of section 13 (seeds 0-19 of its 0-99, in which `greedy` and `intentmaipp`
 reproduced this file exactly); `aid-fast` from the bench of section 15 (seeds 0-19 of its
-0-99, in which `rigtree` reproduced this file exactly). Made with
+0-99, in which `rigtree` reproduced this file exactly), and again when session 9 gave its
+block `kernels: gemm` (section 16: `aid-fast@kernels=gemm` on 0-99, the records renamed; it
+equals the conv run to 1e-4 on 73 of 100 seeds, the rest diverging at near-ties). Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden DIR/records.jsonl [...]
