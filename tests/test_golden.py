@@ -11,7 +11,8 @@ paths). `aid` was recorded again when issue 13 gave its checkpoint new planning 
 independent run of the refactored tree gave the same seeds 0-9), and again when session 5
 warm-started 16 of its candidates (section 12, seeds 0-19 of the 0-99 bench, in which every
 other planner reproduced this file exactly); `intentmaipp` from the
-bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29); `diffusion-im` from the
+bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29), and again when session 9
+bundled its further-trained checkpoint (section 16, seeds 0-19 of its 0-99); `diffusion-im` from the
 bench of section 13 (seeds 0-19 of its 0-99, in which `greedy` and `intentmaipp`
 reproduced this file exactly); `aid-fast` from the bench of section 15 (seeds 0-19 of its
 0-99, in which `rigtree` reproduced this file exactly), and again when session 9 gave its
