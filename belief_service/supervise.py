@@ -81,6 +81,26 @@ def pin_threads() -> None:
         pass
 
 
+def die_with_parent() -> None:
+    """Linux: this process gets SIGTERM when its parent dies. A pool worker otherwise
+    outlives a killed `aid bench` and keeps computing (one ran an hour, unseen)."""
+    if sys.platform.startswith("linux"):
+        PR_SET_PDEATHSIG = 1
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        import multiprocessing
+
+        parent = multiprocessing.parent_process()
+        if parent is not None and os.getppid() != parent.pid:  # it died before the call
+            os._exit(1)
+
+
+def init_worker() -> None:
+    """The initializer of the bench and data-collection pool workers."""
+    die_with_parent()
+    pin_threads()
+
+
 def child_env() -> dict[str, str]:
     """A child's environment: ours, one thread, unbuffered output (its log is live)."""
     return {**{k: str(v) for k, v in MALLOC_ENV.items()}, **os.environ,

@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
-from belief_service.supervise import MALLOC_ENV, THREAD_VARS, pin_env, pin_threads
+from belief_service.supervise import MALLOC_ENV, THREAD_VARS, init_worker, pin_env
 
 
 def run_one(spec: str, agents: int, seed: int, scenario: dict) -> dict:
@@ -82,7 +82,7 @@ def run_jobs(jobs: list[tuple[str, int, int]], scenario: dict, workers: int, pro
     # Longest first (more agents) so the pool ends together.
     order = sorted(jobs, key=lambda j: -j[1])
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                             initializer=pin_threads) as pool:
+                             initializer=init_worker) as pool:
         futures = [pool.submit(run_one, s, a, seed, scenario) for s, a, seed in order]
         for f in as_completed(futures):
             rec = f.result()

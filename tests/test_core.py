@@ -7,6 +7,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -314,3 +315,39 @@ def test_children_inherit_the_allocator_settings_and_a_users_value_wins(monkeypa
     supervise.keep_freed_memory()
     assert os.environ["MALLOC_TRIM_THRESHOLD_"] == str(256 << 20)
     assert os.environ["MALLOC_TOP_PAD_"] == "4096"
+
+
+POOL_SCRIPT = """
+import os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from belief_service.supervise import init_worker
+
+def worker_pid():
+    return os.getpid()
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn"), initializer=init_worker) as pool:
+        print(pool.submit(worker_pid).result(), flush=True)
+        pool.submit(time.sleep, 60)
+        time.sleep(60)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_pool_workers_die_with_a_killed_parent(tmp_path):
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[1])
+    worker = int(parent.stdout.readline())
+    parent.kill()  # SIGKILL: no cleanup of its own runs
+    parent.wait()
+    for _ in range(100):
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
+    os.kill(worker, 9)
+    raise AssertionError("the pool worker outlived its killed parent")

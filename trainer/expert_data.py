@@ -184,7 +184,7 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from belief_service.supervise import pin_env, pin_threads
+    from belief_service.supervise import init_worker, pin_env
 
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"expert": expert, "scenario": scenario.model_dump(), "seeds": seeds,
@@ -195,7 +195,7 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
     pin_env()
     written, buffer = 0, []
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                             initializer=pin_threads) as pool:
+                             initializer=init_worker) as pool:
         sc = scenario.model_dump()
         for i in range(0, len(todo), shard_size):
             if deadline is not None and time.monotonic() > deadline:
