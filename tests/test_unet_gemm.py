@@ -10,6 +10,7 @@ from torch import nn
 
 from agent_node.episode import run_episode
 from agent_node.planners import make_planner
+from agent_node.planners.diffusion import _TRACED
 from agent_node.policy.checkpoint import save_checkpoint
 from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder
@@ -75,3 +76,7 @@ def test_a_planner_on_gemm_kernels_makes_the_same_decisions(tmp_path):
     for a, b in zip(gemm["paths"], conv["paths"], strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
     assert gemm["final_trace"] == pytest.approx(conv["final_trace"], rel=1e-4)
+    # ...and ran traced: the untraced fallback computes the same but is no faster (a module
+    # left in training mode once made every freeze fail, silently)
+    fast = _TRACED[planners[0].policy.denoiser][(12, "gemm")]
+    assert isinstance(fast.body, torch.jit.ScriptModule)

@@ -13,6 +13,7 @@ DDPM), overridable per spec.
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 import warnings
@@ -50,6 +51,7 @@ def resolve_checkpoint(name: str, ckpt: str | None) -> Path:
     return Path(ckpt) if ckpt else checkpoint_root() / BUNDLED[name]
 
 
+log = logging.getLogger(__name__)
 _TRACED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # unet -> {(batch, kernels): fast}
 _POLICIES: dict[tuple, LoadedPolicy] = {}
 
@@ -157,14 +159,16 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     if kernels == "gemm":
-                        gemm = GemmUnet(unet.eval())
+                        gemm = GemmUnet(unet.eval()).eval()  # freezing needs eval mode
                         with torch.backends.mkldnn.flags(enabled=False):
                             body = torch.jit.freeze(torch.jit.trace(
                                 gemm.body, (x, *gemm.film_terms(k[:1], c[:1]))))
                         cache[key] = GemmUnet(unet, body).eval()
                     else:
                         cache[key] = torch.jit.freeze(torch.jit.trace(unet.eval(), (x, k, c)))
-            except Exception:  # an exotic module tracing cannot follow: run it as it is
+            except Exception as e:  # an exotic module tracing cannot follow: run it as it is
+                log.warning("diffusion planner: tracing the U-Net failed (%s); running it "
+                            "untraced, which is slower", e)
                 cache[key] = GemmUnet(unet).eval() if kernels == "gemm" else unet
         return cache[key]
 
