@@ -163,7 +163,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
                         with torch.backends.mkldnn.flags(enabled=False):
                             body = torch.jit.freeze(torch.jit.trace(
                                 gemm.body, (x, *gemm.film_terms(k[:1], c[:1]))))
-                        cache[key] = GemmUnet(unet, body).eval()
+                        gemm.body = body
+                        cache[key] = gemm
                     else:
                         cache[key] = torch.jit.freeze(torch.jit.trace(unet.eval(), (x, k, c)))
             except Exception as e:  # an exotic module tracing cannot follow: run it as it is

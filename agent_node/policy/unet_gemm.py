@@ -73,8 +73,7 @@ class GemmConvTranspose1d(nn.Module):
             raise ValueError("GemmConvTranspose1d supports kernel 4, stride 2, padding 1 only")
         self.out_c = out_c
         self.weight = _frozen(conv.weight.permute(0, 2, 1).reshape(in_c, kernel * out_c))
-        self.bias = _frozen(conv.bias[:, None] if conv.bias is not None
-                            else torch.zeros(out_c, 1))
+        self.bias = _frozen(conv.bias if conv.bias is not None else torch.zeros(out_c))
 
     def forward(self, h: Tensor) -> Tensor:
         B, T, C = h.shape
@@ -82,7 +81,7 @@ class GemmConvTranspose1d(nn.Module):
         even = taps[:, :, 1] + F.pad(taps[:, :-1, 3], (0, 0, 1, 0))
         odd = taps[:, :, 2] + F.pad(taps[:, 1:, 0], (0, 0, 0, 1))
         out = torch.stack([even, odd], dim=2).view(B, 2 * T, self.out_c)
-        return out + self.bias[:, 0]
+        return out + self.bias
 
 
 class GemmConvBlock(nn.Module):
@@ -160,7 +159,7 @@ class GemmUnet(nn.Module):
     FiLM is computed on the distinct (step, condition) rows only: when every row of the
     batch shares them (the planner's case: one observation, one step), on one row."""
 
-    def __init__(self, unet: ConditionalUnet1D, body: nn.Module | None = None):
+    def __init__(self, unet: ConditionalUnet1D):
         super().__init__()
         self.horizon, self.action_dim, self.cond_dim = unet.horizon, unet.action_dim, unet.cond_dim
         self.step_encoder = unet.step_encoder
@@ -169,7 +168,7 @@ class GemmUnet(nn.Module):
         # all FiLM layers read the same input: one stacked GEMM gives every scale and bias
         self.film_weight = _frozen(torch.cat([f.weight for f in films]).t())
         self.film_bias = _frozen(torch.cat([f.bias for f in films]))
-        self.body = body if body is not None else GemmUnetBody(unet)
+        self.body = GemmUnetBody(unet)  # the planner swaps in a traced copy
 
     def film_terms(self, k: Tensor, cond: Tensor) -> tuple[list[Tensor], list[Tensor]]:
         """k (R,), cond (R, C) -> per residual block, scale and bias of shape (R, 1, c)."""
