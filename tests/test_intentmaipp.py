@@ -330,4 +330,5 @@ def test_a_run_from_a_trained_checkpoint_goes_on_with_new_seeds():
 
     assert _after_init_seeds({"training": {"seeds": "5000-5399"}}, 5000) == 5400
     assert _after_init_seeds({}, 5000) == 5000  # untrained (or hand-made): the first seed
+    assert _after_init_seeds({"training": {"seeds": "5000-5009,6000"}}, 5000) == 6001
     assert _after_init_seeds({"training": {"seeds": "odd"}}, 5000) == 5000

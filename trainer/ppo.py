@@ -33,6 +33,7 @@ from agent_node.policy.pointer_checkpoint import (
     load_pointer,
     save_pointer,
 )
+from belief_service.scenario import parse_seeds
 from trainer import dppo, dppo_config, dppo_inbox, dppo_state, dppo_trainer
 from trainer.dppo_workers import Workers
 from trainer.ppo_core import Learner, PPOConfig
@@ -65,9 +66,8 @@ class PPOTrainConfig(dppo_config.TrainConfig):
 def _after_init_seeds(meta: dict, default: int) -> int:
     """A run continued from a trained checkpoint goes on with the training seeds after the
     ones it was trained on (its config's training.seeds "a-b"), so no episode is replayed."""
-    seeds = str((meta.get("training") or {}).get("seeds", ""))
     try:
-        last = int(seeds.rsplit("-", 1)[-1])
+        last = max(parse_seeds((meta.get("training") or {}).get("seeds", "")))
     except ValueError:
         return default
     return max(default, last + 1)
