@@ -10,18 +10,27 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.spatial.distance import cdist
 
 SQRT3 = np.sqrt(3.0)
 
 
 def matern32(a: np.ndarray, b: np.ndarray, length_scale: float, prior_var: float = 1.0):
     """Matern 3/2 covariance between point sets a (n,2) and b (m,2)."""
-    # Per coordinate rather than one (n, m, 2) difference: the same operations in the same
-    # order (bit-identical results), with no (n, m, 2) temporary: 2-3x faster at 256 x 900.
-    dx = a[:, 0, None] - b[None, :, 0]
-    dy = a[:, 1, None] - b[None, :, 1]
-    r = SQRT3 * np.sqrt(dx * dx + dy * dy) / length_scale
-    return prior_var * (1.0 + r) * np.exp(-r)
+    # scipy's cdist sums (a - b)^2 per coordinate in C, and the in-place steps below repeat
+    # prior_var * (1 + r) * exp(-r) operation for operation: bit-identical to the (n, m, 2)
+    # broadcast form (tests/test_core.py), with no temporaries: 2.5x faster at 256 x 900,
+    # the planners' scoring size.
+    r = cdist(a, b)
+    r *= SQRT3
+    r /= length_scale
+    out = np.negative(r)
+    np.exp(out, out=out)
+    r += 1.0
+    if prior_var != 1.0:
+        r *= prior_var
+    out *= r
+    return out
 
 
 class GP:
@@ -95,7 +104,11 @@ class GP:
         """L^-1 K(X, points): the building block of every posterior at points."""
         if self.n == 0:
             return np.zeros((0, len(points)))
-        return solve_triangular(self.L, self.kernel(self.X, points), lower=True)
+        if not np.isfinite(points).all():
+            raise ValueError("query points must be finite")
+        # L is ours and finite (add checks its inputs): skip scipy's scan of it each call.
+        return solve_triangular(self.L, self.kernel(self.X, points), lower=True,
+                                check_finite=False)
 
     def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at points (m,2)."""

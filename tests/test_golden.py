@@ -14,7 +14,9 @@ other planner reproduced this file exactly); `intentmaipp` from the
 bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29), and again when session 9
 bundled its further-trained checkpoint (section 16, seeds 0-19 of its 0-99); `diffusion-im` from the
 bench of section 13 (seeds 0-19 of its 0-99, in which `greedy` and `intentmaipp`
-reproduced this file exactly); `aid-fast` from the bench of section 15 (seeds 0-19 of its
+reproduced this file exactly); `diffusion-im-ft` from the bench of section 17 (seeds 0-19
+of its 0-99, run from runs/s8/dppo-im-block/best, the files copied into checkpoints/);
+`aid-fast` from the bench of section 15 (seeds 0-19 of its
 0-99, in which `rigtree` reproduced this file exactly), and again when session 9 gave its
 block `kernels: gemm` (section 16: `aid-fast@kernels=gemm` on 0-99, the records renamed; it
 equals the conv run to 1e-4 on 73 of 100 seeds, the rest diverging at near-ties). Made with
@@ -40,7 +42,8 @@ OLD = json.loads((HERE / "diffusion_3agents_seeds0-4.json").read_text())
 BENCH_FILE = HERE / "bench_3agents_seeds0-19.json"
 BENCH = json.loads(BENCH_FILE.read_text()) if BENCH_FILE.exists() else {}
 FAST = {"greedy": (0, 1, 2), "random": (0, 1, 2), "rigtree": (0,), "rigtree-pm": (0,),
-        "diffusion-ft": (1,), "diffusion-im": (0,), "intentmaipp": (0,), "aid-fast": (0,)}
+        "diffusion-ft": (1,), "diffusion-im": (0,), "diffusion-im-ft": (0,),
+        "intentmaipp": (0,), "aid-fast": (0,)}
 
 
 def golden_entry(rec: dict) -> dict:

@@ -35,9 +35,10 @@ from belief_service.scenario import Scenario
 # torch warns about Intel-GPU TF32 whenever the oneDNN flag is toggled; it does not apply.
 warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
-# the paper's rows: AID cloned from RIG-tree (PT, PT + FT) and from IntentMAIPP (PT); `aid` is
-# the project's best learned planner (docs/MODEL_CARD.md)
-BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "aid", "aid-fast")}
+# the paper's rows: AID cloned from RIG-tree (PT, PT + FT) and from IntentMAIPP (PT, PT + FT);
+# `aid` is the project's best learned planner (docs/MODEL_CARD.md)
+BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft",
+                                   "aid", "aid-fast")}
 ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
 
 

@@ -345,19 +345,37 @@ class DDPM:
         x = torch.randn((B * n_samples, *shape), device=dev, generator=generator)
         if warm is not None and warm[1] not in ks:
             raise ValueError(f"warm start at step {warm[1]}, not a step of the chain {ks}")
+        # Before the warm entry the last W samples of each condition are denoised only to be
+        # replaced: unless the chain is kept, denoise the cold ones alone (rows are
+        # independent, so the result is the same; the noise drawn is the same too).
+        cold = (n_samples - warm[0].shape[0]
+                if warm is not None and not return_chain and 0 < warm[0].shape[0] <= n_samples
+                else n_samples)
+        entered = warm is None
         chain, means, stds = [x], [], []
         for k, k_prev in zip(ks, k_prevs, strict=True):
             if warm is not None and k == warm[1]:
                 x = self._enter_warm(x, warm[0], k, B, n_samples, generator)
                 chain[-1] = x  # the chain records what step k actually denoised
+                entered = True
             use_ft = ft_model is not None and k < self.ft_steps
-            mean, std = self.ddim_mean_std(ft_model if use_ft else model, x, k, k_prev,
-                                           ft_cond if use_ft else cond, eta, min_std)
             last = k_prev < 0
+            rows = n_samples if entered else cold
+            x_in, c_in = _first(x, B, n_samples, rows), _first(ft_cond if use_ft else cond,
+                                                              B, n_samples, rows)
+            mean, std = self.ddim_mean_std(ft_model if use_ft else model, x_in, k, k_prev,
+                                           c_in, eta, min_std)
             if deterministic or (min_std is None and (last or eta == 0)):
-                x = mean
+                out = mean
             else:
-                x = mean + std * torch.randn(x.shape, device=dev, generator=generator)
+                noise = torch.randn(x.shape, device=dev, generator=generator)
+                out = mean + std * _first(noise, B, n_samples, rows)
+            if rows < n_samples:  # the warm rows keep their stale values until the entry
+                x = x.view(B, n_samples, *x.shape[1:]).clone()
+                x[:, :rows] = out.view(B, rows, *x.shape[2:])
+                x = x.view(B * n_samples, *x.shape[2:])
+            else:
+                x = out
             if last:
                 x = x.clamp(-self.clip_sample, self.clip_sample)
             chain.append(x)
@@ -380,6 +398,13 @@ class DDPM:
         x = x.view(B, n_samples, *x.shape[1:]).clone()
         x[:, n_samples - W:] = noisy.view(B, W, *x.shape[2:])
         return x.view(B * n_samples, *x.shape[2:])
+
+
+def _first(t: Tensor, B: int, n_samples: int, rows: int) -> Tensor:
+    """t (B * n, ...) restricted to the first `rows` samples of each condition."""
+    if rows == n_samples:
+        return t
+    return t.view(B, n_samples, *t.shape[1:])[:, :rows].reshape(B * rows, *t.shape[1:])
 
 
 def _result(x: Tensor, chain: list[Tensor], means: list[Tensor], stds: list[Tensor], B: int,
