@@ -49,18 +49,28 @@ def machine() -> dict:
 
 def bench(specs: list[str], sizes: list[int], seeds: list[int], scenario: dict, workers: int,
           baseline: str | None = None, out: Path | None = None, progress=None,
-          command: list[str] | None = None) -> tuple[list[dict], dict]:
+          command: list[str] | None = None, resume: bool = False) -> tuple[list[dict], dict]:
     """`aid bench` without the terminal: every (spec, team size, seed) episode on `workers`
     spawned workers, `progress(done, total)` after each. With `out`, records land in
     records.partial.jsonl as they come (a crash keeps what ran), then records.jsonl and
-    bench.json. Returns the records and the summary table."""
+    bench.json. With `resume`, the episodes already in out's records are kept and only the
+    rest run (a long bench can span sessions). Returns the records and the summary table."""
     jobs = [(s, n, seed) for s in specs for n in sizes for seed in seeds]
     records: list[dict] = []
     partial = None
+    if resume and out is None:
+        raise ResumeError("resuming a bench needs its output directory")
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+        if resume:
+            records = kept_records(out, jobs, scenario)
         partial = open(out / "records.partial.jsonl", "w")
-    for rec in run_jobs(jobs, scenario, workers):
+        for rec in records:  # rewritten whole: a line torn by a crash is gone
+            partial.write(json.dumps(rec) + "\n")
+        partial.flush()
+    kept = len(records)
+    done = {(r["planner"], r["agents"], r["seed"]) for r in records}
+    for rec in run_jobs([j for j in jobs if j not in done], scenario, workers):
         records.append(rec)
         if partial is not None:
             partial.write(json.dumps(rec) + "\n")
@@ -70,17 +80,51 @@ def bench(specs: list[str], sizes: list[int], seeds: list[int], scenario: dict, 
     summary = summarize(records, baseline)
     if out is not None:
         partial.close()
-        write_outputs(out, records, summary, command or sys.argv, workers)
+        write_outputs(out, records, summary, command or sys.argv, workers, resumed=kept)
         (out / "records.partial.jsonl").unlink()
     return records, summary
+
+
+class ResumeError(ValueError):
+    """The directory holds records a resumed bench cannot keep."""
+
+
+def kept_records(out: Path, jobs: list[tuple[str, int, int]], scenario: dict) -> list[dict]:
+    """The records a resumed bench keeps: records.partial.jsonl (or a finished run's
+    records.jsonl), each one an episode of this bench with the same scenario. A record of
+    another bench is refused, so two benches never mix in one table."""
+    wanted = set(jobs)
+    path = out / "records.partial.jsonl"
+    if not path.exists():
+        path = out / "records.jsonl"
+    if not path.exists():
+        return []
+    kept: dict[tuple[str, int, int], dict] = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            rec = json.loads(line)
+            key = (rec["planner"], rec["agents"], rec["seed"])
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue  # the last line of a crashed run may be torn: that episode runs again
+        if key not in wanted:
+            raise ResumeError(f"{path}:{n} is {key[0]!r} at {key[1]} agents, seed {key[2]}: not "
+                             "an episode of this bench (resume with the same --planners, "
+                             "--agents and --seeds)")
+        if rec.get("scenario") != {**scenario, "agents": key[1]}:
+            raise ResumeError(f"{path}:{n} was run with scenario {rec.get('scenario')}, not "
+                             "this bench's (resume with the same scenario options)")
+        kept[key] = rec
+    return list(kept.values())
 
 
 def run_jobs(jobs: list[tuple[str, int, int]], scenario: dict, workers: int, progress=None):
     """Run (spec, agents, seed) jobs on spawned single-thread workers; yields records."""
     pin_env()
     ctx = get_context("spawn")
-    # Longest first (more agents) so the pool ends together.
-    order = sorted(jobs, key=lambda j: -j[1])
+    # Longest first (more agents) so the pool ends together; then seed by seed, every planner
+    # on a seed before the next seed, so a drift of the machine's speed during a long bench
+    # touches all planners alike and their time ratios stay fair.
+    order = sorted(jobs, key=lambda j: (-j[1], j[2]))
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
                              initializer=init_worker) as pool:
         futures = [pool.submit(run_one, s, a, seed, scenario) for s, a, seed in order]
@@ -148,7 +192,7 @@ def paired(base: list[dict], other: list[dict], n_boot: int) -> dict:
 
 
 def write_outputs(out: Path, records: list[dict], summary: dict, command: list[str],
-                  workers: int) -> None:
+                  workers: int, resumed: int = 0) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "records.jsonl", "w") as f:
         for r in sorted(records, key=lambda r: (r["planner"], r["agents"], r["seed"])):
@@ -158,4 +202,6 @@ def write_outputs(out: Path, records: list[dict], summary: dict, command: list[s
             "threads": {"per_worker": 1, "vars": list(THREAD_VARS), "torch": 1},
             "allocator": {k: os.environ.get(k) for k in MALLOC_ENV},
             "workers": workers, "machine": machine(), "summary": summary}
+    if resumed:  # their times were measured in an earlier run, perhaps on another day
+        meta["resumed_records"] = resumed
     (out / "bench.json").write_text(json.dumps(meta, indent=2))

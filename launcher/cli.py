@@ -42,11 +42,14 @@ def bench(
     workers: int = typer.Option(2, min=1, help="spawned worker processes"),
     baseline: Optional[str] = typer.Option(None, help="planner for paired differences"),
     out: Optional[Path] = typer.Option(None, help="write records.jsonl and bench.json here"),
+    resume: bool = typer.Option(False, "--resume", help="keep the episodes already in --out "
+                                "(records.partial.jsonl of a stopped run) and run the rest"),
     scenario_overrides: dict = None,
 ):
     """Benchmark planners in-process: a Table-1-style table of final trace and time."""
     from rich.progress import Progress
 
+    from launcher.bench import ResumeError
     from launcher.bench import bench as run_bench
     from launcher.report import print_summary
 
@@ -55,6 +58,8 @@ def bench(
     seed_list = seeds_option(seeds)
     if baseline is not None and baseline not in specs:
         raise bad("--baseline", f"{baseline!r} is not among --planners ({planners})")
+    if resume and out is None:
+        raise bad("--resume", "needs --out, the directory of the bench to continue")
     base_sc = make_scenario(scenario_overrides, sizes[0]).model_dump()
     for n in sizes:
         make_scenario(scenario_overrides, n)
@@ -67,8 +72,11 @@ def bench(
             if not sys.stdout.isatty() and done % max(1, total // 20) == 0:
                 typer.echo(f"bench: {done}/{total} episodes", err=True)
 
-        _, summary = run_bench(specs, sizes, seed_list, base_sc, workers, baseline, out,
-                               progress)
+        try:
+            _, summary = run_bench(specs, sizes, seed_list, base_sc, workers, baseline, out,
+                                   progress, resume=resume)
+        except ResumeError as e:
+            raise bad("--resume", str(e)) from None
     print_summary(summary)
     if out is not None:
         typer.echo(f"wrote {out}/records.jsonl and {out}/bench.json")

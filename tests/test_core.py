@@ -277,6 +277,43 @@ def test_bench_writes_records_and_summary(tmp_path):
     assert lo <= row["vs_baseline"]["trace_diff_mean"] <= hi
 
 
+
+def test_bench_resume_keeps_what_ran_and_runs_the_rest(tmp_path):
+    """A bench stopped part-way (its last line torn) resumes: the kept episodes are not run
+    again (their records come back byte for byte), the rest run, and the table equals an
+    uninterrupted run's."""
+    args = ["bench", "--planners", "greedy,random", "--agents", "2", "--seeds", "0-2",
+            "--budget", "0.4", "--workers", "1"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert cli(*args, "--out", str(full)).returncode == 0
+    lines = (full / "records.jsonl").read_text().splitlines()
+    kept = [ln for ln in lines if json.loads(ln)["planner"] == "greedy"]
+    part.mkdir()
+    (part / "records.partial.jsonl").write_text("\n".join(kept) + "\n" + lines[-1][:40])
+    r = cli(*args, "--out", str(part), "--resume")
+    assert r.returncode == 0, r.stderr
+    got = (part / "records.jsonl").read_text().splitlines()
+    assert [ln for ln in got if json.loads(ln)["planner"] == "greedy"] == kept
+    assert [json.loads(ln)["final_trace"] for ln in got] == [
+        json.loads(ln)["final_trace"] for ln in lines]
+    assert json.loads((part / "bench.json").read_text())["resumed_records"] == 3
+    assert not (part / "records.partial.jsonl").exists()
+
+
+def test_bench_resume_refuses_records_of_another_bench(tmp_path):
+    args = ["bench", "--planners", "greedy", "--agents", "2", "--seeds", "0", "--budget", "0.4",
+            "--workers", "1", "--out", str(tmp_path)]
+    assert cli(*args).returncode == 0
+    before = (tmp_path / "records.jsonl").read_text()
+    r = cli(*args[:-2], "--budget", "0.5", "--out", str(tmp_path), "--resume")
+    assert r.returncode == 2 and "--resume" in r.stderr and "scenario" in r.stderr, r.stderr
+    r = cli("bench", "--planners", "random", "--agents", "2", "--seeds", "0", "--budget", "0.4",
+            "--out", str(tmp_path), "--resume")
+    assert r.returncode == 2 and "'greedy' at 2 agents, seed 0" in r.stderr, r.stderr
+    assert (tmp_path / "records.jsonl").read_text() == before  # nothing lost
+    r = cli("bench", "--seeds", "0", "--resume")
+    assert r.returncode == 2 and "--out" in r.stderr
+
 FAULTS = """
 import resource, sys
 import numpy as np
