@@ -201,6 +201,34 @@ def test_warm_candidates_keep_their_guess_at_low_noise_and_forget_it_at_pure_noi
         ddpm.sample(model, cond, 4, shape=(1, 2), warm=(guess[:2], 5))
 
 
+
+@pytest.mark.parametrize("eta", [0.0, 0.5])
+def test_warm_rows_are_not_denoised_before_they_enter(eta):
+    """Before the warm entry the warm rows would be replaced anyway: without a kept chain the
+    sampler denoises only the cold ones. The same samples (the same noise drawn), fewer rows:
+    a real U-Net, 2 conditions x 6 candidates, 4 warm entering at the third of 4 steps."""
+    torch.manual_seed(1)
+    unet = ConditionalUnet1D(2, 16, 8, channels=(8, 16), n_groups=4, step_embed_dim=8).eval()
+    rows: list[int] = []
+
+    def model(x, k, cond):
+        rows.append(x.shape[0])
+        return unet(x, k, cond)
+
+    ddpm = DDPM(20)
+    cond, guess = torch.randn(2, 16), 0.3 * torch.randn(4, 8, 2)
+    level = ddpm.chain_steps("ddim", 4)[0][2]
+    out = {}
+    for keep in (True, False):
+        rows.clear()
+        g = torch.Generator().manual_seed(3)
+        out[keep] = ddpm.sample(model, cond, 6, shape=(8, 2), generator=g, sampler="ddim",
+                                steps=4, eta=eta, warm=(guess, level), return_chain=keep).x0
+        out[keep, "rows"] = list(rows)
+    assert torch.equal(out[True], out[False])
+    assert out[True, "rows"] == [12, 12, 12, 12]
+    assert out[False, "rows"] == [4, 4, 12, 12]  # 2 conditions x 2 cold, then all
+
 def test_warm_start_refines_the_previous_plan_and_is_dropped_on_reset_and_swap(tmp_path):
     torch.manual_seed(0)
     cfg = PolicyConfig.tiny()
