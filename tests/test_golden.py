@@ -10,7 +10,9 @@ paths). `aid` was recorded again when issue 13 gave its checkpoint new planning 
 (DDIM 5 steps x 32 candidates; the bench of docs/BENCHMARKS.md section 10, seeds 0-19; an
 independent run of the refactored tree gave the same seeds 0-9), and again when session 5
 warm-started 16 of its candidates (section 12, seeds 0-19 of the 0-99 bench, in which every
-other planner reproduced this file exactly); `intentmaipp` from the
+other planner reproduced this file exactly), and again when session 10 gave it 64 candidates,
+32 warm, on the gemm kernels (section 17.3: `aid@kernels=gemm,candidates=64,warm_candidates=32`
+on 0-99, the records renamed); `intentmaipp` from the
 bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29), and again when session 9
 bundled its further-trained checkpoint (section 16, seeds 0-19 of its 0-99); `diffusion-im` from the
 bench of section 13 (seeds 0-19 of its 0-99, in which `greedy` and `intentmaipp`
