@@ -345,12 +345,13 @@ class DDPM:
         x = torch.randn((B * n_samples, *shape), device=dev, generator=generator)
         if warm is not None and warm[1] not in ks:
             raise ValueError(f"warm start at step {warm[1]}, not a step of the chain {ks}")
+        if warm is not None and not 0 < warm[0].shape[0] <= n_samples:
+            raise ValueError(f"{warm[0].shape[0]} warm guesses for {n_samples} samples per "
+                             "condition")
         # Before the warm entry the last W samples of each condition are denoised only to be
         # replaced: unless the chain is kept, denoise the cold ones alone (rows are
         # independent, so the result is the same; the noise drawn is the same too).
-        cold = (n_samples - warm[0].shape[0]
-                if warm is not None and not return_chain and 0 < warm[0].shape[0] <= n_samples
-                else n_samples)
+        cold = n_samples - warm[0].shape[0] if warm is not None and not return_chain else n_samples
         entered = warm is None
         chain, means, stds = [x], [], []
         for k, k_prev in zip(ks, k_prevs, strict=True):
@@ -390,8 +391,6 @@ class DDPM:
         """x (B * n, T, A) with each condition's last W samples replaced by the W guesses
         noised to level k."""
         W = guesses.shape[0]
-        if not 0 < W <= n_samples:
-            raise ValueError(f"{W} warm guesses for {n_samples} samples per condition")
         noise = torch.randn((B, *guesses.shape), device=x.device, generator=generator)
         noisy = self.add_noise(guesses.to(x).expand(B, *guesses.shape).reshape(-1, *x.shape[1:]),
                                noise.view(-1, *x.shape[1:]), k)
