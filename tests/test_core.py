@@ -277,7 +277,6 @@ def test_bench_writes_records_and_summary(tmp_path):
     assert lo <= row["vs_baseline"]["trace_diff_mean"] <= hi
 
 
-
 def test_bench_resume_keeps_what_ran_and_runs_the_rest(tmp_path):
     """A bench stopped part-way (its last line torn) resumes: the kept episodes are not run
     again (their records come back byte for byte), the rest run, and the table equals an
@@ -301,11 +300,11 @@ def test_bench_resume_keeps_what_ran_and_runs_the_rest(tmp_path):
 
 
 def test_bench_resume_refuses_records_of_another_bench(tmp_path):
-    args = ["bench", "--planners", "greedy", "--agents", "2", "--seeds", "0", "--budget", "0.4",
-            "--workers", "1", "--out", str(tmp_path)]
-    assert cli(*args).returncode == 0
+    args = ["bench", "--planners", "greedy", "--agents", "2", "--seeds", "0", "--workers", "1",
+            "--out", str(tmp_path)]
+    assert cli(*args, "--budget", "0.4").returncode == 0
     before = (tmp_path / "records.jsonl").read_text()
-    r = cli(*args[:-2], "--budget", "0.5", "--out", str(tmp_path), "--resume")
+    r = cli(*args, "--budget", "0.5", "--resume")
     assert r.returncode == 2 and "--resume" in r.stderr and "scenario" in r.stderr, r.stderr
     r = cli("bench", "--planners", "random", "--agents", "2", "--seeds", "0", "--budget", "0.4",
             "--out", str(tmp_path), "--resume")
@@ -313,6 +312,7 @@ def test_bench_resume_refuses_records_of_another_bench(tmp_path):
     assert (tmp_path / "records.jsonl").read_text() == before  # nothing lost
     r = cli("bench", "--seeds", "0", "--resume")
     assert r.returncode == 2 and "--out" in r.stderr
+
 
 FAULTS = """
 import resource, sys
