@@ -49,13 +49,15 @@ def machine() -> dict:
 
 def bench(specs: list[str], sizes: list[int], seeds: list[int], scenario: dict, workers: int,
           baseline: str | None = None, out: Path | None = None, progress=None,
-          command: list[str] | None = None, resume: bool = False) -> tuple[list[dict], dict]:
+          command: list[str] | None = None, resume: bool = False,
+          seeds_for: dict[str, list[int]] | None = None) -> tuple[list[dict], dict]:
     """`aid bench` without the terminal: every (spec, team size, seed) episode on `workers`
-    spawned workers, `progress(done, total)` after each. With `out`, records land in
+    spawned workers, `progress(done, total)` after each. `seeds_for` gives a planner fewer
+    seeds than the others (a slow baseline timed on a few). With `out`, records land in
     records.partial.jsonl as they come (a crash keeps what ran), then records.jsonl and
     bench.json. With `resume`, the episodes already in out's records are kept and only the
     rest run (a long bench can span sessions). Returns the records and the summary table."""
-    jobs = [(s, n, seed) for s in specs for n in sizes for seed in seeds]
+    jobs = bench_jobs(specs, sizes, seeds, seeds_for or {})
     records: list[dict] = []
     partial = None
     if resume and out is None:
@@ -80,9 +82,23 @@ def bench(specs: list[str], sizes: list[int], seeds: list[int], scenario: dict, 
     summary = summarize(records, baseline)
     if out is not None:
         partial.close()
-        write_outputs(out, records, summary, command or sys.argv, workers, resumed=kept)
+        write_outputs(out, records, summary, command or sys.argv, workers, resumed=kept,
+                      seeds_for=seeds_for)
         (out / "records.partial.jsonl").unlink()
     return records, summary
+
+
+def bench_jobs(specs: list[str], sizes: list[int], seeds: list[int],
+               seeds_for: dict[str, list[int]]) -> list[tuple[str, int, int]]:
+    """The (spec, team size, seed) episodes of a bench; a planner in `seeds_for` runs only
+    its own seeds, which must be among `seeds` so that every pair has its baseline."""
+    for spec, own in seeds_for.items():
+        if spec not in specs:
+            raise ValueError(f"{spec!r} is not among the planners")
+        if not set(own) <= set(seeds):
+            raise ValueError(f"{spec!r}'s seeds {sorted(set(own) - set(seeds))} are not "
+                             "among the bench's seeds")
+    return [(s, n, seed) for s in specs for n in sizes for seed in seeds_for.get(s, seeds)]
 
 
 class ResumeError(ValueError):
@@ -192,7 +208,8 @@ def paired(base: list[dict], other: list[dict], n_boot: int) -> dict:
 
 
 def write_outputs(out: Path, records: list[dict], summary: dict, command: list[str],
-                  workers: int, resumed: int = 0) -> None:
+                  workers: int, resumed: int = 0,
+                  seeds_for: dict[str, list[int]] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "records.jsonl", "w") as f:
         for r in sorted(records, key=lambda r: (r["planner"], r["agents"], r["seed"])):
@@ -202,6 +219,8 @@ def write_outputs(out: Path, records: list[dict], summary: dict, command: list[s
             "threads": {"per_worker": 1, "vars": list(THREAD_VARS), "torch": 1},
             "allocator": {k: os.environ.get(k) for k in MALLOC_ENV},
             "workers": workers, "machine": machine(), "summary": summary}
+    if seeds_for:
+        meta["seeds_for"] = seeds_for
     if resumed:  # their times were measured in an earlier run, perhaps on another day
         meta["resumed_records"] = resumed
     (out / "bench.json").write_text(json.dumps(meta, indent=2))

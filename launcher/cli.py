@@ -19,6 +19,7 @@ from launcher.options import (
     int_list,
     make_scenario,
     planner_list,
+    seeds_for_option,
     seeds_option,
     warn_seed_range,
     with_scenario_options,
@@ -44,6 +45,8 @@ def bench(
     out: Optional[Path] = typer.Option(None, help="write records.jsonl and bench.json here"),
     resume: bool = typer.Option(False, "--resume", help="keep the episodes already in --out "
                                 "(records.partial.jsonl of a stopped run) and run the rest"),
+    seeds_for: list[str] = typer.Option([], "--seeds-for", help="PLANNER=SEEDS: fewer seeds "
+                                        "for one planner (repeatable), e.g. rigtree-naive=0-9"),
     scenario_overrides: dict = None,
 ):
     """Benchmark planners in-process: a Table-1-style table of final trace and time."""
@@ -60,10 +63,11 @@ def bench(
         raise bad("--baseline", f"{baseline!r} is not among --planners ({planners})")
     if resume and out is None:
         raise bad("--resume", "needs --out, the directory of the bench to continue")
+    own_seeds = seeds_for_option(seeds_for, specs, seed_list)
     base_sc = make_scenario(scenario_overrides, sizes[0]).model_dump()
     for n in sizes:
         make_scenario(scenario_overrides, n)
-    total = len(specs) * len(sizes) * len(seed_list)
+    total = len(sizes) * sum(len(own_seeds.get(s, seed_list)) for s in specs)
     with Progress(disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("bench", total=total)
 
@@ -74,7 +78,7 @@ def bench(
 
         try:
             _, summary = run_bench(specs, sizes, seed_list, base_sc, workers, baseline, out,
-                                   progress, resume=resume)
+                                   progress, resume=resume, seeds_for=own_seeds)
         except ResumeError as e:
             raise bad("--resume", str(e)) from None
     print_summary(summary)

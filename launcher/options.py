@@ -65,6 +65,24 @@ def seeds_option(text: str, param: str = "--seeds") -> list[int]:
         raise bad(param, str(e)) from None
 
 
+def seeds_for_option(items: list[str], specs: list[str], seeds: list[int],
+                     param: str = "--seeds-for") -> dict[str, list[int]]:
+    """`PLANNER=SEEDS` items: a planner of the bench that runs on fewer of its seeds. The
+    split is at the last `=`, since a planner spec may hold options (`aid@candidates=64`)."""
+    own: dict[str, list[int]] = {}
+    for item in items:
+        spec, eq, text = item.rpartition("=")
+        if not eq or not spec:
+            raise bad(param, f"{item!r} is not PLANNER=SEEDS (e.g. rigtree-naive=0-9)")
+        if spec not in specs:
+            raise bad(param, f"{spec!r} is not among --planners")
+        own[spec] = seeds_option(text, param)
+        extra = sorted(set(own[spec]) - set(seeds))
+        if extra:
+            raise bad(param, f"{spec!r}'s seeds {extra} are not among --seeds")
+    return own
+
+
 def int_list(text: str, param: str, minimum: int = 1) -> list[int]:
     try:
         values = [int(x) for x in text.split(",") if x.strip()]

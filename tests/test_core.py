@@ -314,6 +314,26 @@ def test_bench_resume_refuses_records_of_another_bench(tmp_path):
     assert r.returncode == 2 and "--out" in r.stderr
 
 
+def test_bench_seeds_for_gives_one_planner_fewer_seeds(tmp_path):
+    """A slow baseline timed on a few seeds: its episodes run on those only, the others on
+    all, the pairs are over the shared seeds, and a bad item names --seeds-for."""
+    args = ["bench", "--planners", "greedy,random", "--agents", "2", "--seeds", "0-2",
+            "--budget", "0.4", "--workers", "1", "--baseline", "greedy"]
+    r = cli(*args, "--seeds-for", "random=1", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(ln) for ln in (tmp_path / "records.jsonl").read_text().splitlines()]
+    assert sorted((r["planner"], r["seed"]) for r in recs) == [
+        ("greedy", 0), ("greedy", 1), ("greedy", 2), ("random", 1)]
+    meta = json.loads((tmp_path / "bench.json").read_text())
+    assert meta["seeds_for"] == {"random": [1]}
+    row = next(r for r in meta["summary"]["rows"] if r["planner"] == "random")
+    assert row["episodes"] == 1 and row["vs_baseline"]["seeds"] == 1
+    for item, why in [("random=5", "[5] are not among --seeds"),
+                      ("rigtree=0", "not among --planners"), ("random", "PLANNER=SEEDS")]:
+        r = cli(*args, "--seeds-for", item)
+        assert r.returncode == 2 and "--seeds-for" in r.stderr and why in r.stderr, r.stderr
+
+
 FAULTS = """
 import resource, sys
 import numpy as np
