@@ -207,6 +207,28 @@ def paired(base: list[dict], other: list[dict], n_boot: int) -> dict:
             "wins": int((dt < 0).sum()), "time_ratio_mean": float(ratio.mean())}
 
 
+EPISODE_COLUMNS = ["planner", "agents", "seed", "final_trace", "wall_time_s", "decisions",
+                   "decision_ms_p50"]
+
+
+def write_episodes_csv(path: Path, records: list[dict]) -> None:
+    """One line an episode, small enough to keep beside a table (records.jsonl holds the
+    paths and measurements too, about 200 kB an episode at 10 agents): enough to pair a
+    later bench with this one seed by seed."""
+    import csv
+
+    import numpy as np
+
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(EPISODE_COLUMNS)
+        for r in sorted(records, key=lambda r: (r["planner"], r["agents"], r["seed"])):
+            secs = [d["seconds"] for d in r["decisions"]]
+            p50 = float(np.percentile(secs, 50) * 1e3) if secs else float("nan")
+            w.writerow([r["planner"], r["agents"], r["seed"], repr(r["final_trace"]),
+                        f"{r['wall_time_s']:.4f}", len(secs), f"{p50:.3f}"])
+
+
 def write_outputs(out: Path, records: list[dict], summary: dict, command: list[str],
                   workers: int, resumed: int = 0,
                   seeds_for: dict[str, list[int]] | None = None) -> None:
@@ -219,6 +241,7 @@ def write_outputs(out: Path, records: list[dict], summary: dict, command: list[s
             "threads": {"per_worker": 1, "vars": list(THREAD_VARS), "torch": 1},
             "allocator": {k: os.environ.get(k) for k in MALLOC_ENV},
             "workers": workers, "machine": machine(), "summary": summary}
+    write_episodes_csv(out / "episodes.csv", records)
     if seeds_for:
         meta["seeds_for"] = seeds_for
     if resumed:  # their times were measured in an earlier run, perhaps on another day

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import platform
@@ -269,6 +270,11 @@ def test_bench_writes_records_and_summary(tmp_path):
             "trace_curve", "paths", "intents", "measurements"}
     assert need <= set(recs[0])
     assert recs[0]["scenario"]["noise_var"] == 1e-6
+    with open(tmp_path / "episodes.csv") as f:  # the compact table: the same traces, exactly
+        rows = list(csv.DictReader(f))
+    assert [(r["planner"], int(r["seed"]), float(r["final_trace"])) for r in rows] == [
+        (r["planner"], r["seed"], r["final_trace"]) for r in recs]
+    assert [int(r["decisions"]) for r in rows] == [len(r["decisions"]) for r in recs]
     meta = json.loads((tmp_path / "bench.json").read_text())
     assert meta["threads"]["per_worker"] == 1
     row = next(r for r in meta["summary"]["rows"] if r["planner"] == "greedy")
