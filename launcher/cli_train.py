@@ -100,12 +100,18 @@ def train_distill_cmd(
     eval_seeds: str = typer.Option("100-119", help="validation seeds (100-199; 8 chose the "
                                    "wrong checkpoint once); 'none': keep the lowest "
                                    "validation loss instead"),
+    target: str = typer.Option("noise", help="noise: learn the teacher's noise prediction "
+                               "(samples with the teacher's chain); chain: learn what its "
+                               "DDIM chain outputs, in one call (sampler 'direct')"),
+    init: Optional[Path] = typer.Option(None, help="checkpoint whose U-Net (of the student's "
+                                        "channels) the student starts from"),
     device: str = typer.Option("cpu", help="cpu or cuda"),
     threads: int = typer.Option(2, min=1, help="torch threads"),
     resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),
     max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
 ):
-    """Distil a checkpoint's denoiser into a narrower U-Net (same encoder, same planning)."""
+    """Distil a checkpoint's denoiser into a narrower U-Net (same encoder), or its whole
+    sampler into a one-step student (--target chain)."""
     import torch
 
     from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
@@ -131,13 +137,27 @@ def train_distill_cmd(
         PolicyConfig.from_dict(start.config.to_dict() | {"unet_channels": list(widths)})
     except ValueError as e:
         raise bad("--channels", str(e)) from None
+    if target not in ("noise", "chain"):
+        raise bad("--target", f"expected noise or chain, got {target!r}")
+    if target == "chain" and (start.planning.sampler != "ddim" or start.planning.eta != 0.0):
+        raise bad("--target", f"chain distils a deterministic DDIM chain; {teacher} plans "
+                  f"with sampler {start.planning.sampler!r}, eta {start.planning.eta}")
+    if init is not None:
+        try:
+            first = load_checkpoint(init)
+        except CheckpointError as e:
+            raise bad("--init", str(e)) from None
+        if first.config.unet_channels != widths:
+            raise bad("--init", f"{init} has U-Net channels {first.config.unet_channels}, "
+                      f"the student {widths} (--channels)")
     seed_list = [] if eval_seeds == "none" else seeds_option(eval_seeds, "--eval-seeds")
     if seed_list:
         warn_seed_range(seed_list, range(100, 200), "validation")
     torch.set_num_threads(threads)
     cfg = DistillConfig(channels=widths, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
                         warmup=warmup, eval_every=eval_every, eval_seeds=seed_list,
-                        device=device, max_minutes=max_minutes)
+                        device=device, max_minutes=max_minutes, target=target,
+                        init=None if init is None else str(init))
 
     def advance(step: int, loss: float) -> None:
         if step % 50 == 0 or step == steps:

@@ -131,7 +131,7 @@ def check_checkpoint(name: str, ckpt: str | None, param: str,
     try:
         policy = load_checkpoint(resolve_checkpoint(name, ckpt))
         policy.planning.with_options(options or {}).check_policy(
-            policy.config.horizon, policy.config.denoise_steps)
+            policy.config.horizon, policy.config.denoise_steps, policy.config.prediction)
     except (CheckpointError, PlanningError) as e:
         raise bad(param, str(e)) from None
 

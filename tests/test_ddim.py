@@ -271,3 +271,80 @@ def test_invalid_warm_settings_are_refused_with_the_reason(tmp_path, options, wh
     policy = load_checkpoint(few_step_checkpoint(tmp_path / "ck", steps=3))
     with pytest.raises(PlanningError, match=why):
         DiffusionPlanner(policy, options=options)
+
+
+class RecordingDenoiser(torch.nn.Module):
+    """A real tiny U-Net, remembering the inputs of each call."""
+
+    def __init__(self, unet):
+        super().__init__()
+        self.unet, self.calls = unet, []
+        self.horizon, self.action_dim = unet.horizon, unet.action_dim
+
+    def forward(self, x, k, cond):
+        self.calls.append((x.clone(), k.clone()))
+        return self.unet(x, k, cond)
+
+
+def one_step_checkpoint(path, warm=2, level=2):
+    cfg = PolicyConfig.tiny().replace(prediction="x0")
+    save_checkpoint(path, encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg,
+                    planning=PlanningConfig(candidates=4, virtual="mean", sampler="direct",
+                                            warm_candidates=warm, warm_level=level))
+    return path
+
+
+def test_direct_sampling_is_one_call_from_each_candidates_own_noise_level():
+    cfg = PolicyConfig.tiny().replace(prediction="x0")
+    ddpm = DDPM.from_config(cfg)
+    model = RecordingDenoiser(ConditionalUnet1D.from_config(cfg).eval())
+    cond = torch.randn(1, cfg.cond_dim)
+    guess = torch.full((2, 8, 2), 0.5)
+    out = ddpm.sample(model, cond, 4, generator=torch.Generator().manual_seed(3),
+                      sampler="direct", warm=(guess, 1))
+    assert len(model.calls) == 1 and out.ks.tolist() == [5]
+    x, k = model.calls[0]
+    assert k.tolist() == [5, 5, 1, 1]  # cold at K-1, warm at their level, in one batch
+    g = torch.Generator().manual_seed(3)
+    noise = torch.randn(4, 8, 2, generator=g)
+    warm_noise = torch.randn(1, 2, 8, 2, generator=g).view(2, 8, 2)
+    assert torch.equal(x[:2], noise[:2])
+    assert torch.allclose(x[2:], ddpm.add_noise(guess, warm_noise, 1))
+    # the action is the prediction itself, clamped
+    expected = model.unet(x, k, cond.expand(4, -1)).clamp(-1, 1)
+    assert torch.allclose(out.x0[0], expected, atol=1e-6)
+    with pytest.raises(ValueError, match="no chain"):
+        ddpm.sample(model, cond, 4, sampler="direct", return_chain=True)
+
+
+def test_a_one_step_checkpoint_round_trips_and_plans_with_one_call(tmp_path):
+    policy = load_checkpoint(one_step_checkpoint(tmp_path / "ck"))
+    assert policy.config.prediction == "x0" and policy.planning.sampler == "direct"
+    warmed = []
+    rec = run_episode(SC, 7, [DiffusionPlanner(policy) for _ in range(2)], "d",
+                      on_decision=lambda i, obs, plan: warmed.append(plan.info["warm"])).record
+    assert {d["evaluations"]["denoiser"] for d in rec["decisions"]} == {1}
+    assert warmed[:2] == [0, 0] and 2 in warmed  # warm from each agent's second decision
+    again = run_episode(SC, 7, [DiffusionPlanner(policy) for _ in range(2)], "d").record
+    assert again["final_trace"] == rec["final_trace"]
+
+
+@pytest.mark.parametrize(("make", "options", "why"), [
+    ("eps", {"sampler": "direct"}, "does not fit a denoiser predicting 'eps'"),
+    ("x0", {"sampler": "ddim", "steps": "3"}, "does not fit a denoiser predicting 'x0'"),
+    ("x0", {"steps": "2"}, "one network call"),
+    ("x0", {"warm_level": "6"}, "not a noise level"),
+])
+def test_a_sampler_that_does_not_fit_the_denoisers_prediction_is_refused(tmp_path, make,
+                                                                         options, why):
+    ck = (one_step_checkpoint(tmp_path / "ck") if make == "x0"
+          else few_step_checkpoint(tmp_path / "ck", steps=3))
+    with pytest.raises(PlanningError, match=why):
+        DiffusionPlanner(load_checkpoint(ck), options=options)
+
+
+def test_dppo_refuses_a_one_step_checkpoint_naming_why(tmp_path):
+    policy = load_checkpoint(one_step_checkpoint(tmp_path / "ck"))
+    with pytest.raises(PlanningError, match="one-step"):
+        RolloutPlanner(policy, core.DPPOConfig())

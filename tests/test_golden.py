@@ -41,6 +41,14 @@ set:
     aid bench --planners <every planner> --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden --set tests/golden/NAME DIR/records.jsonl
 
+A planner bundled after a set was recorded, and only recordable on another machine class,
+is in the newer sets only: on a machine of an older set its episodes are skipped with that
+reason. Session 12 made `aid` and `aid-fast` the one-step student (in two planning blocks)
+and renamed their teacher, the `aid` before, `aid-ddim`: the teacher's episodes moved to that
+name in every set (the same planner, the same traces), the old `aid-fast`'s were dropped with
+its checkpoint, and the student's were recorded in the epyc-haswell-avx2 set only, the
+machine class it was trained on.
+
 The default run checks a few cheap episodes of every planner; the rest are slow tests.
 """
 
@@ -65,7 +73,7 @@ BENCH = json.loads(BENCH_FILE.read_text()) if BENCH_FILE.exists() else {}
 NO_NETWORK = ("greedy", "random", "rigtree", "rigtree-pm", "rigtree-naive")
 FAST = {"greedy": (0, 1, 2), "random": (0, 1, 2), "rigtree": (0,), "rigtree-pm": (0,),
         "diffusion-ft": (1,), "diffusion-im": (0,), "diffusion-im-ft": (0,),
-        "intentmaipp": (0,), "aid-fast": (0,)}
+        "intentmaipp": (0,), "aid-fast": (0,), "aid": (0,)}
 
 
 def golden_entry(rec: dict) -> dict:
@@ -91,7 +99,12 @@ def against(spec: str) -> tuple[dict, dict, bool]:
     """(bench golden, paper-rows golden, exact) for a planner on this machine, or a skip."""
     d = machine_set()
     if d is not None:
-        return (*load_set(d), True)
+        bench, old = load_set(d)
+        if any(key.split("/")[0] == spec for key in bench):
+            return bench, old, True
+        holders = [s.name for s in SETS if any(k.split("/")[0] == spec for k in load_set(s)[0])]
+        pytest.skip(f"{spec} was recorded on other machine classes only ({', '.join(holders)}):"
+                    f" record it in {d} as tests/test_golden.py says")
     if spec in NO_NETWORK:
         return BENCH, OLD, False
     pytest.skip(f"no golden set matches this machine's arithmetic (greedy seed 0 differs "
@@ -125,18 +138,24 @@ def test_paper_rows_unchanged(spec, seed):
     assert rec["final_trace"] == pytest.approx(want["final_trace"], rel=1e-9)
 
 
+# Every episode of any set; a planner bundled after a set was recorded is in newer sets only.
+ALL_KEYS = sorted({key for d in SETS for key in load_set(d)[0]},
+                  key=lambda k: (k.split("/")[0], int(k.split("/")[1])))
 BENCH_CASES = [pytest.param(*key.split("/"), marks=slow_unless(
-    int(key.split("/")[1]) in FAST.get(key.split("/")[0], ()))) for key in BENCH]
+    int(key.split("/")[1]) in FAST.get(key.split("/")[0], ()))) for key in ALL_KEYS]
 
 
 def test_golden_covers_every_planner():
     from agent_node.planners import NAMES
 
-    assert {key.split("/")[0] for key in BENCH} == set(NAMES)
-    for d in SETS[1:]:  # every machine's set holds the same episodes, and says where it ran
+    assert {key.split("/")[0] for key in ALL_KEYS} == set(NAMES)
+    for d in SETS:  # a set holds whole planners (seeds 0-19) and says where it ran
         bench, old = load_set(d)
-        assert set(bench) == set(BENCH) and set(old) == set(OLD), d
-        assert json.loads((d / "machine.json").read_text())["recorded"], d
+        planners = {key.split("/")[0] for key in bench}
+        assert set(bench) == {f"{p}/{s}" for p in planners for s in range(20)}, d
+        assert planners >= set(NO_NETWORK) and set(old) == set(OLD), d
+        if d != HERE:
+            assert json.loads((d / "machine.json").read_text())["recorded"], d
 
 
 @pytest.mark.parametrize(("spec", "seed"), BENCH_CASES)

@@ -9,6 +9,14 @@ cloning's), and with the encoder frozen the condition of every sample is compute
 a step costs one teacher and one student pass over the batch. The student checkpoint
 keeps the teacher's planning block, and is evaluated (and kept at its best) through the
 bench engine like `aid train bc`'s.
+
+With target "chain" the student learns the teacher's whole sampler instead (knowledge
+distillation, Luhman & Luhman 2021): from the noise x a candidate starts with (pure noise
+at step K-1, or for the planner's warm candidates a guess noised to its warm_level), it
+predicts in one call the action that the teacher's deterministic DDIM chain makes of x.
+So it predicts x0, not the noise (PolicyConfig.prediction "x0"), and plans with sampler
+"direct": one network call a decision instead of the chain's S. The guesses of the warm
+draws are the expert's own actions, standing in for the previous decision's plan.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
 from belief_service import atomic
 from trainer.bc import Batches, ema_update, evaluate, lr_at  # lr_at reads steps, warmup, lr
@@ -50,6 +59,11 @@ class DistillConfig:
     seed: int = 0
     device: str = "cpu"
     max_minutes: float | None = None
+    target: str = "noise"  # "noise": the teacher's eps; "chain": its sampler's output
+    init: str | None = None  # a checkpoint with the student's channels to start from
+
+
+TARGETS = ("noise", "chain")
 
 
 @torch.no_grad()
@@ -100,6 +114,47 @@ def val_losses(ddpm, teacher, student, cond, x0, n_noise: int = 4) -> tuple[floa
     return float(F.mse_loss(pred, teacher(x_k, k, c))), float(F.mse_loss(pred, eps))
 
 
+class ChainTargets:
+    """Training draws for target "chain": (x, k, target) with x the noise a candidate starts
+    from at step k and target what the teacher's DDIM chain makes of it. A `warm` share of
+    the draws starts from the expert action noised to the warm level, as the planner's warm
+    candidates start from the previous plan."""
+
+    def __init__(self, ddpm, teacher, planning: PlanningConfig):
+        if planning.sampler != "ddim" or planning.eta != 0.0:
+            raise ValueError("target 'chain' distils a deterministic DDIM chain: the teacher "
+                             f"plans with sampler {planning.sampler!r}, eta {planning.eta}")
+        self.ddpm, self.teacher, self.steps = ddpm, teacher, planning.steps
+        self.level = planning.warm_level
+        self.warm = planning.warm_candidates / planning.candidates
+
+    def __call__(self, x0: torch.Tensor, cond: torch.Tensor, n_noise: int,
+                 generator: torch.Generator | None = None):
+        x0 = x0.repeat_interleave(n_noise, dim=0)
+        cond = cond.repeat_interleave(n_noise, dim=0)
+        n_warm = int(round(self.warm * len(x0)))
+        cold = len(x0) - n_warm
+        noise = torch.randn(x0.shape, device=x0.device, dtype=x0.dtype, generator=generator)
+        top = self.ddpm.n_steps - 1
+        x = torch.cat([noise[:cold], self.ddpm.add_noise(x0[cold:], noise[cold:], self.level)])
+        k = torch.full((len(x0),), top, device=x0.device, dtype=torch.long)
+        k[cold:] = self.level
+        parts = [self.ddpm.ddim_from(self.teacher, x[:cold], top, cond[:cold], self.steps)]
+        if n_warm:
+            parts.append(self.ddpm.ddim_from(self.teacher, x[cold:], self.level, cond[cold:],
+                                             self.steps))
+        return x, k, cond, torch.cat(parts)
+
+
+@torch.no_grad()
+def val_chain(targets: ChainTargets, student, cond, x0, n_noise: int = 4) -> float:
+    """Held-out MSE between the student's one-call action and the teacher chain's."""
+    student.eval()
+    g = torch.Generator(device=x0.device).manual_seed(0)
+    x, k, c, target = targets(x0, cond, n_noise, g)
+    return float(F.mse_loss(student(x, k, c), target))
+
+
 def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
             resume: bool = False, progress=None) -> dict:
     torch.manual_seed(cfg.seed)
@@ -108,11 +163,27 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
     if teacher.ft_denoiser is not None or teacher.ft_encoder is not None:
         raise ValueError(f"{teacher_dir} is fine-tuned (it samples with two denoisers); "
                          "distil a behaviour-cloned checkpoint")
-    student_cfg = dataclasses.replace(teacher.config, unet_channels=tuple(cfg.channels))
+    if cfg.target not in TARGETS:
+        raise ValueError(f"target must be one of {', '.join(TARGETS)}, got {cfg.target!r}")
+    chain = cfg.target == "chain"
+    if teacher.config.prediction != "eps":
+        raise ValueError(f"{teacher_dir} predicts {teacher.config.prediction}: distil a "
+                         "noise-predicting checkpoint")
+    student_cfg = dataclasses.replace(teacher.config, unet_channels=tuple(cfg.channels),
+                                      prediction="x0" if chain else "eps")
     student = ConditionalUnet1D.from_config(student_cfg).to(cfg.device)
+    if cfg.init:
+        start = load_checkpoint(Path(cfg.init), cfg.device)
+        if start.config.unet_channels != tuple(cfg.channels):
+            raise ValueError(f"init {cfg.init} has U-Net channels "
+                             f"{start.config.unet_channels}, the student {tuple(cfg.channels)}")
+        student.load_state_dict(start.denoiser.state_dict())
     ema = copy.deepcopy(student)
     planning = teacher.planning if "planning" in teacher.meta else None  # keep "no block"
     ddpm = teacher.ddpm
+    targets = ChainTargets(ddpm, teacher.denoiser, teacher.planning) if chain else None
+    if chain:  # the student samples in one call, its warm candidates where the teacher's were
+        planning = dataclasses.replace(teacher.planning, sampler="direct", steps=None)
     data = ExpertData.load(data_dir)
     mu_th = float(data.config.get("scenario", {}).get("mu_th", 0.4))
     out.mkdir(parents=True, exist_ok=True)
@@ -127,7 +198,8 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
     encode_s = time.time() - t0
 
     # The teacher's own behaviour-cloning loss: the floor the student's val_noise nears.
-    _, teacher_noise = val_losses(ddpm, teacher.denoiser, teacher.denoiser, val_cond, val_x0)
+    _, teacher_noise = (None, None) if chain else val_losses(
+        ddpm, teacher.denoiser, teacher.denoiser, val_cond, val_x0)
     opt = torch.optim.AdamW(student.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, best, started = 0, math.inf, time.time()
     state_file = out / "train_state.pt"
@@ -161,10 +233,13 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
         while step < cfg.steps:
             student.train()
             idx = torch.from_numpy(rng.integers(0, len(x0), size=cfg.batch)).to(cfg.device)
-            x_k, k, _ = noised(ddpm, x0[idx], cfg.n_noise, gen)
-            c = cond[idx].repeat_interleave(cfg.n_noise, dim=0)
-            with torch.no_grad():
-                target = teacher.denoiser(x_k, k, c)
+            if chain:
+                x_k, k, c, target = targets(x0[idx], cond[idx], cfg.n_noise, gen)
+            else:
+                x_k, k, _ = noised(ddpm, x0[idx], cfg.n_noise, gen)
+                c = cond[idx].repeat_interleave(cfg.n_noise, dim=0)
+                with torch.no_grad():
+                    target = teacher.denoiser(x_k, k, c)
             loss = F.mse_loss(student(x_k, k, c), target)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
@@ -179,7 +254,8 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
                 progress(step, losses[-1])
             out_of_time = deadline is not None and time.time() > deadline
             if step % cfg.eval_every == 0 or step == cfg.steps or out_of_time:
-                vd, vn = val_losses(ddpm, teacher.denoiser, ema, val_cond, val_x0)
+                vd, vn = ((val_chain(targets, ema, val_cond, val_x0), None) if chain
+                          else val_losses(ddpm, teacher.denoiser, ema, val_cond, val_x0))
                 training = {**summary, "steps": step, "wall_time_s": time.time() - started,
                             "train_loss": float(np.mean(losses)), "val_distill": vd,
                             "val_noise": vn}
@@ -194,7 +270,7 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
                     save_checkpoint(out / "best", **kw,
                                     evaluation={"validation": ev} if ev else {})
                 writer.writerow([step, round(time.time() - started, 1), lr_at(step, cfg),
-                                 training["train_loss"], vd, vn,
+                                 training["train_loss"], vd, "" if vn is None else vn,
                                  ev["trace_mean"] if ev else "", best])
                 log.flush()
                 losses = []

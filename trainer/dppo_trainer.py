@@ -40,6 +40,10 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.base = load_checkpoint(cfg.init)
         b, pc = self.base, self.base.config
+        if pc.prediction != "eps":
+            raise TrainError("--init", f"{cfg.init} is a one-step student (it predicts "
+                             f"{pc.prediction}): it has no denoising chain for DPPO to "
+                             "fine-tune; fine-tune its teacher, then distil again")
         # The fine-tuned copy starts as the pretrained denoiser (or the init's own ft copy).
         self.ft_denoiser = copy.deepcopy(b.ft_denoiser or b.denoiser)
         self.ft_encoder = (copy.deepcopy(b.ft_encoder or b.encoder)

@@ -39,6 +39,9 @@ class RolloutPlanner(DiffusionPlanner):
     def __init__(self, policy: LoadedPolicy, cfg: DPPOConfig, **kw):
         super().__init__(policy, name="diffusion-dppo", **kw)
         plan = self.planning
+        if plan.sampler == "direct":
+            raise PlanningError("DPPO fine-tunes a denoising chain; a one-step (sampler "
+                                "'direct') checkpoint has none: fine-tune its teacher")
         if plan.warm_candidates:
             first_ft = FineTunedChain.of(policy.ddpm, plan.sampler, plan.steps).ks[0]
             if plan.warm_level < first_ft:

@@ -9,8 +9,8 @@ import re
 from agent_node.planners.base import Observation, Plan, Planner
 
 BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random")
-LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-fast",
-           "intentmaipp")
+LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-ddim",
+           "aid-fast", "intentmaipp")
 NAMES = BUILTIN + LEARNED
 _OPTION = re.compile(r"^[a-z_]+=")  # a list item that continues the previous spec's options
 

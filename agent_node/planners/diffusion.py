@@ -36,9 +36,10 @@ from belief_service.scenario import Scenario
 warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
 # the paper's rows: AID cloned from RIG-tree (PT, PT + FT) and from IntentMAIPP (PT, PT + FT);
-# `aid` is the project's best learned planner (docs/MODEL_CARD.md)
+# `aid` is the project's best learned planner, a one-step student of `aid-ddim` (its 5-step
+# DDIM teacher); `aid-fast` the teacher with a narrower U-Net (docs/MODEL_CARD.md)
 BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft",
-                                   "aid", "aid-fast")}
+                                   "aid", "aid-ddim", "aid-fast")}
 ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
 
 
@@ -104,7 +105,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
 
     def _take(self, policy: LoadedPolicy) -> None:
         planning = policy.planning.with_options(self.overrides)
-        planning.check_policy(policy.config.horizon, policy.config.denoise_steps)
+        planning.check_policy(policy.config.horizon, policy.config.denoise_steps,
+                              policy.config.prediction)
         self.policy, self.planning = policy, planning
 
     @property

@@ -147,7 +147,7 @@ def save_checkpoint(
         "weights_sha256": sha,
     }
     if planning is not None:  # no block: the paper's setting, as before the block existed
-        planning.check_policy(config.horizon, config.denoise_steps)
+        planning.check_policy(config.horizon, config.denoise_steps, config.prediction)
         meta["planning"] = planning.to_dict()
     text = json.dumps(meta, indent=2, sort_keys=True) + "\n"
     atomic.write(directory / CONFIG_FILE, lambda p: Path(p).write_text(text))
@@ -278,7 +278,7 @@ def load_checkpoint(
         )
     try:
         planning = from_meta(meta)
-        planning.check_policy(cfg.horizon, cfg.denoise_steps)
+        planning.check_policy(cfg.horizon, cfg.denoise_steps, cfg.prediction)
     except PlanningError as e:
         raise CheckpointError(f"bad planning settings in {directory / CONFIG_FILE}: {e}") from e
     try:

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 ATTENTION_MODES = ("full", "neighbors")
+PREDICTIONS = ("eps", "x0")
 # Upper bounds of every size, far above any model we train: a config.json comes from disk
 # or a swap request, and must not be able to ask for a layer that exhausts memory.
 LIMITS = {"node_features": 64, "pos_enc_dim": 1024, "agent_features": 64, "embed_dim": 2048,
@@ -52,6 +53,11 @@ class PolicyConfig:
     # std floor given in raw units (DPPO's 0.1) must be divided by action_scale too.
     action_scale: float = 0.1
     clip_sample: float = 1.0
+    # What the denoiser outputs: "eps", the noise (every DDPM/DDIM checkpoint), or "x0", the
+    # clean action itself (a one-step student, `aid train distill --target chain`, which
+    # only planning sampler "direct" runs: from pure noise, x0 = (x - sqrt(1-abar) eps) /
+    # sqrt(abar) divides by sqrt(abar_{K-1}) ~ 2e-3, so an eps head cannot give it in one call).
+    prediction: str = "eps"
     # critic: its own encoder, then a three-layer MLP to one value
     critic_hidden: int = 256
 
@@ -84,6 +90,8 @@ class PolicyConfig:
                      and math.isfinite(v), f"{f.name} must be a finite number, got {v!r}")
         need(self.attention in ATTENTION_MODES,
              f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
+        need(self.prediction in PREDICTIONS,
+             f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         need(self.embed_dim % self.n_heads == 0,
              f"embed_dim {self.embed_dim} not divisible by n_heads {self.n_heads}")
         need(1 <= len(self.unet_channels) <= MAX_LEVELS

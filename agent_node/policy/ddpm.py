@@ -291,13 +291,19 @@ class DDPM:
         ft_model: if given, runs the last ft_steps steps (k < ft_steps) while `model` (the
             frozen copy) runs k >= ft_steps; ft_cond is its condition (defaults to cond).
         generator: a torch.Generator on cond's device makes the draw reproducible.
-        sampler, steps, eta: "ddpm" (all K steps; steps and eta unused) or "ddim" over
+        sampler, steps, eta: "ddpm" (all K steps; steps and eta unused), "ddim" over
             `steps` steps (None: all K) with noise scale eta (0: deterministic but for
-            the initial noise and the min_std floor).
-        warm: (guesses (W, T, A), k) for "ddim": the last W samples of each condition are
-            replaced, at the chain's step k, by the guesses noised to level k (SDEdit), so
-            they are refined from there instead of drawn from pure noise.
+            the initial noise and the min_std floor), or "direct" (a denoiser predicting
+            x0: one call, no chain; steps and eta unused).
+        warm: (guesses (W, T, A), k) for "ddim" and "direct": the last W samples of each
+            condition are replaced, at the chain's step k, by the guesses noised to level k
+            (SDEdit), so they are refined from there instead of drawn from pure noise.
         """
+        if sampler == "direct":
+            if return_chain or ft_model is not None or min_std is not None:
+                raise ValueError("sampler 'direct' makes one deterministic call: it has no "
+                                 "chain to return or fine-tune")
+            return self._sample_direct(model, cond, n_samples, shape, generator, warm)
         if sampler != "ddpm":
             return self._sample_ddim(model, cond, n_samples, shape, generator, return_chain,
                                      min_std, deterministic, ft_model, ft_cond, steps, eta,
@@ -385,6 +391,43 @@ class DDPM:
 
         return _result(x, chain, means, stds, B, n_samples, return_chain,
                        torch.tensor(ks, device=dev), torch.tensor(k_prevs, device=dev))
+
+    def _sample_direct(self, model, cond, n_samples, shape, generator, warm) -> SampleResult:
+        """`sample` with sampler="direct", for a denoiser that predicts x0: one call maps
+        every candidate to its action, the cold ones from pure noise at step K-1 and the
+        last W of each condition from their guesses noised to level warm[1]."""
+        if shape is None:
+            shape = (model.horizon, model.action_dim)
+        B, dev = cond.shape[0], cond.device
+        x = torch.randn((B * n_samples, *shape), device=dev, generator=generator)
+        k = torch.full((B, n_samples), self.n_steps - 1, device=dev, dtype=torch.long)
+        if warm is not None:
+            W, level = warm[0].shape[0], warm[1]
+            if not 0 < W <= n_samples or not 0 <= level < self.n_steps:
+                raise ValueError(f"{W} warm guesses at level {level} for {n_samples} samples "
+                                 f"per condition and {self.n_steps} levels")
+            x = self._enter_warm(x, warm[0], level, B, n_samples, generator)
+            k[:, n_samples - W:] = level
+        x0 = model(x, k.view(-1), cond.repeat_interleave(n_samples, dim=0))
+        x0 = x0.clamp(-self.clip_sample, self.clip_sample)
+        return _result(x0, [], [], [], B, n_samples, False,
+                       torch.tensor([self.n_steps - 1], device=dev),
+                       torch.tensor([-1], device=dev))
+
+    @torch.no_grad()
+    def ddim_from(self, model: Denoiser, x_k: Tensor, k: int, cond: Tensor,
+                  steps: int | None) -> Tensor:
+        """The deterministic (eta 0) DDIM chain of `steps` steps run from x_k, a sample at
+        the chain's step k, to its clamped action: what the planner's chain makes of a cold
+        (k = K-1) or warm (k = warm_level) candidate. A one-step student learns this."""
+        ks, k_prevs = self.chain_steps("ddim", steps)
+        if k not in ks:
+            raise ValueError(f"step {k} is not a step of the chain {ks}")
+        x = x_k
+        for kk, k_prev in zip(ks, k_prevs, strict=True):
+            if kk <= k:
+                x, _ = self.ddim_mean_std(model, x, kk, k_prev, cond, 0.0)
+        return x.clamp(-self.clip_sample, self.clip_sample)
 
     def _enter_warm(self, x: Tensor, guesses: Tensor, k: int, B: int, n_samples: int,
                     generator: torch.Generator | None) -> Tensor:

@@ -5,16 +5,19 @@ trace with virtual measurements of value `virtual` ("zero": the paper's code, "m
 posterior mean), executes the best one's first `execute_waypoints` waypoints, and samples
 with `sampler` over `steps` denoising steps (only "ddpm" over all of the checkpoint's
 `denoise_steps`; "ddim" over `steps` of them, null meaning all, with noise scale `eta`, 0
-for the deterministic DDIM chain). With `warm_candidates` W > 0 (DDIM only), W of the
+for the deterministic DDIM chain). With `warm_candidates` W > 0 (DDIM or direct), W of the
 candidates start from the previous decision's plan instead of pure noise: its remaining
 waypoints, shifted by the executed ones and extended straight, noised to the chain's step
 `warm_level` and denoised from there (SDEdit-style), so a good plan is refined rather than
 found again; at an episode's first decision, or when the agent is not where the previous plan
-left it, all candidates start from noise. `kernels` picks how the U-Net runs on CPU: "conv"
-(torch's convolutions, what every result before session 9 used) or "gemm" (the same weights
-re-laid out as one GEMM a convolution, FiLM once a step: agent_node/policy/unet_gemm.py;
-equal to float32 rounding, so traces agree statistically, not bit for bit); on a GPU both
-run the convolutions.
+left it, all candidates start from noise. Sampler "direct" is for a one-step student (a
+checkpoint whose denoiser predicts x0: `aid train distill --target chain`): one network call
+for all candidates, the cold ones from pure noise at step K-1 and the warm ones from their
+guesses noised to `warm_level`, each mapped to its action at once (`steps` and `eta` unused).
+`kernels` picks how the U-Net runs on CPU: "conv" (torch's convolutions, what every result
+before session 9 used) or "gemm" (the same weights re-laid out as one GEMM a convolution,
+FiLM once a step: agent_node/policy/unet_gemm.py; equal to float32 rounding, so traces
+agree statistically, not bit for bit); on a GPU both run the convolutions.
 
 A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0),
 so `diffusion` and `diffusion-ft` keep their traces. A bench may override any field with a
@@ -28,7 +31,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 VIRTUAL_MODES = ("zero", "mean")
-SAMPLERS = ("ddpm", "ddim")
+SAMPLERS = ("ddpm", "ddim", "direct")
 KERNELS = ("conv", "gemm")
 
 
@@ -74,8 +77,17 @@ class PlanningConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise PlanningError(f"planning {name} must be an integer >= 0, got {v!r}")
 
-    def check_policy(self, horizon: int, denoise_steps: int) -> None:
-        """The settings that depend on the model: raise PlanningError if they do not fit."""
+    def check_policy(self, horizon: int, denoise_steps: int, prediction: str = "eps") -> None:
+        """The settings that depend on the model: raise PlanningError if they do not fit.
+        `prediction` is what the denoiser outputs (PolicyConfig.prediction)."""
+        if (self.sampler == "direct") != (prediction == "x0"):
+            raise PlanningError(
+                f"planning sampler {self.sampler!r} does not fit a denoiser predicting "
+                f"{prediction!r}: sampler 'direct' runs exactly the x0-predicting (one-step) "
+                "checkpoints, 'ddpm' and 'ddim' the noise-predicting ones")
+        if self.sampler == "direct" and self.steps not in (None, 1):
+            raise PlanningError(f"planning steps={self.steps}: sampler 'direct' makes one "
+                                "network call")
         if self.execute_waypoints > horizon:
             raise PlanningError(f"planning execute_waypoints={self.execute_waypoints} exceeds "
                                 f"the policy's horizon of {horizon} waypoints")
@@ -88,10 +100,14 @@ class PlanningConfig:
         if self.warm_candidates > self.candidates:
             raise PlanningError(f"planning warm_candidates={self.warm_candidates} exceeds "
                                 f"candidates={self.candidates}")
-        if self.warm_candidates and self.sampler != "ddim":
-            raise PlanningError("planning warm_candidates needs sampler 'ddim' (a warm "
-                                "candidate enters the chain part-way)")
-        if self.warm_candidates:
+        if self.warm_candidates and self.sampler == "ddpm":
+            raise PlanningError("planning warm_candidates needs sampler 'ddim' or 'direct' "
+                                "(a warm candidate enters the chain part-way)")
+        if self.warm_candidates and self.sampler == "direct":
+            if self.warm_level >= denoise_steps:
+                raise PlanningError(f"planning warm_level={self.warm_level} is not a noise "
+                                    f"level of this checkpoint (0-{denoise_steps - 1})")
+        elif self.warm_candidates:
             from .ddpm import ddim_steps  # the chain's noise levels (ddpm imports no planning)
 
             ks = ddim_steps(denoise_steps, self.steps or denoise_steps)
