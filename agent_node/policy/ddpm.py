@@ -19,6 +19,11 @@ after k = 0, where alpha_bar is 1) with noise sigma = eta * sqrt(beta_tilde(k, k
 eta = 1 and all K steps it is the DDPM step above (the same mean and std), with eta = 0 it
 is deterministic. The DDPM path is kept as it was, so `diffusion` and `diffusion-ft` keep
 their traces bit for bit.
+
+One-step sampling ("direct") is for a student that predicts x0 itself (trainer/distill.py,
+target "chain"): model(x_k, k, cond) is the action, one call for every candidate, each at
+its own k. `ddim_from` runs a teacher's deterministic chain from any of its steps: the
+student's training target.
 """
 
 from __future__ import annotations
