@@ -348,3 +348,18 @@ def test_dppo_refuses_a_one_step_checkpoint_naming_why(tmp_path):
     policy = load_checkpoint(one_step_checkpoint(tmp_path / "ck"))
     with pytest.raises(PlanningError, match="one-step"):
         RolloutPlanner(policy, core.DPPOConfig())
+
+
+def test_a_planner_swaps_between_a_chain_and_a_one_step_checkpoint(tmp_path):
+    """A swap brings the new checkpoint's sampler; an override that does not fit it is
+    refused and the old checkpoint kept (a running agent must not end up half-swapped)."""
+    chain = load_checkpoint(few_step_checkpoint(tmp_path / "chain", steps=3))
+    student = load_checkpoint(one_step_checkpoint(tmp_path / "student"))
+    planner = DiffusionPlanner(chain)
+    planner.swap(student)
+    rec = run_episode(SC, 7, [planner, DiffusionPlanner(student)], "d").record
+    assert {d["evaluations"]["denoiser"] for d in rec["decisions"]} == {1}
+    pinned = DiffusionPlanner(chain, options={"steps": "3"})
+    with pytest.raises(PlanningError, match="one network call"):
+        pinned.swap(student)
+    assert pinned.policy is chain and pinned.planning.sampler == "ddim"
