@@ -116,7 +116,7 @@ def train_distill_cmd(
 
     from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
     from agent_node.policy.config import PolicyConfig
-    from trainer.distill import DistillConfig, distill
+    from trainer.distill import TARGETS, DistillConfig, check_chain_teacher, check_init, distill
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise bad("--device", "CUDA is not available on this machine")
@@ -137,19 +137,20 @@ def train_distill_cmd(
         PolicyConfig.from_dict(start.config.to_dict() | {"unet_channels": list(widths)})
     except ValueError as e:
         raise bad("--channels", str(e)) from None
-    if target not in ("noise", "chain"):
-        raise bad("--target", f"expected noise or chain, got {target!r}")
-    if target == "chain" and (start.planning.sampler != "ddim" or start.planning.eta != 0.0):
-        raise bad("--target", f"chain distils a deterministic DDIM chain; {teacher} plans "
-                  f"with sampler {start.planning.sampler!r}, eta {start.planning.eta}")
+    if target not in TARGETS:
+        raise bad("--target", f"expected one of {', '.join(TARGETS)}, got {target!r}")
+    try:
+        if target == "chain":
+            check_chain_teacher(start.planning)
+    except ValueError as e:
+        raise bad("--target", f"{teacher}: {e}") from None
     if init is not None:
         try:
-            first = load_checkpoint(init)
+            check_init(load_checkpoint(init).config.unet_channels, widths, init)
         except CheckpointError as e:
             raise bad("--init", str(e)) from None
-        if first.config.unet_channels != widths:
-            raise bad("--init", f"{init} has U-Net channels {first.config.unet_channels}, "
-                      f"the student {widths} (--channels)")
+        except ValueError as e:
+            raise bad("--init", f"{e} (--channels)") from None
     seed_list = [] if eval_seeds == "none" else seeds_option(eval_seeds, "--eval-seeds")
     if seed_list:
         warn_seed_range(seed_list, range(100, 200), "validation")

@@ -114,6 +114,20 @@ def val_losses(ddpm, teacher, student, cond, x0, n_noise: int = 4) -> tuple[floa
     return float(F.mse_loss(pred, teacher(x_k, k, c))), float(F.mse_loss(pred, eps))
 
 
+def check_chain_teacher(planning: PlanningConfig) -> None:
+    """ValueError unless the teacher samples a deterministic DDIM chain (target "chain")."""
+    if planning.sampler != "ddim" or planning.eta != 0.0:
+        raise ValueError("target 'chain' distils a deterministic DDIM chain: the teacher "
+                         f"plans with sampler {planning.sampler!r}, eta {planning.eta}")
+
+
+def check_init(init_channels: tuple[int, ...], channels: tuple[int, ...], init) -> None:
+    """ValueError unless the --init checkpoint's U-Net has the student's widths."""
+    if tuple(init_channels) != tuple(channels):
+        raise ValueError(f"init {init} has U-Net channels {tuple(init_channels)}, the "
+                         f"student {tuple(channels)}")
+
+
 class ChainTargets:
     """Training draws for target "chain": (x, k, target) with x the noise a candidate starts
     from at step k and target what the teacher's DDIM chain makes of it. A `warm` share of
@@ -121,9 +135,7 @@ class ChainTargets:
     candidates start from the previous plan."""
 
     def __init__(self, ddpm, teacher, planning: PlanningConfig):
-        if planning.sampler != "ddim" or planning.eta != 0.0:
-            raise ValueError("target 'chain' distils a deterministic DDIM chain: the teacher "
-                             f"plans with sampler {planning.sampler!r}, eta {planning.eta}")
+        check_chain_teacher(planning)
         self.ddpm, self.teacher, self.steps = ddpm, teacher, planning.steps
         self.level = planning.warm_level
         self.warm = planning.warm_candidates / planning.candidates
@@ -174,9 +186,7 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
     student = ConditionalUnet1D.from_config(student_cfg).to(cfg.device)
     if cfg.init:
         start = load_checkpoint(Path(cfg.init), cfg.device)
-        if start.config.unet_channels != tuple(cfg.channels):
-            raise ValueError(f"init {cfg.init} has U-Net channels "
-                             f"{start.config.unet_channels}, the student {tuple(cfg.channels)}")
+        check_init(start.config.unet_channels, cfg.channels, cfg.init)
         student.load_state_dict(start.denoiser.state_dict())
     ema = copy.deepcopy(student)
     planning = teacher.planning if "planning" in teacher.meta else None  # keep "no block"
