@@ -1,4 +1,4 @@
-"""Identities and access control on the bus (issue 15).
+"""Identities and access control on the bus.
 
 Every process of a run has its own identity: a zenoh user with a random password, written
 to a credential file only its owner may read (mode 0600, never on a command line). The

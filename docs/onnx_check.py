@@ -1,4 +1,4 @@
-"""ONNX Runtime against torch for the bundled U-Net (issue 13; docs/BENCHMARKS.md section 14).
+"""ONNX Runtime against torch for the bundled U-Net (docs/BENCHMARKS.md).
 
     pip install onnx onnxruntime   # not dependencies of aid: only this check needs them
     python docs/onnx_check.py [checkpoints/aid]

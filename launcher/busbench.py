@@ -96,7 +96,7 @@ def sent(stats: dict) -> dict:
 
 
 def identical_paths(paths: list) -> bool:
-    """Whether every agent walked the same vertices (the collapse of issue 10)."""
+    """Whether every agent walked the same vertices (a collapsed team)."""
     return all(p == paths[0] for p in paths[1:])
 
 

@@ -249,6 +249,6 @@ def train_dppo_cmd(
         raise bad(e.param, str(e)) from None
     run_trainer("dppo", lambda: train_dppo(cfg, typer.echo), out, connect)
 
-from launcher.train_ppo import train_ppo_cmd  # noqa: E402  (IntentMAIPP's PPO, issue 14)
+from launcher.train_ppo import train_ppo_cmd  # noqa: E402  (IntentMAIPP's PPO)
 
 train_app.command("ppo")(with_scenario_options(train_ppo_cmd))

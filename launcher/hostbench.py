@@ -1,4 +1,4 @@
-"""The multi-host figures of docs/BENCHMARKS.md (issue 15), on two network namespaces
+"""The multi-host figures of docs/BENCHMARKS.md, on two network namespaces
 (launcher/netns.py: root, iproute2):
 
     python -m launcher.hostbench --out runs/hostbench [--seeds 0-2] [--pings 300]

@@ -58,9 +58,9 @@ class RunConfig:
     timeout: float = 600.0
     spawn: list[int] | None = None  # agent ids to spawn here (None: all); others join by hand
     live: bool = True  # rich live progress
-    record: Path | None = None  # MCAP file: a recorder child records the team (issue 16)
+    record: Path | None = None  # MCAP file: a recorder child records the team
     foxglove: int | None = None  # port: the recorder child serves Foxglove there (0: any)
-    insecure: bool = False  # an open bus: no identities, no access control (issue 15)
+    insecure: bool = False  # an open bus: no identities, no access control
     security: Path | None = None  # a security directory to use (default: one made per run)
     listen: list[str] = field(default_factory=list)  # more router endpoints (tls/ for hosts)
     command: list[str] = field(default_factory=lambda: list(sys.argv))

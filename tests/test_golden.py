@@ -3,31 +3,17 @@
 tests/golden/diffusion_3agents_seeds0-4.json: the bundled `diffusion` and `diffusion-ft` on
 seeds 0-4 at 3 agents, recorded before the planning settings existed (within 1e-9).
 
-tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents,
-recorded with `aid bench` before the architecture refactor of issue 17 (the refactored tree
-reproduced all of them exactly); compared exactly (final trace, trace curve, executed
-paths). `aid` was recorded again when issue 13 gave its checkpoint new planning settings
-(DDIM 5 steps x 32 candidates; the bench of docs/BENCHMARKS.md section 10, seeds 0-19; an
-independent run of the refactored tree gave the same seeds 0-9), and again when session 5
-warm-started 16 of its candidates (section 12, seeds 0-19 of the 0-99 bench, in which every
-other planner reproduced this file exactly), and again when session 10 gave it 64 candidates,
-32 warm, on the gemm kernels (section 17.3: `aid@kernels=gemm,candidates=64,warm_candidates=32`
-on 0-99, the records renamed); `intentmaipp` from the
-bench of docs/BENCHMARKS.md section 11 (seeds 0-19 of its 0-29), and again when session 9
-bundled its further-trained checkpoint (section 16, seeds 0-19 of its 0-99); `diffusion-im` from the
-bench of section 13 (seeds 0-19 of its 0-99, in which `greedy` and `intentmaipp`
-reproduced this file exactly); `diffusion-im-ft` from the bench of section 17 (seeds 0-19
-of its 0-99, run from runs/s8/dppo-im-block/best, the files copied into checkpoints/);
-`aid-fast` from the bench of section 15 (seeds 0-19 of its
-0-99, in which `rigtree` reproduced this file exactly), and again when session 9 gave its
-block `kernels: gemm` (section 16: `aid-fast@kernels=gemm` on 0-99, the records renamed; it
-equals the conv run to 1e-4 on 73 of 100 seeds, the rest diverging at near-ties). Made with
+tests/golden/bench_3agents_seeds0-19.json: every planner on seeds 0-19 at 3 agents, made with
+`aid bench` and compared exactly (final trace, trace curve, executed paths). A planner's
+entry is re-recorded only when its checkpoint or planning block changes, from a bench run
+in which every other planner reproduced the file exactly; CHANGELOG.md says which run gave
+each entry. Made with
 
     aid bench --planners greedy,rigtree,...,aid --agents 3 --seeds 0-19 --out DIR
     python -m tests.test_golden DIR/records.jsonl [...]
 
-Those files are the reference set: the machines of sessions 1-10, whose arithmetic they share.
-Bit-identity holds only between machines that compute alike: on the AMD EPYC of session 11
+Those files are the reference set: Intel machines, whose arithmetic they share.
+Bit-identity holds only between machines that compute alike: on an AMD EPYC
 (OpenBLAS's Haswell kernels, torch AVX2) every trace differs from the reference by rounding
 (1e-15 to 1e-12 for `greedy` and `rigtree`), and a learned planner's by much more on 7 of
 the 20 seeds, from its first decisions (most likely `np.linalg.eigh` giving some Laplacian
@@ -43,11 +29,8 @@ set:
 
 A planner bundled after a set was recorded, and only recordable on another machine class,
 is in the newer sets only: on a machine of an older set its episodes are skipped with that
-reason. Session 12 made `aid` and `aid-fast` the one-step student (in two planning blocks)
-and renamed their teacher, the `aid` before, `aid-ddim`: the teacher's episodes moved to that
-name in every set (the same planner, the same traces), the old `aid-fast`'s were dropped with
-its checkpoint, and the student's were recorded in the epyc-haswell-avx2 set only, the
-machine class it was trained on.
+reason: the one-step `aid` and `aid-fast` are recorded in the epyc-haswell-avx2 set only, the
+machine class they were trained on (their teacher, `aid-ddim`, is in every set).
 
 The default run checks a few cheap episodes of every planner; the rest are slow tests.
 """

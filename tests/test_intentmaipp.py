@@ -310,7 +310,7 @@ def test_aid_run_with_intentmaipp_agents_and_a_swap(tmp_path):
     replies = {}
 
     def before_start(t):
-        op = t.credential("operator")  # only the operator may swap (issue 15)
+        op = t.credential("operator")  # only the operator may swap
         replies["ok"] = request_swap(endpoint, team, 0, str(b), credentials=op)
         replies["wrong"] = request_swap(endpoint, team, 1, str(tmp_path / "diff"),
                                         credentials=op)

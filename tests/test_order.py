@@ -1,4 +1,4 @@
-"""The free-running decision order (issue 10): real processes on loopback, free ports.
+"""The free-running decision order: real processes on loopback, free ports.
 
 A free-running team must keep the engine's sequential assignment: an agent plans knowing
 the intents of the peers that come before it in (distance, id) order, waiting for them

@@ -1,4 +1,4 @@
-"""MCAP recordings and the Foxglove view (issue 16): the recorder fed by hand, then one
+"""MCAP recordings and the Foxglove view: the recorder fed by hand, then one
 real recorded lockstep run (3 agents, rigtree) with a WebSocket client watching it live,
 replayed into a fresh monitor and a second recorder."""
 
@@ -374,7 +374,7 @@ def test_replay_reproduces_the_run(recorded, tmp_path):
 
 
 def test_a_stray_stop_does_not_end_a_launched_recording():
-    """Issue 12: the recorder takes control as the team does. A stop naming another
+    """The recorder takes control as the team does. A stop naming another
     episode, or a second start, is counted and ignored; its own episode's stop ends it."""
     from belief_service.scenario import Scenario
     from launcher.recorder import Recorder

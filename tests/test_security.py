@@ -1,4 +1,4 @@
-"""Identities and access control on the bus (issue 15): every attack of the issue against
+"""Identities and access control on the bus: every attack against
 the default configuration, with real processes, on loopback, free ports.
 
 One secure lockstep run carries most cases (each is tried once every process is up, before
@@ -271,7 +271,7 @@ def test_tls_between_routers_needs_the_run_ca(tmp_path):
 
 
 def test_an_oversize_payload_is_dropped_by_the_router_before_delivery(tmp_path):
-    """Issue 12: zenoh's own cap (transport/link/rx/max_message_size): a 5 MB put never
+    """Zenoh's own cap (transport/link/rx/max_message_size): a 5 MB put never
     reaches a subscriber (it used to be delivered to all, then refused by the codec), and
     the next small one still does."""
     sec = auth.make(tmp_path / "sec", team="big", agents=2)
@@ -294,7 +294,7 @@ def test_an_oversize_payload_is_dropped_by_the_router_before_delivery(tmp_path):
 
 
 def test_the_world_answers_off_zenohs_thread_and_refuses_a_flood():
-    """Issue 12: the world's queryable only queues; its worker decodes and measures. A
+    """The world's queryable only queues; its worker decodes and measures. A
     flood of 1,500 large requests at once is answered, the overflow at once with "busy"
     (counted as dropped.measure), and a request after the flood is answered with values."""
     from belief_service.scenario import Scenario

@@ -49,7 +49,7 @@ def test_swap_during_a_run_and_refusal_of_a_corrupt_checkpoint(tmp_path):
     replies = {}
 
     def before_start(t):
-        op = t.credential("operator")  # only the operator may swap (issue 15)
+        op = t.credential("operator")  # only the operator may swap
         replies["ok"] = request_swap(endpoint, team, 0, str(b), credentials=op)
         replies["corrupt"] = request_swap(endpoint, team, 1, str(bad), credentials=op)
         replies["greedy"] = request_swap(endpoint, team, 2, str(b), credentials=op)
@@ -77,7 +77,7 @@ def test_swap_during_a_run_and_refusal_of_a_corrupt_checkpoint(tmp_path):
 
 
 def test_a_checkpoint_the_planner_cannot_take_is_refused_not_a_crash(tmp_path):
-    """Issue 12: the planner's own check can fail after the checkpoint loaded (here the
+    """The planner's own check can fail after the checkpoint loaded (here the
     agent's `execute_waypoints=8` against a new horizon of 4): the agent answers with the
     reason and keeps the old checkpoint, instead of raising in zenoh's callback."""
     from agent_node.node import AgentNode

@@ -1,4 +1,4 @@
-"""Distilling a diffusion policy's denoiser into a narrower U-Net (issue 13).
+"""Distilling a diffusion policy's denoiser into a narrower U-Net.
 
 Most of an `aid` decision is U-Net calls, so a narrower U-Net is the direct way to a
 cheaper decision. The student keeps the teacher's encoder (shared, frozen) and learns the

@@ -117,7 +117,7 @@ class Trainer:
         self.security = None
         if not c.connect:
             # Our router: a user a worker slot (and spare slots for workers started by
-            # hand), each allowed to put only on its own rollout key (issue 15). Joining
+            # hand), each allowed to put only on its own rollout key. Joining
             # another's router (--connect), its own policy applies; we have no login there.
             self.security = auth.make(c.out / "security", run=self.run,
                                       workers=c.workers + auth.HAND_SLOTS)

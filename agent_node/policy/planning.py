@@ -14,8 +14,8 @@ left it, all candidates start from noise. Sampler "direct" is for a one-step stu
 checkpoint whose denoiser predicts x0: `aid train distill --target chain`): one network call
 for all candidates, the cold ones from pure noise at step K-1 and the warm ones from their
 guesses noised to `warm_level`, each mapped to its action at once (`steps` and `eta` unused).
-`kernels` picks how the U-Net runs on CPU: "conv" (torch's convolutions, what every result
-before session 9 used) or "gemm" (the same weights re-laid out as one GEMM a convolution,
+`kernels` picks how the U-Net runs on CPU: "conv" (torch's convolutions, what the earliest
+results used) or "gemm" (the same weights re-laid out as one GEMM a convolution,
 FiLM once a step: agent_node/policy/unet_gemm.py; equal to float32 rounding, so traces
 agree statistically, not bit for bit); on a GPU both run the convolutions.
 
