@@ -2,7 +2,7 @@
 
 The attacker is another client of the launcher's router (launcher/hostile.py), on an
 --insecure bus: under the default access control most of these messages never reach the team
-(tests/test_security.py); the defences tested here are the layer below it. Every case
+(tests/test_security.py); the defences tested here are the layer below it. Every
 case is here: floods of another episode, forged sequence numbers, oversize payloads,
 stray control, a second launch on a live team, a killed launcher.
 """
