@@ -27,7 +27,9 @@ def run_one(spec: str, agents: int, seed: int, scenario: dict) -> dict:
 
     sc = Scenario(**{**scenario, "agents": agents})
     planners = [make_planner(spec) for _ in range(agents)]
-    return run_episode(sc, seed, planners, planner_name=spec).record
+    record = run_episode(sc, seed, planners, planner_name=spec).record
+    record["planner_version"] = planners[0].version  # a checkpoint's sha256 prefix
+    return record
 
 
 def git_revision() -> str:
@@ -208,7 +210,7 @@ def paired(base: list[dict], other: list[dict], n_boot: int) -> dict:
 
 
 EPISODE_COLUMNS = ["planner", "agents", "seed", "final_trace", "wall_time_s", "decisions",
-                   "decision_ms_p50"]
+                   "decision_ms_p50", "planner_version"]
 
 
 def write_episodes_csv(path: Path, records: list[dict]) -> None:
@@ -226,7 +228,8 @@ def write_episodes_csv(path: Path, records: list[dict]) -> None:
             secs = [d["seconds"] for d in r["decisions"]]
             p50 = float(np.percentile(secs, 50) * 1e3) if secs else float("nan")
             w.writerow([r["planner"], r["agents"], r["seed"], repr(r["final_trace"]),
-                        f"{r['wall_time_s']:.4f}", len(secs), f"{p50:.3f}"])
+                        f"{r['wall_time_s']:.4f}", len(secs), f"{p50:.3f}",
+                        r.get("planner_version", "")])
 
 
 def write_outputs(out: Path, records: list[dict], summary: dict, command: list[str],

@@ -12,6 +12,10 @@ BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random")
 LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-ddim",
            "aid-fast", "intentmaipp")
 NAMES = BUILTIN + LEARNED
+EXTERNAL = "py"  # py:MODULE:CLASS or py:FILE.py:CLASS, a planner of your own (external.py)
+# A name never changes what it runs: a retired one is refused, naming its successor.
+RETIRED = {"aid-fast-v1": ("aid-fast", "the first aid-fast, a 5-call distilled U-Net, version "
+                           "72a64ca76bbc; its weights are in git history, commit ad09154")}
 _OPTION = re.compile(r"^[a-z_]+=")  # a list item that continues the previous spec's options
 
 
@@ -32,6 +36,16 @@ def split_options(spec: str) -> tuple[str, dict[str, str]]:
 def parse_spec(spec: str) -> tuple[str, str | None]:
     base, options = split_options(spec)
     name, sep, ckpt = base.partition(":")
+    if name in RETIRED:
+        successor, what = RETIRED[name]
+        raise ValueError(f"planner {name!r} is retired ({what}); use {successor!r}")
+    if name == EXTERNAL:
+        from agent_node.planners.external import load_class
+
+        if options:
+            raise ValueError(f"planner spec {spec!r}: a py: planner takes no planning options")
+        load_class(ckpt)
+        return name, ckpt
     if name not in NAMES:
         raise ValueError(f"unknown planner {name!r} (choose from {', '.join(NAMES)})")
     if sep and not ckpt:
@@ -68,6 +82,10 @@ def split_specs(text: str) -> list[str]:
 def make_planner(spec: str) -> Planner:
     """Build a planner from its spec. Torch is imported only for the learned ones."""
     name, ckpt = parse_spec(spec)
+    if name == EXTERNAL:
+        from agent_node.planners.external import make
+
+        return make(ckpt)
     if name in ("rigtree", "rigtree-pm", "rigtree-naive"):
         from agent_node.planners.rigtree import RigTreePlanner
 
