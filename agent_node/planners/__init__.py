@@ -8,7 +8,7 @@ import re
 
 from agent_node.planners.base import Observation, Plan, Planner
 
-BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random")
+BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random", "shoot")
 LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-ddim",
            "aid-fast", "intentmaipp")
 NAMES = BUILTIN + LEARNED
@@ -52,7 +52,14 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
         raise ValueError(f"planner spec {spec!r} has an empty checkpoint path")
     if ckpt and name not in LEARNED:
         raise ValueError(f"planner {name!r} takes no checkpoint (got {spec!r})")
-    if options:
+    if options and name == "shoot":
+        from agent_node.planners.shoot import ShootConfig, ShootError
+
+        try:
+            ShootConfig.from_options(options)
+        except ShootError as e:
+            raise ValueError(f"planner spec {spec!r}: {e}") from None
+    elif options:
         if name not in LEARNED:
             raise ValueError(f"planner {name!r} takes no planning options (got {spec!r})")
         from agent_node.policy.planning import DEFAULT, PlanningError
@@ -99,6 +106,10 @@ def make_planner(spec: str) -> Planner:
         from agent_node.planners.random import RandomPlanner
 
         return RandomPlanner()
+    if name == "shoot":
+        from agent_node.planners.shoot import ShootConfig, ShootPlanner
+
+        return ShootPlanner(config=ShootConfig.from_options(split_options(spec)[1]))
     if name == "intentmaipp":
         from agent_node.planners.intentmaipp import IntentMAIPPPlanner
 

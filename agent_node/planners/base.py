@@ -115,3 +115,12 @@ def peer_virtual_points(peers: dict[int, Intent]) -> np.ndarray:
     """The not-yet-executed planned waypoints of every peer, stacked."""
     parts = [it.waypoints for it in peers.values() if len(it.waypoints)]
     return np.vstack(parts) if parts else np.zeros((0, 2))
+
+
+def cut_to_budget(start: np.ndarray, way: np.ndarray, budget: float) -> np.ndarray:
+    """(C, T, 2) waypoints -> bool mask of those reachable within the remaining budget."""
+    pts = np.concatenate([np.broadcast_to(start, (len(way), 1, 2)), way], axis=1)
+    cum = np.cumsum(np.linalg.norm(np.diff(pts, axis=1), axis=-1), axis=1)
+    mask = cum <= budget + 1e-9
+    mask[:, 0] = True  # the first waypoint is always walked towards (the walk is cut)
+    return mask

@@ -25,7 +25,7 @@ import torch
 
 from agent_node.intent import fit_intent
 from agent_node.observation import build_frame, laplacian_encoding
-from agent_node.planners.base import Observation, Plan, peer_virtual_points
+from agent_node.planners.base import Observation, Plan, cut_to_budget, peer_virtual_points
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
 from agent_node.policy.unet_gemm import GemmUnet
@@ -67,15 +67,6 @@ def shared_policy(path: Path, device: str = "cpu") -> LoadedPolicy:
     if key not in _POLICIES:
         _POLICIES[key] = load_checkpoint(path, device=device)
     return _POLICIES[key]
-
-
-def cut_to_budget(start: np.ndarray, way: np.ndarray, budget: float) -> np.ndarray:
-    """(C, T, 2) waypoints -> bool mask of those reachable within the remaining budget."""
-    pts = np.concatenate([np.broadcast_to(start, (len(way), 1, 2)), way], axis=1)
-    cum = np.cumsum(np.linalg.norm(np.diff(pts, axis=1), axis=-1), axis=1)
-    mask = cum <= budget + 1e-9
-    mask[:, 0] = True  # the first waypoint is always walked towards (the walk is cut)
-    return mask
 
 
 class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)

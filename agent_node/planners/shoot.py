@@ -1,0 +1,232 @@
+"""`shoot`: sample-and-score model predictive control with no network at all.
+
+The learning-free twin of `aid`: each decision draws `candidates` paths of `horizon`
+waypoints from a simple random generator instead of the diffusion policy, scores them exactly
+as `aid` does (the predicted covariance trace after posterior-mean virtual measurements at
+the waypoints, on top of the peers' unwalked plans, waypoints beyond the remaining budget
+left out), walks the best one's first `execute_waypoints` waypoints and publishes the
+Gaussian of all sampled waypoints as its intent. A learned planner is worth its network only
+where it beats this one at equal candidates and at equal time.
+
+The generator is a heading random walk: one step of `step` (the measurement spacing unless
+set) a waypoint, the heading turned by N(0, turn^2) each step, reflected at the map's edges
+so that every step keeps its length. `warm_candidates` of them start from the previous
+decision's chosen path: its unwalked rest, of which a random prefix is kept and the walk
+continues from there, so a good plan is refined rather than found again (at an episode's
+first decision, or when the agent is not where that plan left it, all start cold).
+With method "cem" the draw is repeated `iterations` times, each time around the best
+`elite` paths so far (the cross-entropy method over the per-step headings).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from agent_node.intent import fit_intent
+from agent_node.planners.base import (
+    BasePlanner,
+    Observation,
+    Plan,
+    cut_to_budget,
+    peer_virtual_points,
+)
+from belief_service.field import planner_rng
+from belief_service.metric import predicted_traces, with_virtual
+from belief_service.scenario import Scenario
+
+METHODS = ("random", "cem")
+INTENTS = ("samples", "path")
+MIN_SPREAD = 0.05  # cem: the headings never collapse to one path
+
+
+class ShootError(ValueError):
+    """Invalid shoot settings; str(error) names the option and why."""
+
+
+@dataclass(frozen=True)
+class ShootConfig:
+    candidates: int = 64  # paths scored a decision (a draw, for cem)
+    warm_candidates: int = -1  # started from the previous plan; -1: half the candidates
+    horizon: int = 8  # waypoints a path
+    execute_waypoints: int = 2  # walked before the next decision
+    step: float = 0.0  # waypoint spacing; 0: the scenario's measurement spacing
+    turn: float = 0.6  # standard deviation of the heading change a step (radians)
+    method: str = "random"  # "random": one draw; "cem": `iterations` draws around the elite
+    iterations: int = 3  # cem draws a decision
+    elite: int = 8  # cem: paths the next draw is centred on
+    intent: str = "samples"  # the Gaussian published: of every sampled waypoint, or the path's
+
+    def __post_init__(self) -> None:
+        for name in ("candidates", "horizon", "execute_waypoints", "iterations", "elite"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ShootError(f"shoot {name} must be an integer >= 1, got {v!r}")
+        if self.warm_candidates != -1 and not 0 <= self.warm_candidates <= self.candidates:
+            raise ShootError(f"shoot warm_candidates must be in 0-{self.candidates} (or -1 for "
+                             f"half), got {self.warm_candidates!r}")
+        if self.execute_waypoints > self.horizon:
+            raise ShootError(f"shoot execute_waypoints={self.execute_waypoints} exceeds "
+                             f"horizon={self.horizon}")
+        if self.elite > self.candidates:
+            raise ShootError(f"shoot elite={self.elite} exceeds candidates={self.candidates}")
+        if not self.step >= 0 or not self.turn >= 0:
+            raise ShootError("shoot step and turn must be numbers >= 0")
+        if self.method not in METHODS:
+            raise ShootError(f"shoot method must be one of {', '.join(METHODS)}, "
+                             f"got {self.method!r}")
+        if self.intent not in INTENTS:
+            raise ShootError(f"shoot intent must be one of {', '.join(INTENTS)}, "
+                             f"got {self.intent!r}")
+
+    @property
+    def warm(self) -> int:
+        return self.candidates // 2 if self.warm_candidates == -1 else self.warm_candidates
+
+    @classmethod
+    def from_options(cls, options: dict[str, str]) -> ShootConfig:
+        """The settings with a spec's options (strings, as typed) applied."""
+        kinds = {f.name: type(f.default) for f in fields(cls)}
+        changes: dict[str, Any] = {}
+        for key, text in options.items():
+            if key not in kinds:
+                raise ShootError(f"unknown shoot option {key!r} (choose from "
+                                 f"{', '.join(kinds)})")
+            try:
+                changes[key] = kinds[key](text)
+            except ValueError:
+                raise ShootError(f"shoot option {key}={text!r} is not "
+                                 f"{'an integer' if kinds[key] is int else 'a number'}") from None
+        return replace(cls(), **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def reflect(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points beyond the unit square mirrored back in, and which coordinates were."""
+    low, high = points < 0.0, points > 1.0
+    points = np.where(low, -points, np.where(high, 2.0 - points, points))
+    return np.clip(points, 0.0, 1.0), low | high
+
+
+def heading_walk(start: np.ndarray, headings: np.ndarray, step: float) -> np.ndarray:
+    """(C, T) absolute headings -> (C, T, 2) waypoints, one `step` each, reflected at the
+    edges; a mirrored step mirrors the rest of its path with it."""
+    C, T = headings.shape
+    way = np.empty((C, T, 2))
+    pos = np.broadcast_to(np.asarray(start, float), (C, 2)).copy()
+    flip = np.ones((C, 2))  # the mirrorings so far, applied to every later step
+    for t in range(T):
+        d = flip * np.column_stack([np.cos(headings[:, t]), np.sin(headings[:, t])])
+        pos, mirrored = reflect(pos + step * d)
+        flip = np.where(mirrored, -flip, flip)
+        way[:, t] = pos
+    return way
+
+
+def circular_mean_std(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of angles h (n, T): the circular mean and standard deviation."""
+    s, c = np.sin(h).mean(axis=0), np.cos(h).mean(axis=0)
+    r = np.clip(np.hypot(s, c), 1e-12, 1.0)
+    return np.arctan2(s, c), np.sqrt(-2.0 * np.log(r))
+
+
+class ShootPlanner(BasePlanner):
+    def __init__(self, name: str = "shoot", config: ShootConfig | None = None):
+        self.name, self.config = name, config or ShootConfig()
+        self.scenario = Scenario()
+        self.rng = planner_rng(0, 0)  # the episode's, from reset
+        self.carry: tuple[np.ndarray, np.ndarray] | None = None  # (where, rest of the plan)
+
+    def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
+        self.scenario = scenario
+        self.rng = planner_rng(seed, agent_id)
+        self.carry = None
+
+    @property
+    def step(self) -> float:
+        return self.config.step or self.scenario.spacing
+
+    def _cold_headings(self, n: int) -> np.ndarray:
+        T, turn = self.config.horizon, self.config.turn
+        first = self.rng.uniform(0.0, 2.0 * np.pi, size=(n, 1))
+        return first + np.cumsum(np.concatenate(
+            [np.zeros((n, 1)), self.rng.normal(0.0, turn, size=(n, T - 1))], axis=1), axis=1)
+
+    def _warm_paths(self, position: np.ndarray, n: int) -> np.ndarray | None:
+        """n paths that keep a random prefix of the previous plan's rest and walk on from
+        its end, heading on from its last step; None if there is nothing to warm from."""
+        if not n or self.carry is None or not np.allclose(position, self.carry[0], atol=1e-9):
+            return None
+        rest = self.carry[1]
+        T, turn = self.config.horizon, self.config.turn
+        keep = self.rng.integers(1, len(rest) + 1, size=n)
+        keep[0] = len(rest)  # one keeps all of it
+        pts = np.vstack([position[None], rest])
+        seg = np.diff(pts, axis=0)
+        heading0 = np.arctan2(seg[:, 1], seg[:, 0])
+        turns = self.rng.normal(0.0, turn, size=(n, T))
+        way = np.empty((n, T, 2))
+        for j in range(n):
+            k = int(keep[j])
+            way[j, :k] = rest[:k]
+            if k < T:
+                h = heading0[k - 1] + np.cumsum(turns[j, : T - k])
+                way[j, k:] = heading_walk(rest[k - 1], h[None], self.step)[0]
+        return way
+
+    def _draw(self, position: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        warm = self._warm_paths(position, min(cfg.warm, cfg.candidates))
+        cold_n = cfg.candidates - (0 if warm is None else len(warm))
+        cold = heading_walk(position, self._cold_headings(cold_n), self.step)
+        return cold if warm is None else np.concatenate([warm, cold], axis=0)
+
+    def _score(self, obs: Observation, base, way: np.ndarray) -> np.ndarray:
+        sc = self.scenario
+        mask = cut_to_budget(obs.position, way, obs.remaining)
+        return predicted_traces(base, way, sc.mu_th, sc.beta, "mean", mask)
+
+    def _refine(self, obs: Observation, base, way: np.ndarray, traces: np.ndarray):
+        """The cross-entropy method over per-step headings: each draw is centred on the
+        elite paths so far (their mean heading, their spread), the best path always kept."""
+        cfg = self.config
+        for _ in range(cfg.iterations - 1):
+            elite = way[np.argsort(traces, kind="stable")[: cfg.elite]]
+            seg = np.diff(np.concatenate([np.broadcast_to(obs.position, (len(elite), 1, 2)),
+                                          elite], axis=1), axis=1)
+            mean, spread = circular_mean_std(np.arctan2(seg[..., 1], seg[..., 0]))
+            spread = np.maximum(spread, MIN_SPREAD)
+            heads = mean + spread * self.rng.normal(size=(cfg.candidates, cfg.horizon))
+            new = heading_walk(obs.position, heads, self.step)
+            new_traces = self._score(obs, base, new)
+            way = np.concatenate([way, new])
+            traces = np.concatenate([traces, new_traces])
+        return way, traces
+
+    def plan(self, obs: Observation) -> Plan:
+        cfg = self.config
+        t0 = time.perf_counter()
+        way = self._draw(obs.position)
+        t1 = time.perf_counter()
+        base = with_virtual(obs.belief, peer_virtual_points(obs.peers), "mean")
+        traces = self._score(obs, base, way)
+        if cfg.method == "cem":
+            way, traces = self._refine(obs, base, way, traces)
+        best = int(np.argmin(traces))
+        path = way[best]
+        seg = np.linalg.norm(np.diff(np.vstack([obs.position[None], path]), axis=0), axis=1)
+        execute = float(seg[: cfg.execute_waypoints].sum())
+        ta = cfg.execute_waypoints
+        self.carry = (path[ta - 1].copy(), path[ta:].copy()) if ta < len(path) else None
+        sampled = way.reshape(-1, 2) if cfg.intent == "samples" else path
+        t2 = time.perf_counter()
+        return Plan(path=path, execute=execute, chosen=best,
+                    intent=fit_intent(sampled, path, obs.distance),
+                    info={"candidates": len(way), "best_trace": float(traces[best]),
+                          "timings": {"sample": t1 - t0, "score": t2 - t1}})
+
