@@ -43,7 +43,8 @@ def test_planning_round_trips_through_config_json(tmp_path):
     meta = json.loads((tmp_path / "ck" / "config.json").read_text())
     assert meta["planning"] == {"candidates": 16, "virtual": "mean", "execute_waypoints": 3,
                                 "sampler": "ddpm", "steps": None, "eta": 0.0,
-                                "warm_candidates": 0, "warm_level": 10, "kernels": "conv"}
+                                "warm_candidates": 0, "warm_level": 10, "kernels": "conv",
+                                "intent": "samples", "peer_intents": "fused"}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -179,3 +180,31 @@ def test_dppo_rollouts_plan_in_the_checkpoints_scoring(tmp_path):
     pay = collect_episode(policy, SC, 5000, DPPOConfig())
     default = collect_episode(load_checkpoint(tiny(tmp_path / "d")), SC, 5000, DPPOConfig())
     assert pay["final_trace"] != default["final_trace"]
+
+
+def test_intent_ablations_change_what_is_published_and_what_is_seen(tmp_path):
+    """intent=path publishes the chosen path's Gaussian; peer_intents=ignored plans as if no
+    peer had published one (the same draws, so the same plan as an agent with no peers'
+    intents, while the scoring still sees their planned waypoints)."""
+    from agent_node.intent import fit_intent
+    from agent_node.planners.base import Observation
+    from belief_service.field import Environment, new_belief
+
+    ck = tiny(tmp_path / "ck", PlanningConfig(candidates=4, virtual="mean"))
+    env = Environment.make(SC, 3)
+    peer = fit_intent(np.array([[0.2, 0.2], [0.8, 0.7]]), np.zeros((0, 2)))
+    def plan(spec, peers):
+        p = make_planner(spec)
+        p.reset(SC, 3, 0)
+        return p.plan(Observation(position=env.start.copy(), remaining=0.5, distance=0.0,
+                                  residual=0.0, belief=new_belief(SC), roadmap=env.roadmap,
+                                  peers=peers))
+    path_only = plan(f"diffusion:{ck}@intent=path", {1: peer})
+    assert np.allclose(path_only.intent.mean, path_only.path.mean(axis=0))
+    samples = plan(f"diffusion:{ck}", {1: peer})
+    assert not np.allclose(samples.intent.mean, samples.path.mean(axis=0))
+    ignored = plan(f"diffusion:{ck}@peer_intents=ignored", {1: peer})
+    alone = plan(f"diffusion:{ck}", {})
+    assert np.array_equal(ignored.path, alone.path)
+    with pytest.raises(ValueError, match="peer_intents must be one of fused, ignored"):
+        parse_spec(f"diffusion:{ck}@peer_intents=maybe")

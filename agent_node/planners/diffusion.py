@@ -18,6 +18,7 @@ import os
 import time
 import warnings
 import weakref
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -214,7 +215,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         t0 = time.perf_counter()
         if self.roadmap is not obs.roadmap:
             self._static(obs)
-        frame = build_frame(obs, obs.roadmap, self.scenario.mu_th)
+        seen = obs if self.planning.peer_intents == "fused" else replace(obs, peers={})
+        frame = build_frame(seen, obs.roadmap, self.scenario.mu_th)
         node = torch.from_numpy(frame.node_feats)[None].to(self.device)
         agent = torch.from_numpy(frame.agent_feats)[None].to(self.device)
         t1 = time.perf_counter()
@@ -278,7 +280,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self._keep_for_warm(obs.position, path)
         timings["score"] = time.perf_counter() - t0
         return Plan(path=path, execute=execute, chosen=best,
-                    intent=fit_intent(way.reshape(-1, 2), path, obs.distance),
+                    intent=fit_intent(way.reshape(-1, 2) if self.planning.intent == "samples"
+                                      else path, path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
                           "timings": timings, "version": self.policy.version,
                           "evaluations": self.evaluations, "warm": self.warmed})

@@ -23,6 +23,11 @@ A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, v
 so `diffusion` and `diffusion-ft` keep their traces. A bench may override any field with a
 spec suffix, `NAME[:DIR]@key=value[,key=value...]` (keys are the field names), e.g.
 `diffusion-ft@candidates=16,virtual=mean`.
+
+Two settings exist to measure what the intent is worth: `intent` "path" publishes the
+Gaussian of the chosen path alone instead of all sampled waypoints, and `peer_intents`
+"ignored" gives the network zeros where the peers' fused intent goes (the scoring still
+conditions on the peers' planned waypoints).
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ from typing import Any
 VIRTUAL_MODES = ("zero", "mean")
 SAMPLERS = ("ddpm", "ddim", "direct")
 KERNELS = ("conv", "gemm")
+INTENTS = ("samples", "path")
+PEER_INTENTS = ("fused", "ignored")
 
 
 class PlanningError(ValueError):
@@ -50,6 +57,8 @@ class PlanningConfig:
     warm_candidates: int = 0  # candidates started from the previous plan; ddim only
     warm_level: int = 10  # the chain step (noise level k) at which they enter
     kernels: str = "conv"  # the U-Net's CPU implementation: "conv" or "gemm"
+    intent: str = "samples"  # the Gaussian published: of all C x T sampled waypoints, or the path's
+    peer_intents: str = "fused"  # the peers' fused intent as a node feature, or "ignored" (zeros)
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -72,6 +81,10 @@ class PlanningConfig:
         if self.kernels not in KERNELS:
             raise PlanningError(f"planning kernels must be one of {', '.join(KERNELS)}, "
                                 f"got {self.kernels!r}")
+        for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS)):
+            if getattr(self, name) not in allowed:
+                raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
+                                    f"got {getattr(self, name)!r}")
         for name in ("warm_candidates", "warm_level"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -150,7 +163,7 @@ class PlanningConfig:
 DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
                "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
-               "kernels": str}
+               "kernels": str, "intent": str, "peer_intents": str}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
