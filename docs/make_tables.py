@@ -1,0 +1,195 @@
+"""The result tables of docs/BENCHMARKS.md and README.md, made from the committed per-episode
+CSVs in docs/bench/ (one line an episode, exact traces; `aid bench` writes them).
+
+    python docs/make_tables.py            # print every table
+    python docs/make_tables.py --write    # rewrite the tables in place, between their markers
+
+A table sits between `<!-- table:NAME -->` and `<!-- /table -->`; tests/test_tables.py
+checks that every such table is what this script makes from the CSVs. Paired differences
+use the bench's own bootstrap (launcher.bench.paired: 10,000 resamples, seed 0).
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # run as a script from anywhere
+    sys.path.insert(0, str(ROOT))
+
+from launcher.bench import paired  # noqa: E402
+
+BENCH = ROOT / "docs" / "bench"
+ALL = "all_planners_episodes.csv"
+ONE_STEP = "one_step_aid_episodes.csv"
+SIZES = (3, 5, 10)
+DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
+
+# The paper's Table 1 (docs/DESIGN.md "Reference facts"): trace mean, std, seconds an episode.
+PAPER = {
+    "rigtree": ("RIGTreeSGA", [(68.4, 22.0, 47.1), (22.7, 10.5, 86.1), (4.5, 2.6, 177.0)]),
+    "diffusion": ("AID (PT RIGTreeSGA)",
+                  [(89.7, 27.4, 9.5), (47.6, 23.3, 16.9), (22.5, 12.8, 32.2)]),
+    "diffusion-ft": ("AID (PT RIGTreeSGA + FT)",
+                     [(56.5, 15.2, 11.0), (20.9, 8.9, 19.6), (5.9, 4.0, 38.2)]),
+    "intentmaipp": ("IntentMAIPP", [(28.5, 10.7, 38.6), (8.7, 3.1, 96.0), (3.4, 1.5, 312.2)]),
+    "diffusion-im": ("AID (PT IntentMAIPP)",
+                     [(33.5, 10.5, 7.8), (12.0, 4.0, 14.8), (5.0, 3.0, 30.9)]),
+    "diffusion-im-ft": ("AID (PT IntentMAIPP + FT)",
+                        [(27.5, 6.6, 13.0), (8.7, 3.6, 27.3), (2.6, 0.9, 67.3)]),
+}
+
+
+def episodes(name: str) -> dict[tuple[str, int], list[dict]]:
+    """(planner, agents) -> the episodes of one CSV, each {seed, final_trace, wall_time_s,
+    decision_ms_p50}."""
+    groups: dict[tuple[str, int], list[dict]] = {}
+    with open(BENCH / name, newline="") as f:
+        for row in csv.DictReader(f):
+            groups.setdefault((row["planner"], int(row["agents"])), []).append({
+                "seed": int(row["seed"]), "final_trace": float(row["final_trace"]),
+                "wall_time_s": float(row["wall_time_s"]),
+                "decision_ms_p50": float(row["decision_ms_p50"])})
+    return groups
+
+
+def mean(xs) -> float:
+    return sum(xs) / len(xs)
+
+
+def std(xs) -> float:  # population std, as the bench's summary
+    m = mean(xs)
+    return (sum((x - m) ** 2 for x in xs) / len(xs)) ** 0.5
+
+
+def median(xs) -> float:
+    s, n = sorted(xs), len(xs)
+    return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
+
+
+def traces(eps: list[dict]) -> list[float]:
+    return [e["final_trace"] for e in eps]
+
+
+def cell(eps: list[dict]) -> str:
+    t = traces(eps)
+    return f"{mean(t):.2f} +- {std(t):.2f}, {mean([e['wall_time_s'] for e in eps]):.2f} s"
+
+
+def seeds_note(eps: list[dict]) -> str:
+    s = sorted(e["seed"] for e in eps)
+    return "" if s == list(range(100)) else f" (seeds {s[0]}-{s[-1]})"
+
+
+def diff(base: list[dict], other: list[dict]) -> str:
+    p = paired(base, other, 10000)
+    lo, hi = p["trace_diff_ci95"]
+    return (f"{p['trace_diff_mean']:+.2f} [{lo:+.2f}, {hi:+.2f}], "
+            f"{p['wins']}/{p['seeds']}")
+
+
+def table_all_planners() -> str:
+    """Table 1 with the paper's rows, and every other planner of the same run."""
+    g = episodes(ALL)
+    lines = ["| planner | 3 agents | 5 agents | 10 agents |", "|---|---|---|---|"]
+    order = ["rigtree", "diffusion", "diffusion-ft", "intentmaipp", "diffusion-im",
+             "diffusion-im-ft", "rigtree-naive", "rigtree-pm", "greedy", "aid-ddim"]
+    for p in order:
+        if p in PAPER:
+            label, cells = PAPER[p]
+            lines.append(f"| paper: {label} | "
+                         + " | ".join(f"{m} +- {s}, {t} s" for m, s, t in cells) + " |")
+        eps = [g[(p, n)] for n in SIZES]
+        lines.append(f"| `{p}`{seeds_note(eps[0])} | " + " | ".join(cell(e) for e in eps)
+                     + " |")
+    return "\n".join(lines)
+
+
+def table_all_planners_paired() -> str:
+    g = episodes(ALL)
+    pairs = [("diffusion-im-ft", "intentmaipp"), ("diffusion-ft", "diffusion"),
+             ("diffusion-im-ft", "diffusion-im"), ("intentmaipp", "greedy"),
+             ("diffusion-im-ft", "greedy"), ("rigtree-pm", "greedy"), ("aid-ddim", "greedy")]
+    lines = ["| A minus B | 3 agents | 5 agents | 10 agents |", "|---|---|---|---|"]
+    for a, b in pairs:
+        lines.append(f"| `{a}` - `{b}` | "
+                     + " | ".join(diff(g[(b, n)], g[(a, n)]) for n in SIZES) + " |")
+    return "\n".join(lines)
+
+
+def table_one_step() -> str:
+    """The one-step students against their teacher and the baselines, one run."""
+    g = episodes(ONE_STEP)
+    order = ["aid", "aid-fast", "aid-ddim", "aid-ddim@candidates=32,warm_candidates=16",
+             "greedy", "rigtree", "rigtree-naive"]
+    lines = ["| planner | 3 agents | 5 agents | 10 agents | decision p50 (ms), 3 / 5 / 10 |",
+             "|---|---|---|---|---|"]
+    for p in order:
+        eps = [g[(p, n)] for n in SIZES]
+        p50 = " / ".join(f"{median([e['decision_ms_p50'] for e in x]):.1f}" for x in eps)
+        lines.append(f"| `{p}`{seeds_note(eps[0])} | " + " | ".join(cell(e) for e in eps)
+                     + f" | {p50} |")
+    return "\n".join(lines)
+
+
+def table_one_step_paired() -> str:
+    g, teacher = episodes(ONE_STEP), episodes(ALL)
+    rows = [("aid", "greedy", g), ("aid-fast", "greedy", g),
+            ("aid-fast", "aid-ddim@candidates=32,warm_candidates=16", g),
+            ("aid", "aid-ddim", teacher), ("aid-fast", "aid-ddim", teacher)]
+    lines = ["| A minus B | 3 agents | 5 agents | 10 agents |", "|---|---|---|---|"]
+    for a, b, src in rows:
+        where = " (B from all_planners_episodes.csv)" if src is teacher else ""
+        lines.append(f"| `{a}` - `{b}`{where} | "
+                     + " | ".join(diff(src[(b, n)], g[(a, n)]) for n in SIZES) + " |")
+    return "\n".join(lines)
+
+
+def table_readme() -> str:
+    """README's one table: the current planners, mean trace and time per episode."""
+    g, one = episodes(ALL), episodes(ONE_STEP)
+    rows = [(p, g) for p in ("rigtree", "rigtree-pm", "diffusion", "diffusion-ft",
+                             "intentmaipp", "diffusion-im", "diffusion-im-ft", "greedy",
+                             "aid-ddim")] + [(p, one) for p in ("aid", "aid-fast")]
+    lines = ["| planner | 3 agents | 5 agents | 10 agents | time per episode | the paper's row |",
+             "|---|---|---|---|---|---|"]
+    for p, src in rows:
+        eps = [src[(p, n)] for n in SIZES]
+        paper = (f"{PAPER[p][0]}: " + " / ".join(str(c[0]) for c in PAPER[p][1])
+                 if p in PAPER else "")
+        lines.append(f"| `{p}` | " + " | ".join(f"{mean(traces(e)):.2f}" for e in eps) + " | "
+                     + " / ".join(f"{mean([x['wall_time_s'] for x in e]):.2f}" for e in eps)
+                     + f" s | {paper} |")
+    return "\n".join(lines)
+
+
+TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_planners_paired,
+          "one-step": table_one_step, "one-step-paired": table_one_step_paired,
+          "readme": table_readme}
+BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(.*?)(\n<!-- /table -->)", re.S)
+
+
+def render(text: str) -> str:
+    """`text` with every marked table made again from the CSVs."""
+    return BLOCK.sub(lambda m: m.group(1) + TABLES[m.group(2)]() + m.group(4), text)
+
+
+def main(argv: list[str]) -> int:
+    if argv == ["--write"]:
+        for doc in DOCS:
+            doc.write_text(render(doc.read_text()))
+            print(f"wrote {doc.relative_to(ROOT)}")
+        return 0
+    if argv:
+        print(__doc__, file=sys.stderr)
+        return 2
+    for name, make in TABLES.items():
+        print(f"<!-- table:{name} -->\n{make()}\n<!-- /table -->\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
