@@ -373,7 +373,7 @@ class AgentNode:
             self.track["decisions"].append({"agent": self.id, "distance": obs.distance,
                                             "seconds": seconds, "wait_s": waited,
                                             "order_missed": missed,
-                                            "version": plan.info.get("version"),
+                                            "version": plan.info.get("version", planner.version),
                                             "timings": {**plan.info.get("timings", {}),
                                                         "gp_update": gp_update}})
             self.track["intents"].append({"agent": self.id, "distance": obs.distance,

@@ -185,7 +185,8 @@ class Monitor:
             d = td[seq] if seq < len(td) else {"seconds": None, "timings": {}}
             decisions.append({"agent": agent, "distance": distance, "seconds": d["seconds"],
                               "timings": d["timings"], "wait_s": d.get("wait_s"),
-                              "order_missed": d.get("order_missed", [])})
+                              "order_missed": d.get("order_missed", []),
+                              "version": d.get("version")})  # the planner's, from its track
             it = self.intents.get((agent, seq))
             ti = tr.get("intents", [])
             if seq < len(ti):

@@ -88,6 +88,7 @@ def test_example_on_the_bus_is_the_engine(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     record = json.loads((out / "record.jsonl").read_text().splitlines()[0])
     assert record["complete"] and record["planner"] == EXAMPLE
+    assert {d["version"] for d in record["decisions"]} == {"max-std"}  # what each decision ran
     code = ("import json, sys; from launcher.bench import run_one; "
             f"sys.stdout.write(json.dumps(run_one({EXAMPLE!r}, 2, 3, {{'budget': 1.0}})))")
     engine = json.loads(subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
