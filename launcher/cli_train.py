@@ -171,6 +171,75 @@ def train_distill_cmd(
                f"-> {out}/best")
 
 
+
+@train_app.command("improve")
+@with_scenario_options
+def train_improve_cmd(
+    init: Path = typer.Option(..., help="the policy to improve (a noise-predicting "
+                              "checkpoint, e.g. checkpoints/aid-ddim)"),
+    out: Path = typer.Option(..., help="run directory (round_N/, rounds.jsonl); resumable"),
+    expert: str = typer.Option("shoot@candidates=256", help="the search whose choices are "
+                               "cloned; {policy} stands for the current round's checkpoint, "
+                               "e.g. 'aid-ddim:{policy}@candidates=256'"),
+    rounds: int = typer.Option(2, min=1, help="rounds at most (stops at the first that does "
+                               "not improve validation)"),
+    episodes: int = typer.Option(200, min=2, help="expert episodes a round"),
+    first_seed: int = typer.Option(5000, help="round r collects seeds from first_seed + "
+                                   "(r - 1) * episodes (policy-improvement range 5000-9999)"),
+    agents: int = typer.Option(3, min=1, help="team size"),
+    workers: int = typer.Option(2, min=1, help="collection worker processes"),
+    preset: str = typer.Option("cpu", help="model size of --init: cpu, reference or tiny"),
+    bc_steps: int = typer.Option(1000, min=1, help="behaviour-cloning steps a round"),
+    bc_batch: int = typer.Option(128, min=1, help="observations a step"),
+    bc_lr: float = typer.Option(1e-4, help="peak learning rate (a fine-tune of --init)"),
+    validation_seeds: str = typer.Option("100-139", help="seeds each round is scored on "
+                                         "(100-199)"),
+    planning: Optional[str] = typer.Option(None, help="planning settings of the rounds' "
+                                           "checkpoints [default: --init's]"),
+    threads: int = typer.Option(2, min=1, help="torch threads"),
+    max_minutes: Optional[float] = typer.Option(None, help="start no round after this many "
+                                                "minutes"),
+    scenario_overrides: dict = None,
+):
+    """Policy improvement by search: clone a search's choices into the network, a round at a
+    time, while validation improves."""
+    import torch
+
+    from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
+    from trainer.bc import PRESETS
+    from trainer.improve import ImproveConfig, improve, round_seeds
+
+    if preset not in PRESETS:
+        raise bad("--preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    try:
+        start = load_checkpoint(init)
+    except CheckpointError as e:
+        raise bad("--init", str(e)) from None
+    if start.config != PRESETS[preset]():
+        raise bad("--init", f"{init} is not a checkpoint of preset {preset!r}")
+    if start.config.prediction != "eps":
+        raise bad("--init", f"{init} is a one-step student; improve its noise-predicting "
+                  "teacher and distil again")
+    planner_list(expert.replace("{policy}", str(init)), "--expert")
+    seed_list = seeds_option(validation_seeds, "--validation-seeds")
+    warn_seed_range(seed_list, range(100, 200), "validation")
+    plan_cfg = planning_option(planning, "--planning")
+    sc = make_scenario(scenario_overrides, agents)
+    cfg = ImproveConfig(expert=expert, rounds=rounds, episodes=episodes, first_seed=first_seed,
+                        workers=workers, preset=preset, bc_steps=bc_steps, bc_batch=bc_batch,
+                        bc_lr=bc_lr, validation_seeds=seed_list, planning=plan_cfg,
+                        max_minutes=max_minutes)
+    try:
+        round_seeds(cfg, rounds)
+    except ValueError as e:
+        raise bad("--first-seed", str(e)) from None
+    torch.set_num_threads(threads)
+    try:
+        result = improve(init, out, sc, cfg, log=lambda m: typer.echo(m, err=True))
+    except ValueError as e:
+        raise bad("--out", str(e)) from None
+    typer.echo(f"improved {len(result['rounds'])} rounds; best policy {result['checkpoint']}")
+
 @train_app.command("dppo")
 @with_scenario_options
 def train_dppo_cmd(

@@ -25,6 +25,7 @@ from agent_node.policy.ddpm import DDPM
 from agent_node.policy.encoder import EncoderInput, ObservationEncoder
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
+from belief_service import atomic
 from trainer.expert_data import ExpertData
 
 PRESETS = {"cpu": PolicyConfig.cpu, "reference": PolicyConfig.reference,
@@ -90,6 +91,17 @@ class Batches:
         return inp, x0.clamp(-self.policy.clip_sample, self.policy.clip_sample)
 
 
+def held_out(data: ExpertData, seed: int, fraction: float = 0.05,
+             rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(train, validation) sample indices: whole episodes held out for the validation loss
+    (at most 1,024 samples of them), drawn from `rng` (default_rng(seed) if not given)."""
+    rng = np.random.default_rng(seed) if rng is None else rng
+    n_ep = len(data.seeds)
+    val_eps = set(rng.choice(n_ep, size=max(1, int(n_ep * fraction)), replace=False))
+    is_val = np.isin(data.episode, list(val_eps))
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)[:1024]
+
+
 def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:
     """Mean final trace of the checkpoint's team on validation seeds (the bench engine)."""
     from agent_node.episode import run_episode
@@ -118,11 +130,8 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
     policy_cfg = PRESETS[cfg.preset]()
     out.mkdir(parents=True, exist_ok=True)
 
-    # Hold out whole episodes for the validation loss.
     n_ep = len(data.seeds)
-    val_eps = set(rng.choice(n_ep, size=max(1, int(n_ep * cfg.val_fraction)), replace=False))
-    is_val = np.isin(data.episode, list(val_eps))
-    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)[:1024]
+    train_idx, val_idx = held_out(data, cfg.seed, cfg.val_fraction, rng)
 
     encoder = ObservationEncoder(policy_cfg).to(cfg.device)
     denoiser = ConditionalUnet1D.from_config(policy_cfg).to(cfg.device)
@@ -185,12 +194,13 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
                 best = _checkpoint(out, step, started, best, losses, cfg, policy_cfg, summary,
                                    ema_enc, ema_den, ddpm, batches, val_idx, writer, log)
                 losses = []
-                torch.save({"encoder": encoder.state_dict(), "denoiser": denoiser.state_dict(),
-                            "ema_encoder": ema_enc.state_dict(),
-                            "ema_denoiser": ema_den.state_dict(),
-                            "optimizer": opt.state_dict(), "step": step, "best": best,
-                            "wall_s": time.time() - started},
-                           state_file)
+                state = {"encoder": encoder.state_dict(), "denoiser": denoiser.state_dict(),
+                         "ema_encoder": ema_enc.state_dict(),
+                         "ema_denoiser": ema_den.state_dict(),
+                         "optimizer": opt.state_dict(), "step": step, "best": best,
+                         "wall_s": time.time() - started}
+                # Atomic: a kill mid-save must not leave a state that --resume cannot read.
+                atomic.write(state_file, lambda tmp, st=state: torch.save(st, tmp))
             if out_of_time:
                 break
     finally:

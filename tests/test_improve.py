@@ -1,0 +1,91 @@
+"""Policy improvement by search (trainer/improve.py) with a tiny real model: a round lowers
+the imitation loss on the search's new choices, and a killed run resumes where it stopped."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from agent_node.policy.checkpoint import save_checkpoint
+from agent_node.policy.config import PolicyConfig
+from agent_node.policy.encoder import ObservationEncoder
+from agent_node.policy.planning import PlanningConfig
+from agent_node.policy.unet import ConditionalUnet1D
+from belief_service.scenario import Scenario
+from trainer.improve import ImproveConfig, done_rounds, improve, round_seeds
+
+SC = Scenario(agents=2, budget=0.6)
+PLANNING = PlanningConfig(candidates=4, virtual="mean", sampler="ddim", steps=2)
+
+
+def tiny_policy(path):
+    torch.manual_seed(0)
+    cfg = PolicyConfig.tiny()
+    save_checkpoint(path, encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg, planning=PLANNING)
+    return path
+
+
+def test_a_round_lowers_the_imitation_loss_on_the_searchs_choices(tmp_path):
+    init = tiny_policy(tmp_path / "init")
+    cfg = ImproveConfig(expert="shoot@candidates=16", rounds=1, episodes=4, workers=1,
+                        preset="tiny", bc_steps=60, bc_batch=32, bc_lr=3e-3, bc_warmup=5,
+                        validation_seeds=[100, 101])
+    result = improve(init, tmp_path / "run", SC, cfg, log=lambda m: None)
+    (row,) = result["rounds"]
+    assert row["imitation_loss_after"] < row["imitation_loss_before"]
+    assert row["seeds"] == "5000-5003" and row["episodes"] == 4 and row["bc_steps"] == 60
+    assert row["expert"] == "shoot@candidates=16" and row["samples"] > 0
+    assert set(row["validation"]) >= {"trace_mean", "traces"}
+    assert done_rounds(tmp_path / "run") == result["rounds"]
+    # Asked again, nothing runs: the round is kept, and another expert is refused.
+    again = improve(init, tmp_path / "run", SC, cfg, log=lambda m: None)
+    assert again["rounds"] == result["rounds"]
+    with pytest.raises(ValueError, match="another expert"):
+        improve(init, tmp_path / "run", SC, ImproveConfig(expert="greedy", rounds=1,
+                episodes=4, preset="tiny"), log=lambda m: None)
+
+
+def test_round_seeds_stay_in_the_policy_improvement_range():
+    cfg = ImproveConfig(episodes=2000, rounds=3)
+    assert round_seeds(cfg, 1)[0] == 5000 and round_seeds(cfg, 2)[-1] == 8999
+    with pytest.raises(ValueError, match="beyond the policy-improvement range"):
+        round_seeds(cfg, 3)
+
+
+@pytest.mark.slow
+def test_a_killed_improve_resumes_without_collecting_again(tmp_path):
+    init = tiny_policy(tmp_path / "init")
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "launcher.cli", "train", "improve", "--init", str(init),
+           "--out", str(out), "--expert", "shoot@candidates=16", "--rounds", "1",
+           "--episodes", "4", "--workers", "1", "--preset", "tiny", "--bc-steps", "400",
+           "--bc-batch", "32", "--validation-seeds", "100-103", "--agents", "2",
+           "--budget", "0.6", "--threads", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    state = out / "round_1" / "bc" / "train_state.pt"
+    deadline = time.monotonic() + 120
+    while not state.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # mid-training: the data is in, the round is not
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
+    assert not done_rounds(out)
+    (shard,) = (out / "round_1" / "data").glob("shard_*.npz")
+    stamp = shard.stat().st_mtime_ns
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert shard.stat().st_mtime_ns == stamp  # the collected episodes were kept, not redone
+    (row,) = done_rounds(out)
+    assert row["bc_steps"] == 400
+    log = (out / "round_1" / "bc" / "train_log.csv").read_text().splitlines()
+    assert [int(line.split(",")[0]) for line in log[1:]][-1] == 400
+    assert json.loads((out / "config.json").read_text())["expert"] == "shoot@candidates=16"
