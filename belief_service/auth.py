@@ -12,6 +12,7 @@ deny, so a process can publish only on its own keys:
     launcher    the only one that puts aid/<team>/control
     spy         hears aid/** and reads the agents' stats: read-only
     operator    what the spy may, plus the agents' swap queryables (`aid swap`)
+    replay      puts only on aid/<team>-replay/** (`aid replay`: never on the live team)
     router      another machine's router (everything on the team's keys, over TLS)
     worker w    puts only aid/train/<run>/rollout/<w>; hears policy and ack/<w>
     trainer     puts policy and ack/*, hears rollout/*
@@ -46,7 +47,8 @@ USERS = "users.txt"
 ACL = "acl.json"
 META = "security.json"
 TLS = "tls"
-TEAM_ROLES = ("launcher", "world", "monitor", "recorder", "spy", "operator", "router")
+TEAM_ROLES = ("launcher", "world", "monitor", "recorder", "spy", "operator", "router",
+              "replay")
 ROUTER_CN = "aid-router"  # the common name of every router certificate of a run
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
@@ -58,6 +60,11 @@ class AuthError(ValueError):
 
 def agent_user(i: int) -> str:
     return f"agent-{keys.check_id(i)}"
+
+
+def replay_team(team: str) -> str:
+    """The team name `aid replay` publishes a recording on (its user may put only there)."""
+    return keys.check_team(f"{keys.check_team(team)}-replay")
 
 
 def worker_user(slot: int) -> str:
@@ -145,6 +152,12 @@ def team_policy(p: _Policy, team: str, agents: int) -> None:
     p.allow(["recorder"], "recorder.token", ["liveliness_token"], ["ingress"],
             [f"{t}/alive/recorder/*"])
     p.allow(["launcher"], "launcher.say", ["put"], ["ingress"], [f"{t}/control"])
+    replayed = f"{keys.ROOT}/{replay_team(team)}/**"
+    p.allow(["replay"], "replay.say", ["put"], ["ingress"], [replayed])
+    # It learns of the subscribers that may hear it (the spy's are on aid/**): a publisher
+    # that knows of none sends nothing.
+    p.allow(["replay"], "replay.see", ["declare_subscriber"], ["egress"],
+            [replayed, f"{keys.ROOT}/**"])
     p.allow(["launcher"], "launcher.token", ["liveliness_token"], ["ingress"],
             [f"{t}/alive/launcher/*"])
     # Another machine's router carries its own clients' traffic (it checks them itself).
@@ -293,6 +306,15 @@ def load_credential(path: str | Path) -> Credential:
         raise AuthError(f"no credential file {path}") from None
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise AuthError(f"{path} is not a credential file ({e!r})") from None
+
+
+def credential_team(path: str | Path) -> str:
+    """The team a credential file was made for (AuthError if none)."""
+    load_credential(path)  # its mode and form first
+    team = json.loads(Path(path).read_text()).get("team")
+    if not isinstance(team, str):
+        raise AuthError(f"{path} was not made for a team")
+    return team
 
 
 def apply_client(config, cred: Credential) -> None:

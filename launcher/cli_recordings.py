@@ -111,16 +111,27 @@ def replay(
                                        "expression, e.g. 'aid/*/agent/**'"),
     delay: float = typer.Option(0.0, min=0.0, help="seconds to wait before the first message "
                                 "(time for subscribers to join a --port router)"),
+    team: Optional[str] = typer.Option(None, help="publish on aid/TEAM/ [default: the "
+                                       "recorded team's name plus '-replay'; with "
+                                       "--credentials, the credential's team plus '-replay']"),
+    max_gap: float = typer.Option(5.0, help="the longest wait between two messages, in "
+                                  "seconds after --rate (longer recorded gaps are cut)"),
+    credentials: Optional[Path] = typer.Option(None, help="a credential file (a secured "
+                                               "run's RUN_DIR/security/replay.json)"),
 ):
     """Publish a recording's bus messages again, on their keys, with their timing."""
-    from belief_service import bus, supervise
+    from belief_service import auth, bus, supervise
     from launcher.mcap_io import RecordingError
     from launcher.replay import load, replay_until_stopped
 
     if not rate > 0:
         raise bad("--rate", f"{rate} is not a positive speed")
+    if not max_gap >= 0:
+        raise bad("--max-gap", f"{max_gap} is not a number of seconds >= 0")
     if connect is not None and port is not None:
         raise bad("--port", "give --connect or --port, not both")
+    if credentials is not None and port is not None:
+        raise bad("--credentials", "a router of its own (--port) is an open bus: drop one")
     if keys is not None:
         from launcher.spy import check_keyexpr
 
@@ -128,18 +139,27 @@ def replay(
             check_keyexpr(keys)
         except ValueError as e:
             raise bad("--keys", str(e)) from None
-    try:
-        messages = load(file, keys)  # a bad file is refused before anything goes out
+    if team is not None:
+        check_team_option(team)
+    elif credentials is not None:
+        try:
+            team = auth.replay_team(auth.credential_team(credentials))
+        except auth.AuthError as e:
+            raise bad("--credentials", str(e)) from None
+    try:  # a bad file is refused whole, before the bus opens
+        plan = load(file, keys, team, rate, max_gap)
     except RecordingError as e:
         typer.echo(f"aid: error: {e}", err=True)
         sys.exit(2)
     n = None if port is None else port_option(port)
     try:
         session, endpoint = supervise.open_bus(
-            None if n is not None else check_connect(connect or "tcp/127.0.0.1:7447"), n or 0)
+            None if n is not None else check_connect(connect or "tcp/127.0.0.1:7447"), n or 0,
+            credentials=credentials)
     except bus.BusError as e:
         raise bad("--port" if port is not None else "--connect", str(e)) from None
     if n is not None:
         typer.echo(f"router listening on {endpoint}")
-    sent = replay_until_stopped(messages, session, rate, loop, delay)
+    typer.echo(plan.describe(max_gap))
+    sent = replay_until_stopped(plan, session, loop, delay)
     typer.echo(f"replayed {sent} messages from {file}")

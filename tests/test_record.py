@@ -319,7 +319,7 @@ def test_live_server_advertises_and_delivers_scenes(recorded):
 
 @pytest.mark.slow
 def test_replay_reproduces_the_run(recorded, tmp_path):
-    """`aid replay` onto a fresh router: a monitor there ends on the recorded final trace,
+    """`aid replay --team` onto a fresh router: a monitor there ends on the recorded final trace,
     and `aid record` there writes the same payloads again, byte for byte."""
     team = recorded["team"]
     port = bus.free_port()
@@ -339,10 +339,11 @@ def test_replay_reproduces_the_run(recorded, tmp_path):
             stderr=subprocess.PIPE, text=True))
         assert not alive.wait_for({("monitor", 0)}, 60)
         recorder_ready(router, team)
-        r = aid("replay", str(recorded["mcap"]), "--connect", endpoint, "--rate", "2")
+        r = aid("replay", str(recorded["mcap"]), "--connect", endpoint, "--rate", "2",
+                "--team", team)  # onto the recorded team's name (default: <team>-replay)
         assert r.returncode == 0, r.stderr
         n = len(read_raw(recorded["mcap"]))
-        assert r.stdout.strip() == f"replayed {n} messages from {recorded['mcap']}"
+        assert r.stdout.strip().splitlines()[-1] == f"replayed {n} messages from {recorded['mcap']}"
         assert procs[0].wait(60) == 0
         procs[1].send_signal(2)  # Ctrl-C ends `aid record`; the file is finished
         assert procs[1].wait(60) == 0, procs[1].stderr.read()
