@@ -44,7 +44,8 @@ def test_planning_round_trips_through_config_json(tmp_path):
     assert meta["planning"] == {"candidates": 16, "virtual": "mean", "execute_waypoints": 3,
                                 "sampler": "ddpm", "steps": None, "eta": 0.0,
                                 "warm_candidates": 0, "warm_level": 10, "kernels": "conv",
-                                "intent": "samples", "peer_intents": "fused"}
+                                "intent": "samples", "peer_intents": "fused",
+                                "random_candidates": 0}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -206,5 +207,7 @@ def test_intent_ablations_change_what_is_published_and_what_is_seen(tmp_path):
     ignored = plan(f"diffusion:{ck}@peer_intents=ignored", {1: peer})
     alone = plan(f"diffusion:{ck}", {})
     assert np.array_equal(ignored.path, alone.path)
+    mixed = plan(f"diffusion:{ck}@random_candidates=6", {1: peer})
+    assert mixed.info["candidates"] == 4 + 6
     with pytest.raises(ValueError, match="peer_intents must be one of fused, ignored"):
         parse_spec(f"diffusion:{ck}@peer_intents=maybe")

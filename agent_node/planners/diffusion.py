@@ -27,9 +27,11 @@ import torch
 from agent_node.intent import fit_intent
 from agent_node.observation import build_frame, laplacian_encoding
 from agent_node.planners.base import Observation, Plan, cut_to_budget, peer_virtual_points
+from agent_node.planners.shoot import cold_walks
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
 from agent_node.policy.unet_gemm import GemmUnet
+from belief_service.field import planner_rng
 from belief_service.metric import VirtualValue, predicted_traces, with_virtual
 from belief_service.scenario import Scenario
 
@@ -94,6 +96,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
         self.generator = torch.Generator(device=self.device)
         self.carry: tuple[np.ndarray, np.ndarray] | None = None  # (where, deltas) to warm from
+        self.rng = planner_rng(0, 0)  # the episode's, from reset
 
     def _take(self, policy: LoadedPolicy) -> None:
         planning = policy.planning.with_options(self.overrides)
@@ -190,6 +193,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(1_000_003 * seed + agent_id)
+        self.rng = planner_rng(seed, agent_id)  # random_candidates' draws
         self.carry = None
 
     def _static(self, obs: Observation) -> None:
@@ -268,6 +272,10 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         sc = self.scenario
         way, timings = self.sample_paths(obs)
         t0 = time.perf_counter()
+        if self.planning.random_candidates:
+            walks = cold_walks(self.rng, obs.position, self.planning.random_candidates,
+                               way.shape[1], sc.spacing)
+            way = np.concatenate([way, walks])
         mask = cut_to_budget(obs.position, way, obs.remaining)
         peers = peer_virtual_points(obs.peers) if self.score_with_peers else np.zeros((0, 2))
         base = with_virtual(obs.belief, peers, self.virtual)

@@ -128,6 +128,16 @@ def heading_walk(start: np.ndarray, headings: np.ndarray, step: float) -> np.nda
     return way
 
 
+def cold_walks(rng: np.random.Generator, start: np.ndarray, n: int, horizon: int,
+               step: float, turn: float = ShootConfig.turn) -> np.ndarray:
+    """n heading random walks of `horizon` waypoints from start: a uniform first heading,
+    turned by N(0, turn^2) each step."""
+    first = rng.uniform(0.0, 2.0 * np.pi, size=(n, 1))
+    turns = np.concatenate([np.zeros((n, 1)), rng.normal(0.0, turn, size=(n, horizon - 1))],
+                           axis=1)
+    return heading_walk(start, first + np.cumsum(turns, axis=1), step)
+
+
 def circular_mean_std(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per column of angles h (n, T): the circular mean and standard deviation."""
     s, c = np.sin(h).mean(axis=0), np.cos(h).mean(axis=0)
@@ -151,11 +161,6 @@ class ShootPlanner(BasePlanner):
     def step(self) -> float:
         return self.config.step or self.scenario.spacing
 
-    def _cold_headings(self, n: int) -> np.ndarray:
-        T, turn = self.config.horizon, self.config.turn
-        first = self.rng.uniform(0.0, 2.0 * np.pi, size=(n, 1))
-        return first + np.cumsum(np.concatenate(
-            [np.zeros((n, 1)), self.rng.normal(0.0, turn, size=(n, T - 1))], axis=1), axis=1)
 
     def _warm_paths(self, position: np.ndarray, n: int) -> np.ndarray | None:
         """n paths that keep a random prefix of the previous plan's rest and walk on from
@@ -183,7 +188,7 @@ class ShootPlanner(BasePlanner):
         cfg = self.config
         warm = self._warm_paths(position, min(cfg.warm, cfg.candidates))
         cold_n = cfg.candidates - (0 if warm is None else len(warm))
-        cold = heading_walk(position, self._cold_headings(cold_n), self.step)
+        cold = cold_walks(self.rng, position, cold_n, cfg.horizon, self.step, cfg.turn)
         return cold if warm is None else np.concatenate([warm, cold], axis=0)
 
     def _score(self, obs: Observation, base, way: np.ndarray) -> np.ndarray:

@@ -27,7 +27,9 @@ spec suffix, `NAME[:DIR]@key=value[,key=value...]` (keys are the field names), e
 Two settings exist to measure what the intent is worth: `intent` "path" publishes the
 Gaussian of the chosen path alone instead of all sampled waypoints, and `peer_intents`
 "ignored" gives the network zeros where the peers' fused intent goes (the scoring still
-conditions on the peers' planned waypoints).
+conditions on the peers' planned waypoints). `random_candidates` R > 0 scores R heading
+random walks (the `shoot` planner's cold draws, from the planner's own seeded stream) beside
+the network's `candidates`: a proposal mixture whose worth the bench measures.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class PlanningConfig:
     kernels: str = "conv"  # the U-Net's CPU implementation: "conv" or "gemm"
     intent: str = "samples"  # the Gaussian published: of all C x T sampled waypoints, or the path's
     peer_intents: str = "fused"  # the peers' fused intent as a node feature, or "ignored" (zeros)
+    random_candidates: int = 0  # heading random walks (`shoot`'s) scored beside the network's
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -85,7 +88,7 @@ class PlanningConfig:
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
-        for name in ("warm_candidates", "warm_level"):
+        for name in ("warm_candidates", "warm_level", "random_candidates"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise PlanningError(f"planning {name} must be an integer >= 0, got {v!r}")
@@ -163,7 +166,8 @@ class PlanningConfig:
 DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
                "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
-               "kernels": str, "intent": str, "peer_intents": str}
+               "kernels": str, "intent": str, "peer_intents": str,
+               "random_candidates": int}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
