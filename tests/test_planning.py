@@ -45,7 +45,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
                                 "sampler": "ddpm", "steps": None, "eta": 0.0,
                                 "warm_candidates": 0, "warm_level": 10, "kernels": "conv",
                                 "intent": "samples", "peer_intents": "fused",
-                                "random_candidates": 0}
+                                "peer_plans": "scored", "random_candidates": 0}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -207,6 +207,12 @@ def test_intent_ablations_change_what_is_published_and_what_is_seen(tmp_path):
     ignored = plan(f"diffusion:{ck}@peer_intents=ignored", {1: peer})
     alone = plan(f"diffusion:{ck}", {})
     assert np.array_equal(ignored.path, alone.path)
+    # peer_plans=ignored scores as if the peer had planned nothing.
+    busy = fit_intent(np.array([[0.2, 0.2]]), np.array([[0.3, 0.3], [0.35, 0.3]]))
+    idle = fit_intent(np.array([[0.2, 0.2]]), np.zeros((0, 2)))  # the same Gaussian
+    deaf = plan(f"diffusion:{ck}@peer_plans=ignored", {1: busy})
+    assert deaf.info["best_trace"] == plan(f"diffusion:{ck}", {1: idle}).info["best_trace"]
+    assert plan(f"diffusion:{ck}", {1: busy}).info["best_trace"] != deaf.info["best_trace"]
     mixed = plan(f"diffusion:{ck}@random_candidates=6", {1: peer})
     assert mixed.info["candidates"] == 4 + 6
     with pytest.raises(ValueError, match="peer_intents must be one of fused, ignored"):

@@ -26,8 +26,9 @@ spec suffix, `NAME[:DIR]@key=value[,key=value...]` (keys are the field names), e
 
 Two settings exist to measure what the intent is worth: `intent` "path" publishes the
 Gaussian of the chosen path alone instead of all sampled waypoints, and `peer_intents`
-"ignored" gives the network zeros where the peers' fused intent goes (the scoring still
-conditions on the peers' planned waypoints). `random_candidates` R > 0 scores R heading
+"ignored" gives the network zeros where the peers' fused intent goes, and `peer_plans`
+"ignored" scores the candidates without the peers' planned waypoints (both ignored: an agent
+that coordinates with nobody). `random_candidates` R > 0 scores R heading
 random walks (the `shoot` planner's cold draws, from the planner's own seeded stream) beside
 the network's `candidates`: a proposal mixture whose worth the bench measures.
 """
@@ -42,6 +43,7 @@ SAMPLERS = ("ddpm", "ddim", "direct")
 KERNELS = ("conv", "gemm")
 INTENTS = ("samples", "path")
 PEER_INTENTS = ("fused", "ignored")
+PEER_PLANS = ("scored", "ignored")
 
 
 class PlanningError(ValueError):
@@ -61,6 +63,7 @@ class PlanningConfig:
     kernels: str = "conv"  # the U-Net's CPU implementation: "conv" or "gemm"
     intent: str = "samples"  # the Gaussian published: of all C x T sampled waypoints, or the path's
     peer_intents: str = "fused"  # the peers' fused intent as a node feature, or "ignored" (zeros)
+    peer_plans: str = "scored"  # score on the peers' planned waypoints, or "ignored"
     random_candidates: int = 0  # heading random walks (`shoot`'s) scored beside the network's
 
     def __post_init__(self) -> None:
@@ -84,7 +87,8 @@ class PlanningConfig:
         if self.kernels not in KERNELS:
             raise PlanningError(f"planning kernels must be one of {', '.join(KERNELS)}, "
                                 f"got {self.kernels!r}")
-        for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS)):
+        for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS),
+                              ("peer_plans", PEER_PLANS)):
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
@@ -167,7 +171,7 @@ DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
                "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
                "kernels": str, "intent": str, "peer_intents": str,
-               "random_candidates": int}
+               "peer_plans": str, "random_candidates": int}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
