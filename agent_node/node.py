@@ -73,6 +73,7 @@ class AgentNode:
         self.latencies: list[float] = []  # intent publish -> fused here, seconds
         self.odom_state = None  # (position, distance, remaining, done), swapped whole
         self.heartbeats = 0
+        self.signature = b""  # the world's signature of the latest measurements
         self.track: dict = {}
         # Built before the token is declared, so a slow load (torch, a checkpoint) is paid
         # before the episode starts; a control message naming another spec rebuilds it.
@@ -300,13 +301,14 @@ class AgentNode:
         req = ip.encode(ip.MeasureRequest(agent=self.id, points=points))
         deadline = time.monotonic() + MEASURE_TIMEOUT_S
         while not self.stop.is_set():
-            for reply in self.session.get(ip.keys.world_measure(self.team), payload=req,
-                                          timeout=2.0):
+            for reply in self.session.get(ip.keys.world_measure(self.team, self.id),
+                                          payload=req, timeout=2.0):
                 if reply.ok is None:
                     continue  # e.g. the world has not seen the control message yet
                 msg = ip.safe_decode(reply.ok.payload.to_bytes(), ip.MeasureReply,
                                      self.counters)
                 if msg is not None and len(msg.values) == len(points):
+                    self.signature = msg.signature  # goes out with the move's batch
                     return np.array(msg.values)
             if time.monotonic() > deadline:
                 raise RuntimeError("the world did not answer a measurement request")
@@ -366,6 +368,7 @@ class AgentNode:
             t0 = time.perf_counter()
             plan = planner.plan(obs)
             seconds = time.perf_counter() - t0
+            self.signature = b""
             meas, values, walked, rest = execute_plan(sc, self.measure, state, plan)
             done = is_done(sc, state, walked)
             it = plan.intent
@@ -383,7 +386,7 @@ class AgentNode:
             self._write_track()
             self._put("measurements", ip.MeasurementBatch(
                 agent=self.id, seq=seq, episode=ctl.episode, points=meas, values=values,
-                distance=state.distance))
+                distance=state.distance, signature=self.signature))
             with self.cv:  # our own batch joins the queue: it is applied in order too
                 self.pending.append(((obs.distance, self.id), meas, values))
             self._put("intent", ip.Intent(

@@ -7,7 +7,7 @@ deny, so a process can publish only on its own keys:
 
     agent i     puts on aid/<team>/agent/i/**, its token, its stats/swap queryables;
                 hears the team; asks the world for measurements
-    world       answers aid/<team>/world/measure (only agents may ask)
+    world       answers aid/<team>/world/measure/<i> (only agent i may ask there)
     monitor     puts aid/<team>/score;  recorder: hears, its token
     launcher    the only one that puts aid/<team>/control
     spy         hears aid/** and reads the agents' stats: read-only
@@ -143,8 +143,9 @@ def team_policy(p: _Policy, team: str, agents: int) -> None:
         p.allow([a], f"{a}.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/agent/{i}"])
         _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap"],
                [f"{t}/agent/*/stats", f"{t}/agent/*/swap"])
-    _ask(p, [agent_user(i) for i in range(agents)], "measure", [f"{t}/world/measure"])
-    _serve(p, ["world"], "world.serve", [f"{t}/world/measure"])
+    for i in range(agents):  # each agent asks on its own key: the world knows who asks
+        _ask(p, [agent_user(i)], f"measure.{i}", [f"{t}/world/measure/{i}"])
+    _serve(p, ["world"], "world.serve", [f"{t}/world/measure/*"])
     p.allow(["world"], "world.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/world/0"])
     p.allow(["monitor"], "monitor.say", ["put"], ["ingress"], [f"{t}/score"])
     p.allow(["monitor"], "monitor.token", ["liveliness_token"], ["ingress"],

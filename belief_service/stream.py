@@ -14,7 +14,8 @@ already at the door, so that junk cannot push real messages out); after that the
 own rules: a repeat is a
 `duplicates`, a skipped seq a `gaps` (the stream goes on from the newest), a batch past the
 budget or behind the sender's distance, or after its last one, is refused
-(`beyond_budget`, `distance_backwards`, `after_done`).
+(`beyond_budget`, `distance_backwards`, `after_done`), and so is one whose values lack the
+world's signature when the start message names the world's key (`bad_signature`).
 
 Control: belief_service/control.py (`ControlGate`).
 """
@@ -33,6 +34,7 @@ import intent_proto as ip
 from belief_service.control import ControlGate
 from belief_service.inbox import CONTROL, MAX_QUEUES, QUEUE_LIMIT, Inbox, payload_size
 from belief_service.scenario import EPS, Scenario, is_done
+from belief_service.signing import Verifier
 
 log = logging.getLogger("stream")
 
@@ -110,6 +112,7 @@ class TeamStream:
         self.scenario: Scenario | None = None
         self.stopped = False
         self.peers: dict[int, Peer] = {}  # filled in place at the start (callers alias it)
+        self.verifier: Verifier | None = None  # the world's key, from the start message
         self.early: list = []  # (kind, sender, arrived, msg) decoded before the start
         self._died = died
         self._hooks = (on_start, on_stop, on_batch, on_intent, on_odom)
@@ -308,6 +311,7 @@ class TeamStream:
                 return
             self.gate.latch(msg)
             self.control, self.scenario = msg, scenario
+            self.verifier = Verifier(msg.world_key) if msg.world_key is not None else None
             now = time.monotonic()
             self.peers.clear()
             self.peers.update({j: self._peer_type(last_odom=now)
@@ -343,6 +347,9 @@ class TeamStream:
                   "after_done" if peer.done else
                   "beyond_budget" if msg.distance > budget + EPS else
                   "distance_backwards" if msg.distance < peer.distance - EPS else None)
+        if reason is None and self.verifier is not None and len(msg.points) and not \
+                self.verifier.valid(msg.episode, sender, msg.points, msg.values, msg.signature):
+            reason = "bad_signature"  # values the world did not give: never fused
         if reason is not None:
             self._refused(reason)
             return

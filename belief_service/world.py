@@ -1,10 +1,15 @@
 """The world process: holds the ground truth of the episode's seed and answers measurement
-requests on the queryable `aid/<team>/world/measure`, so agents never see the truth.
+requests on the queryables `aid/<team>/world/measure/<id>`, so agents never see the truth.
 
-    python -m belief_service.world --team T --connect tcp/127.0.0.1:7447
+    python -m belief_service.world --team T --connect tcp/127.0.0.1:7447 --signing-key F
 
 The seed and scenario arrive with the launcher's control message; a request before it is
-answered with an error (the agent retries).
+answered with an error (the agent retries). Agent i may ask only on its own key (the
+router's policy), so the key is the identity the credential proved; a request naming
+another agent is refused. It is answered only for points on a walk the agent could have
+made, at a bounded rate (belief_service.reach), and every answer is signed
+(belief_service.signing), so that peers fuse only what the world said. Refusals are
+counted (rejected.<reason>) and answered with the reason.
 """
 
 from __future__ import annotations
@@ -13,13 +18,16 @@ import argparse
 import logging
 import queue
 import threading
+from pathlib import Path
 
 import zenoh
 
 import intent_proto as ip
 from belief_service import bus, supervise
-from belief_service.field import Environment
+from belief_service.field import Environment, start_point
+from belief_service.reach import Reach
 from belief_service.scenario import Scenario
+from belief_service.signing import Signer
 from belief_service.stream import TeamStream
 
 log = logging.getLogger("world")
@@ -31,11 +39,14 @@ MEASURE_QUEUE = 256
 
 
 class World:
-    def __init__(self, session, team: str, episode: str | None = None):
+    def __init__(self, session, team: str, episode: str | None = None,
+                 signer: Signer | None = None):
         self.team = team
         self.counters = ip.RejectCounter()
         self.env: Environment | None = None
         self.episode: str | None = None
+        self.reach: Reach | None = None
+        self.signer = signer or Signer()
         self.stopped = threading.Event()
         # Control goes through the team's stream: decoded off zenoh's threads, an episode
         # started once and stopped only by its own launcher (a second start once switched
@@ -45,7 +56,7 @@ class World:
         self._subs = [
             session.declare_subscriber(ip.keys.control(team),
                                        lambda s: self.stream.offer_control(s.payload)),
-            session.declare_queryable(ip.keys.world_measure(team), self._on_measure),
+            session.declare_queryable(ip.keys.world_measure_wildcard(team), self._on_measure),
         ]
         self.stream.start_worker()
         self.requests: queue.Queue = queue.Queue(maxsize=MEASURE_QUEUE)
@@ -62,6 +73,10 @@ class World:
             self.counters.reject("bad_scenario")
             log.error("cannot start episode %s: %s", msg.episode, e)
             return
+        if msg.world_key is not None and msg.world_key != self.signer.public_hex:
+            log.error("the start message names another world key than ours: peers will "
+                      "refuse our signatures (give --signing-key the launcher's key)")
+        self.reach = Reach(start_point(msg.seed), msg.agents, scenario.spacing, scenario.budget)
         self.env, self.episode = env, msg.episode
         log.info("episode %s: seed %d", msg.episode, msg.seed)
 
@@ -88,16 +103,45 @@ class World:
                 query.drop()  # finalizes the query: the querier's get ends now
 
     def _answer(self, query: zenoh.Query) -> None:
-        req = ip.safe_decode(bus.payload_bytes(query), ip.MeasureRequest, self.counters)
-        env = self.env
-        if req is None:
-            query.reply_err(b"malformed MeasureRequest")
-        elif env is None:
-            query.reply_err(b"no episode started")
+        why, reply = self._measure(query)
+        if why is not None:
+            self.counters.reject(why)
+            query.reply_err(f"refused: {why}".encode())
         else:
-            self.counters.count("measured", len(req.points))
-            reply = ip.MeasureReply(values=env.measure(req.points))
-            query.reply(query.key_expr, ip.encode(reply))
+            query.reply(query.key_expr, reply)
+
+    def _measure(self, query: zenoh.Query) -> tuple[str | None, bytes | None]:
+        """(refusal reason, None) or (None, the encoded signed reply)."""
+        try:  # the key says who asks: the router let only that agent ask there
+            agent = ip.keys.parse_measure_key(query.key_expr, self.team)
+        except ValueError:
+            return "bad_key", None
+        req = ip.safe_decode(bus.payload_bytes(query), ip.MeasureRequest, self.counters)
+        env, reach, episode = self.env, self.reach, self.episode
+        if req is None:
+            return "malformed", None
+        if env is None or reach is None or episode is None:
+            return "no_episode", None
+        if req.agent != agent:
+            return "wrong_agent", None
+        walk = reach.walks.get(agent)
+        if walk is None:
+            return "unknown_agent", None
+        if not walk.allow():
+            return "rate_limited", None
+        again = reach.repeated(agent, req.points)
+        if again is not None:  # its reply was lost: the same answer, the walk unchanged
+            self.counters.count("measure.repeats")
+            return None, again
+        why = reach.check(agent, req.points)
+        if why is not None:
+            return why, None
+        values = env.measure(req.points)
+        reply = ip.encode(ip.MeasureReply(values=values, signature=self.signer.sign(
+            episode, agent, req.points, values)))
+        reach.take(agent, req.points, reply)
+        self.counters.count("measured", len(req.points))
+        return None, reply
 
     def close(self) -> None:
         self._token.undeclare()
@@ -112,11 +156,19 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m belief_service.world", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     bus.common_args(parser)
+    parser.add_argument("--signing-key", type=Path, default=None,
+                        help="the run's private signing key (0600; the launcher makes it) "
+                             "[default: a new one, whose signatures only a start message "
+                             "naming its public half makes valid]")
     args = parser.parse_args(argv)
+    try:
+        signer = Signer.load(args.signing_key) if args.signing_key is not None else None
+    except ValueError as e:
+        parser.error(str(e))
     stop, session = supervise.start_bus_process(args, "world", log)
     if session is None:
         return 1
-    world = World(session, args.team, args.episode)
+    world = World(session, args.team, args.episode, signer)
     try:
         while not (stop.wait(0.2) or world.stopped.is_set()):
             pass

@@ -1,7 +1,7 @@
 """The bus key layout of docs/DESIGN.md ("Bus"): one function a key, so that no one formats
 keys by hand.
 
-    aid/<team>/control                     aid/<team>/world/measure
+    aid/<team>/control                     aid/<team>/world/measure/<id>
     aid/<team>/agent/<id>/<kind>           aid/<team>/score
     aid/<team>/alive/<role>/<id>           aid/train/<run>/{rollout/<worker>,ack/<worker>,policy}
 
@@ -86,8 +86,15 @@ def swap(team: str, agent_id: int) -> str:
     return agent_key(team, agent_id, "swap")
 
 
-def world_measure(team: str) -> str:
-    return f"{ROOT}/{check_team(team)}/world/measure"
+def world_measure(team: str, agent_id: int | None = None) -> str:
+    """Agent `agent_id`'s measurement queryable (the world answers each on its own key, so
+    the router's policy proves who asks); without an id, the prefix of them all."""
+    base = f"{ROOT}/{check_team(team)}/world/measure"
+    return base if agent_id is None else f"{base}/{check_id(agent_id)}"
+
+
+def world_measure_wildcard(team: str) -> str:
+    return f"{world_measure(team)}/*"
 
 
 def score(team: str) -> str:
@@ -170,3 +177,12 @@ def parse_alive_key(key: str) -> tuple[str, str, int]:
     except ValueError as error:
         raise ValueError(f"bad key {key!r}: {error}") from None
     return team, role, _parse_id(parts[4], key)
+
+
+def parse_measure_key(key: str, team: str) -> int:
+    """``aid/<team>/world/measure/<id>`` (exactly: no wildcard) -> id; ValueError otherwise."""
+    key = str(key)
+    base = world_measure(team) + "/"
+    if not key.startswith(base):
+        raise ValueError(f"bad key {key!r}: expected {base}<id>")
+    return _parse_id(key[len(base):], key)

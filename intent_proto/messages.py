@@ -23,6 +23,8 @@ Stamp = Annotated[float, Field(ge=0.0)]  # wall-clock seconds (time.time())
 EpisodeId = Annotated[str, Field(min_length=1, max_length=128)]
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]+$", max_length=128)]  # also a key segment
 Text = Annotated[str, Field(max_length=4096)]
+Signature = Annotated[bytes, Field(max_length=128)]  # the world's Ed25519 signature (64 bytes)
+PublicKey = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]  # an Ed25519 public key, hex
 
 
 class Message(BaseModel):
@@ -56,6 +58,8 @@ class Control(Message):
     planners: dict[AgentId, Annotated[str, Field(min_length=1, max_length=1024)]] = Field(
         default_factory=dict
     )  # planner spec (NAME[:CHECKPOINT_DIR]) per agent id; absent ids use the default
+    # The world's public key for this episode: batches are fused only with its signature.
+    world_key: PublicKey | None = None
 
     @model_validator(mode="after")
     def _planner_ids_exist(self) -> Control:
@@ -87,6 +91,7 @@ class MeasurementBatch(Message):
     points: Points
     values: Vector
     distance: Distance  # the agent's travelled distance when they were taken
+    signature: Signature = b""  # the world's, over (episode, agent, points, values)
 
     @model_validator(mode="after")
     def _one_value_a_point(self) -> MeasurementBatch:
@@ -134,6 +139,7 @@ class MeasureRequest(Message):
 
 class MeasureReply(Message):
     values: Vector
+    signature: Signature = b""  # over (episode, agent, points, values): belief_service.signing
 
 
 class Score(Message):

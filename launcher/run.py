@@ -33,6 +33,7 @@ import zenoh
 import intent_proto as ip
 from belief_service import auth, bus, supervise
 from belief_service.scenario import Scenario
+from belief_service.signing import Signer
 from launcher.run_report import print_summary, recorder_ready, summarize
 
 ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto Control.order)
@@ -103,6 +104,9 @@ class Team:
         self.endpoint = ""  # the router the children connect to, once open
         self.t_start: float | None = None  # when the start message went out
         self.security: Path | None = None  # the run's identities (None: --insecure)
+        # The world signs every measurement with this run's key; the start message carries
+        # its public half, so every peer can check a batch's values.
+        self.signer = Signer()
 
     def credential(self, user: str) -> Path | None:
         """The credential file of one process of the run (None on an --insecure bus)."""
@@ -223,7 +227,8 @@ class Team:
                 "--exit-on-stop",
                 *(["--out", str(cfg.record)] if cfg.record is not None else []),
                 *(["--foxglove", str(cfg.foxglove)] if cfg.foxglove is not None else [])])
-        self._spawn("world", "belief_service.world", [])
+        key = self.signer.save(d / "world-signing.key")  # 0600, read by the world only
+        self._spawn("world", "belief_service.world", ["--signing-key", str(key)])
         self._spawn("monitor", "belief_service.monitor", ["--out", str(d)])
         for i in range(self.n) if cfg.spawn is None else cfg.spawn:
             self._spawn(f"agent-{i}", "agent_node", ["--id", str(i), "--planner",
@@ -269,7 +274,8 @@ class Team:
         self.control.put(ip.encode(ip.Control(
             action="start", episode=self.episode, seed=cfg.seed,
             scenario=cfg.scenario.model_dump(), agents=self.n, lockstep=cfg.lockstep,
-            order=cfg.order, order_deadline=cfg.order_deadline, planners=cfg.planners)))
+            order=cfg.order, order_deadline=cfg.order_deadline, planners=cfg.planners,
+            world_key=self.signer.public_hex)))
 
     def wait_done(self, on_tick=None) -> dict:
         """Until the monitor has written the record and exited; returns the record."""

@@ -134,8 +134,10 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
             seen["marker"] = [k for k, p in spy.keys() if p == b"marker"]
         finally:
             spy.close()
-        # The truth: an agent is answered (an error: no episode yet), the spy is not.
-        measure = ip.keys.world_measure(team)
+        # The truth: an agent is answered on its own key (an error: no episode yet), the
+        # spy is not; agent 0's credential cannot ask on agent 2's key.
+        measure = ip.keys.world_measure(team, 2)
+        seen["truth_other"] = client(ep, sec / "agent-0.json", query=measure)
         seen["truth_agent"] = client(ep, sec / "agent-2.json", query=measure)
         seen["truth_spy"] = client(ep, sec / "spy.json", query=measure)
         seen["truth_operator"] = client(ep, sec / "operator.json", query=measure)
@@ -163,6 +165,7 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
     assert seen["marker"] == [ip.keys.intent(team, 1)]  # its own key goes through
     assert seen["heard"] == []  # none of the forgeries reached anyone
     assert seen["truth_agent"]["replies"] == ["err"]  # answered: "no episode started"
+    assert seen["truth_other"]["replies"] == []
     assert seen["truth_spy"]["replies"] == [] and seen["truth_operator"]["replies"] == []
     assert seen["swap_none"].returncode == 2 and "--credentials" in seen["swap_none"].stderr
     assert seen["swap_spy"].returncode == 1 and "did not answer" in seen["swap_spy"].stderr
@@ -296,7 +299,9 @@ def test_an_oversize_payload_is_dropped_by_the_router_before_delivery(tmp_path):
 def test_the_world_answers_off_zenohs_thread_and_refuses_a_flood():
     """The world's queryable only queues; its worker decodes and measures. A
     flood of 1,500 large requests at once is answered, the overflow at once with "busy"
-    (counted as dropped.measure), and a request after the flood is answered with values."""
+    (counted as dropped.measure), the rest refused (3,500 points: beyond any walk), and a
+    request after the flood is answered with values."""
+    from belief_service.field import start_point
     from belief_service.scenario import Scenario
     from belief_service.world import MEASURE_QUEUE, World
 
@@ -312,24 +317,28 @@ def test_the_world_answers_off_zenohs_thread_and_refuses_a_flood():
         while world.env is None:
             assert time.monotonic() < deadline
             time.sleep(0.02)
-        key = ip.keys.world_measure("wf")
         big = ip.encode(ip.MeasureRequest(agent=0, points=np.random.default_rng(0).random(
             (3500, 2))))
-        pending = [client.get(key, payload=big, timeout=60) for _ in range(1500)]
-        ok = busy = 0
+        pending = [client.get(ip.keys.world_measure("wf", 0), payload=big, timeout=60)
+                   for _ in range(1500)]
+        refused = busy = 0
         for handler in pending:
             for r in handler:
-                if r.ok is not None:
-                    ok += 1
-                elif r.err.payload.to_bytes().startswith(b"busy"):
-                    busy += 1
-        assert ok + busy == 1500 and ok >= MEASURE_QUEUE and busy > 0, (ok, busy)
-        assert world.counters.snapshot()["dropped.measure"] == busy
-        one = ip.encode(ip.MeasureRequest(agent=1, points=np.full((1, 2), 0.5)))
-        replies = [r for r in client.get(key, payload=one, timeout=10)]
+                assert r.ok is None
+                text = r.err.payload.to_bytes()
+                busy += text.startswith(b"busy")
+                refused += text.startswith(b"refused")
+        assert refused + busy == 1500 and busy > 0, (refused, busy)
+        counts = world.counters.snapshot()
+        assert counts["dropped.measure"] == busy
+        assert counts["rejected.beyond_budget"] + counts.get("rejected.rate_limited", 0) \
+            == refused and counts["rejected.beyond_budget"] >= MEASURE_QUEUE // 2
+        near = start_point(0)[None] + 0.05
+        one = ip.encode(ip.MeasureRequest(agent=1, points=near))
+        replies = list(client.get(ip.keys.world_measure("wf", 1), payload=one, timeout=10))
         assert len(replies) == 1 and replies[0].ok is not None
         values = ip.decode(replies[0].ok.payload.to_bytes(), ip.MeasureReply).values
-        assert np.allclose(values, world.env.measure(np.full((1, 2), 0.5)))
+        assert np.allclose(values, world.env.measure(near))
     finally:
         world.close()
         client.close()
