@@ -8,14 +8,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from belief_service.gp import GP
+from belief_service.procedural import PlumeField, fractal_terrain
+from belief_service.raster import RasterField, cached_raster
 from belief_service.scenario import Scenario
+from belief_service.sources import Bumps, Plume, Raster, Terrain
 
-_FIELD_STREAM, _START_STREAM, _ROADMAP_STREAM = 0, 1, 2
+# A raster's window (angle, mirror, centre) has its own stream: a new kind of source never
+# shifts the draws of another.
+_FIELD_STREAM, _START_STREAM, _ROADMAP_STREAM, _WINDOW_STREAM = 0, 1, 2, 3
 PLANNER_STREAM = 1000  # planners draw from default_rng([seed, PLANNER_STREAM + agent_id])
 
 
@@ -39,10 +45,11 @@ class GaussianField:
     scale: float  # 1 / max over the grid
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, grid: np.ndarray) -> GaussianField:
-        n = int(rng.integers(8, 13))
+    def sample(cls, rng: np.random.Generator, grid: np.ndarray, peaks=(8, 12),
+               width=(5e-5, 2e-4)) -> GaussianField:
+        n = int(rng.integers(peaks[0], peaks[1] + 1))
         means = rng.uniform(0.0, 1.0, size=(n, 2))
-        variances = rng.uniform(5e-5, 2e-4, size=(n, 2))
+        variances = rng.uniform(width[0], width[1], size=(n, 2))
         raw = cls(means, variances, 1.0)
         return cls(means, variances, 1.0 / float(raw(grid).max()))
 
@@ -53,6 +60,33 @@ class GaussianField:
         d = points[:, None, :] - self.means[None, :, :]
         expo = -0.5 * (d[..., 0] ** 2 / sd2[:, 0] + d[..., 1] ** 2 / sd2[:, 1])
         return self.scale * (amp * np.exp(expo)).sum(axis=1)
+
+
+class Truth(Protocol):
+    """A ground truth: values at points of the unit square, normalised on the grid."""
+
+    def __call__(self, points: np.ndarray) -> np.ndarray: ...
+
+
+def make_truth(scenario: Scenario, seed: int, grid: np.ndarray) -> Truth:
+    """The seed's truth from the scenario's field source (None: the paper's bumps)."""
+    spec = scenario.field
+    rng = np.random.default_rng([seed, _FIELD_STREAM])
+    if spec is None:
+        return GaussianField.sample(rng, grid)
+    if isinstance(spec, Bumps):
+        return GaussianField.sample(rng, grid, spec.peaks, spec.width)
+    if isinstance(spec, Raster):
+        cells = cached_raster(spec.path, spec.sha256, spec.key, spec.band)
+        window = np.random.default_rng([seed, _WINDOW_STREAM])
+        return RasterField.draw(cells, window, grid, spec.window, spec.rotate, spec.flip,
+                                spec.path)
+    if isinstance(spec, Terrain):  # the whole generated raster, no window to draw
+        cells = fractal_terrain(rng, spec.cells, spec.beta)
+        return RasterField.draw(cells, rng, grid, None, rotate=False, flip=False)
+    if isinstance(spec, Plume):
+        return PlumeField.sample(rng, grid, spec)
+    raise ValueError(f"unknown field source {spec!r}")
 
 
 @dataclass(frozen=True)
@@ -80,7 +114,7 @@ class Environment:
     seed: int
     scenario: Scenario
     grid: np.ndarray = field(repr=False)
-    truth: GaussianField = field(repr=False)
+    truth: Truth = field(repr=False)
     start: np.ndarray = field(repr=False)
 
     @classmethod
@@ -88,8 +122,7 @@ class Environment:
         if seed < 0:
             raise ValueError(f"seed must be >= 0, got {seed}")
         grid = grid_points(scenario.grid)
-        truth = GaussianField.sample(np.random.default_rng([seed, _FIELD_STREAM]), grid)
-        return cls(seed, scenario, grid, truth, start_point(seed))
+        return cls(seed, scenario, grid, make_truth(scenario, seed, grid), start_point(seed))
 
     @cached_property
     def roadmap(self) -> Roadmap:

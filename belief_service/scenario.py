@@ -6,7 +6,9 @@ always be traced back to the setting that produced it.
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer
+
+from belief_service.sources import FieldSpec
 
 # Seed ranges (docs/DESIGN.md): report on test, select on validation, never touch reserved.
 TEST_SEEDS = range(0, 100)
@@ -41,6 +43,24 @@ class Scenario(BaseModel):
     noise_var: float = Field(1e-6, gt=0, description="GP measurement noise variance")
     roadmap_nodes: int = Field(200, ge=2, description="PRM nodes (plus the start point)")
     roadmap_k: int = Field(20, ge=1, description="PRM neighbours per node")
+    # The world beyond the paper's: a field source (None: the synthetic bumps) and the map's
+    # units. The core plans on the unit square; `extent` is its side in `units`, and the
+    # budget, spacing and length scale above are already divided by it (a scenario file
+    # converts them once, belief_service/scenario_file.py). Records and plots multiply back.
+    field: FieldSpec | None = Field(None, description="ground-truth source")
+    extent: float = Field(1.0, gt=0, description="side of the square in --units")
+    units: str = Field("", max_length=16, description="map units, e.g. m (empty: the unit "
+                       "square)")
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # A setting at its default is left out, so the paper's scenario dumps as it did
+        # before these existed: old records still resume, and their digests stay.
+        data = handler(self)
+        for key, default in (("field", None), ("extent", 1.0), ("units", "")):
+            if data.get(key, default) == default:
+                data.pop(key, None)
+        return data
 
     @field_validator("roadmap_k")
     @classmethod

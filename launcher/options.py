@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import functools
 import inspect
+from pathlib import Path
 from typing import Optional
 
 import typer
@@ -11,8 +13,9 @@ from pydantic import ValidationError
 
 from belief_service.scenario import Scenario, parse_seeds
 
-# Every Scenario field except `agents` (commands take their own team-size flag).
-SCENARIO_FLAGS = [f for f in Scenario.model_fields if f != "agents"]
+# Every Scalar Scenario field except `agents` (commands take their own team-size flag);
+# the field source is a table of a scenario file (--scenario).
+SCENARIO_FLAGS = [f for f in Scenario.model_fields if f not in ("agents", "field")]
 
 
 def flag(field: str) -> str:
@@ -24,9 +27,24 @@ def bad(param: str, message: str) -> typer.BadParameter:
 
 
 def with_scenario_options(func):
-    """Add one --flag per Scenario field to a command (one place, every command)."""
+    """Add --scenario FILE and one --flag per Scenario field to a command (one place, every
+    command). Flags override the file, in its units; a command's `agents` option, when not
+    given, takes the file's team size. The command gets `scenario_overrides`: the resolved
+    scenario (unit-square terms, the field source checked), without `agents`."""
     sig = inspect.signature(func)
     params = [p for p in sig.parameters.values() if p.name != "scenario_overrides"]
+    agents_default = None
+    for i, p in enumerate(params):
+        if p.name == "agents" and isinstance(p.default, typer.models.OptionInfo):
+            info = copy.copy(p.default)
+            agents_default, info.default = info.default, None
+            info.help = f"{info.help} (default: {agents_default}, or the scenario file's)"
+            params[i] = p.replace(default=info, annotation=Optional[p.annotation])
+    params.append(inspect.Parameter(
+        "scenario_file", inspect.Parameter.KEYWORD_ONLY,
+        default=typer.Option(None, "--scenario", help="a scenario file (TOML, docs/FIELDS.md); "
+                             "the flags below override it", rich_help_panel="Scenario"),
+        annotation=Optional[Path]))
     for name in SCENARIO_FLAGS:
         info = Scenario.model_fields[name]
         params.append(inspect.Parameter(
@@ -38,13 +56,30 @@ def with_scenario_options(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        overrides = {k: kwargs.pop(k) for k in SCENARIO_FLAGS if kwargs.get(k) is not None}
+        flags = {k: kwargs.pop(k) for k in SCENARIO_FLAGS if kwargs.get(k) is not None}
         for k in SCENARIO_FLAGS:
             kwargs.pop(k, None)
-        return func(*args, scenario_overrides=overrides, **kwargs)
+        resolved, file_agents = scenario_option(kwargs.pop("scenario_file", None), flags)
+        if agents_default is not None and kwargs.get("agents") is None:
+            team = file_agents if file_agents is not None else agents_default
+            kwargs["agents"] = type(agents_default)(team)
+        return func(*args, scenario_overrides=resolved, **kwargs)
 
     wrapper.__signature__ = sig.replace(parameters=params)
     return wrapper
+
+
+def scenario_option(path: Path | None, flags: dict) -> tuple[dict, int | None]:
+    """A scenario file and the flags over it, resolved (belief_service/scenario_file.py);
+    a problem names the flag when a flag caused it, else --scenario and the file."""
+    from belief_service.scenario_file import ScenarioError, load
+
+    try:
+        return load(path, flags)
+    except ScenarioError as e:
+        param = flag(e.key) if e.key in flags else ("--scenario" if path else flag(e.key
+                                                                                 or "agents"))
+        raise bad(param, str(e)) from None
 
 
 def make_scenario(overrides: dict, agents: int = 3) -> Scenario:

@@ -25,8 +25,13 @@ LAYERS = {
     "belief_service.field": WORLD,
     "belief_service.gp": WORLD,
     "belief_service.metric": WORLD,
+    "belief_service.scoring": WORLD,
     "belief_service.record": WORLD,
     "belief_service.atomic": WORLD,
+    "belief_service.sources": WORLD,  # field sources: specs, rasters, generators
+    "belief_service.raster": WORLD,
+    "belief_service.procedural": WORLD,
+    "belief_service.scenario_file": WORLD,
     # ... and the agent's side: intent, the planner interface, the in-process engine
     "agent_node.intent": AGENT,
     "agent_node.planners.base": AGENT,
