@@ -20,17 +20,41 @@ def matern32(a: np.ndarray, b: np.ndarray, length_scale: float, prior_var: float
     # scipy's cdist sums (a - b)^2 per coordinate in C, and the in-place steps below repeat
     # prior_var * (1 + r) * exp(-r) operation for operation: bit-identical to the (n, m, 2)
     # broadcast form (tests/test_core.py), with no temporaries: 2.5x faster at 256 x 900,
-    # the planners' scoring size.
-    r = cdist(a, b)
+    # the planners' scoring size. Rows go in blocks of about _BLOCK entries, which stay in
+    # cache through the five passes (every entry is computed alone: the same bits).
+    a = np.asarray(a, dtype=float)
+    out = np.empty((len(a), len(b)))
+    step = max(1, _BLOCK // max(1, len(b)))
+    for i in range(0, len(a), step):
+        _matern_from_distance(cdist(a[i:i + step], b), length_scale, prior_var,
+                              out[i:i + step])
+    return out
+
+
+def matern32_blocks(points: np.ndarray, length_scale: float, prior_var: float = 1.0):
+    """(C, m, m): the Matern 3/2 covariance within each of C point sets (C, m, 2), the
+    same bits as matern32 of a set with itself."""
+    d = points[:, :, None, :] - points[:, None, :, :]
+    r = np.sqrt(np.einsum("cijk,cijk->cij", d, d))
+    out = np.empty_like(r)
+    _matern_from_distance(r, length_scale, prior_var, out)
+    return out
+
+
+_BLOCK = 32768  # kernel entries a block (256 KiB)
+
+
+def _matern_from_distance(r: np.ndarray, length_scale: float, prior_var: float,
+                          out: np.ndarray) -> None:
+    """out = prior_var * (1 + s) * exp(-s), s = sqrt(3) r / length_scale; r is consumed."""
     r *= SQRT3
     r /= length_scale
-    out = np.negative(r)
+    np.negative(r, out=out)
     np.exp(out, out=out)
     r += 1.0
     if prior_var != 1.0:
         r *= prior_var
     out *= r
-    return out
 
 
 class GP:

@@ -1,9 +1,16 @@
 """High-interest area, covariance trace, and the planners' hot path: the predicted trace
 after hypothetical (virtual) measurements along each of C candidate paths.
+
+How the scoring is computed, what it reuses and the bounds it prunes with: docs/SCORING.md.
+`AID_SCORING=reference` in the environment selects the earlier way (a copy of the belief
+conditioned on the peers' plans, the candidates' full point-by-point covariance), kept to
+compare against.
 """
 
 from __future__ import annotations
 
+import os
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -11,7 +18,14 @@ import numpy as np
 from belief_service.gp import GP, dense_posterior
 
 VirtualValue = Literal["zero", "mean"]
+VIRTUAL_MODES = ("zero", "mean")
 _PAD_NOISE = 1e12  # padded candidate points get this noise: they carry no information
+SCORING_ENV = "AID_SCORING"  # "reference": the earlier scoring path, for comparisons
+PRUNE_MARGIN = 1e-9  # how far below mu_th the zero-mode bound must put a grid point
+
+
+def reference_scoring() -> bool:
+    return os.environ.get(SCORING_ENV, "") == "reference"
 
 
 def high_interest(mean: np.ndarray, var: np.ndarray, mu_th: float, beta: float) -> np.ndarray:
@@ -34,18 +48,41 @@ def virtual_values(gp: GP, points: np.ndarray, mode: VirtualValue) -> np.ndarray
     raise ValueError(f"unknown virtual value mode {mode!r} (use 'zero' or 'mean')")
 
 
-def with_virtual(gp: GP, points: np.ndarray, mode: VirtualValue) -> GP:
-    """A copy of gp conditioned on virtual measurements at points (e.g. peers' plans)."""
+@dataclass
+class VirtualBelief:
+    """The belief with virtual measurements at `points` (the peers' plans), not yet
+    conditioned: predicted_traces conditions on them in the same solve as the candidates,
+    so no decision copies the belief. Read-only; valid while the belief does not change."""
+
+    belief: GP
+    points: np.ndarray
+    mode: VirtualValue
+    size: int  # the belief's measurement count when made
+    _peers: dict = field(default_factory=dict, repr=False)  # grid columns -> _PeerBlock
+
+    def gp(self) -> GP:
+        """A copy of the belief conditioned on the virtual measurements (the earlier way)."""
+        out = self.belief.copy()
+        out.add(self.points, virtual_values(self.belief, self.points, self.mode))
+        return out
+
+
+def with_virtual(gp: GP, points: np.ndarray, mode: VirtualValue) -> GP | VirtualBelief:
+    """gp with virtual measurements at points (e.g. peers' plans), for predicted_traces."""
     points = np.asarray(points, dtype=float).reshape(-1, 2)
     if len(points) == 0:
         return gp
-    out = gp.copy()
-    out.add(points, virtual_values(gp, points, mode))
-    return out
+    if mode not in VIRTUAL_MODES:
+        raise ValueError(f"unknown virtual value mode {mode!r} (use 'zero' or 'mean')")
+    if not np.isfinite(points).all():
+        raise ValueError("virtual measurement points must be finite")
+    vb = VirtualBelief(gp, points, mode, gp.n)
+    return vb.gp() if reference_scoring() else vb
 
 
-def predicted_traces(gp: GP, candidates: np.ndarray, mu_th: float, beta: float,
-                     mode: VirtualValue, mask: np.ndarray | None = None) -> np.ndarray:
+def predicted_traces(gp: GP | VirtualBelief, candidates: np.ndarray, mu_th: float,
+                     beta: float, mode: VirtualValue,
+                     mask: np.ndarray | None = None) -> np.ndarray:
     """Predicted covariance trace after measuring along each candidate, vectorised.
 
     candidates: (C, m, 2) virtual measurement points; mask (C, m) marks real ones (padding
@@ -56,6 +93,19 @@ def predicted_traces(gp: GP, candidates: np.ndarray, mu_th: float, beta: float,
     C, m, _ = cand.shape
     if mask is None:
         mask = np.ones((C, m), dtype=bool)
+    if mode not in VIRTUAL_MODES:
+        raise ValueError(f"unknown virtual value mode {mode!r}")
+    if reference_scoring():
+        base = gp.gp() if isinstance(gp, VirtualBelief) else gp
+        return _reference_traces(base, cand, mask, mu_th, beta, mode)
+    from belief_service.scoring import fast_traces
+
+    return fast_traces(gp, cand, mask, mu_th, beta, mode)
+
+
+def _reference_traces(gp: GP, cand: np.ndarray, mask: np.ndarray, mu_th: float, beta: float,
+                      mode: VirtualValue) -> np.ndarray:
+    """The earlier scoring: every unique candidate point against every other one."""
     if mode == "mean" and beta >= 0:
         # The mean stays and the variance only falls, so a grid point of no interest now is
         # of none after: score on the others. Exact, the pruned terms being 0.

@@ -120,8 +120,9 @@ def test_vectorised_predicted_trace_equals_naive_refit(mode):
     if mode == "mean":  # scored on the grid points that can still be of interest only
         from belief_service.metric import _traces_on, high_interest
 
-        assert not high_interest(base.grid_mean, base.grid_var, 0.4, 1.0).all()
-        whole = _traces_on(base, cands, np.ones((12, 4), bool), mode, 0.4, 1.0, None)
+        eager = base.gp()  # the belief conditioned on the peers, as a copy
+        assert not high_interest(eager.grid_mean, eager.grid_var, 0.4, 1.0).all()
+        whole = _traces_on(eager, cands, np.ones((12, 4), bool), mode, 0.4, 1.0, None)
         np.testing.assert_allclose(fast, whole, rtol=1e-14, atol=0)
     # Padding: a candidate of 2 points padded to 4 scores like the 2-point candidate.
     mask = np.ones((12, 4), bool)
