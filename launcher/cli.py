@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 from typer.exceptions import TyperException
 
-from launcher import cli_recordings
+from launcher import cli_recordings, fit_command
 from launcher.cli_recordings import foxglove_port, record_path
 from launcher.cli_train import train_app
 from launcher.options import (
@@ -298,6 +298,7 @@ def spy(
 
 for command in (cli_recordings.record, cli_recordings.view, cli_recordings.replay):
     app.command()(command)
+app.command()(fit_command.fit)
 
 
 def main() -> None:

@@ -32,6 +32,7 @@ LAYERS = {
     "belief_service.raster": WORLD,
     "belief_service.procedural": WORLD,
     "belief_service.scenario_file": WORLD,
+    "belief_service.fit": WORLD,
     # ... and the agent's side: intent, the planner interface, the in-process engine
     "agent_node.intent": AGENT,
     "agent_node.planners.base": AGENT,
