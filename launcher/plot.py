@@ -23,6 +23,7 @@ from belief_service.field import Environment, grid_points, new_belief
 from belief_service.gp import GP
 from belief_service.metric import covariance_trace, high_interest
 from belief_service.scenario import Scenario
+from belief_service.sources import describe
 
 matplotlib.use("Agg")  # files only, never a window
 
@@ -230,7 +231,8 @@ def draw_episode(fig, record: dict, snap: Snapshot, agent: int = 0) -> list:
         axes[1].plot(gp.X[:, 0], gp.X[:, 1], ".", color="w", ms=2.5)
     field_panel(axes[2], gp.grid_std(), "GP standard deviation", "magma", fig,
                 vmin=0.0, vmax=np.sqrt(gp.prior_var))
-    field_panel(axes[3], env.measure(fine), "ground truth", "viridis", fig, smooth=True,
+    field_panel(axes[3], env.measure(fine), f"ground truth: {describe(sc.field)}", "viridis",
+                fig, smooth=True,
                 vmin=0.0, vmax=1.0)
 
     ax = axes[4]
@@ -267,8 +269,12 @@ def draw_episode(fig, record: dict, snap: Snapshot, agent: int = 0) -> list:
         ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle(f"{record['planner']}, {record['agents']} agents, seed {record['seed']}: "
-                 f"team distance {snap.at:.2f} of {snap.end:.2f}, trace {snap.trace:.1f}")
+    # A scenario in map units says so: the square's side, and team distance in its units.
+    u, k = (f" {sc.units}", sc.extent) if sc.units else ("", 1.0)
+    side = f" on a {sc.extent:g}{u} square" if sc.units else ""
+    fig.suptitle(f"{record['planner']}, {record['agents']} agents, seed {record['seed']}{side}: "
+                 f"team distance {snap.at * k:.6g} of {snap.end * k:.6g}{u}, "
+                 f"trace {snap.trace:.1f}")
     return list(axes)
 
 
@@ -401,6 +407,8 @@ def bench_figure(records: list[dict], dpi: int = 80):
 
 def plot_bench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
     """`aid plot --bench DIR`: Table 1 and the trace curves as one PNG; returns its path."""
+    if (path / "costbench.json").exists() or path.name == "costbench.json":
+        return plot_costbench(path, out, dpi)  # a costbench's directory or file
     try:
         records = load_records(path)
     except PlotError as e:
@@ -412,6 +420,41 @@ def plot_bench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
     out = out or records_file(path).parent / "bench.png"
     out.parent.mkdir(parents=True, exist_ok=True)
     fig, _ = bench_figure(records, dpi)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def plot_costbench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
+    """A costbench (launcher/costbench.py): decision time against team size and against
+    budget, log-log, one line per planner and scoring path, with its fitted exponent."""
+    file = path / "costbench.json" if path.is_dir() else path
+    try:
+        data = json.loads(file.read_text())
+        curves = data["curves"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise PlotError("--bench", f"{file}: not a costbench result ({e})") from None
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=dpi)
+    fixed = data.get("fixed", {})
+    titles = {"agents": f"decision time against team size (budget {fixed.get('budget')})",
+              "budget": f"decision time against budget ({fixed.get('agents')} agents)"}
+    for ax, axis in zip(axes, ("agents", "budget"), strict=True):
+        mine = [c for c in curves if c["axis"] == axis]
+        planners = sorted({c["planner"] for c in curves})  # one colour a planner
+        for c in mine:
+            label = c["planner"] + ("" if c["scoring"] == "fast" else f" ({c['scoring']})")
+            ax.loglog(c["x"], c["decision_ms"], "o-" if c["scoring"] == "fast" else "o--",
+                      color=COLORS[planners.index(c["planner"]) % len(COLORS)],
+                      label=f"{label}: x^{c['fit']['b']:.2f}")
+        ax.set_title(titles[axis], fontsize=10)
+        ax.set_xlabel("agents" if axis == "agents" else "budget")
+        ax.set_ylabel("median ms a decision")
+        ax.grid(True, which="both", alpha=0.3)
+        if mine:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = out or file.parent / "costbench.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out

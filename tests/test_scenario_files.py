@@ -115,3 +115,17 @@ def test_examples_bench_and_records_name_their_data(tmp_path, example):
         assert rec["scenario"]["field"]["sha256"] == file_sha256(HILLS)
         assert rec["scenario"]["units"] == "m"
     assert 0 < rec["final_trace"] < 900
+
+
+def test_plot_draws_the_raster_truth_and_names_the_units():
+    from agent_node.episode import run_episode
+    from agent_node.planners import make_planner
+    from launcher.plot import episode_figure
+
+    kw, _ = load(EXAMPLES / "hills.toml", {"budget": 600.0})
+    sc = Scenario(agents=2, **kw)
+    rec = run_episode(sc, 3, [make_planner("greedy") for _ in range(2)]).record
+    fig, axes = episode_figure(rec)
+    assert "raster hills.npy" in axes[3].get_title()
+    assert "2000 m square" in fig._suptitle.get_text()
+    assert "of 1200 m" in fig._suptitle.get_text()  # team distance in metres: 2 x 600 m
