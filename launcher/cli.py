@@ -18,6 +18,7 @@ from launcher.options import (
     check_team_option,
     int_list,
     make_scenario,
+    members_option,
     planner_list,
     seeds_for_option,
     seeds_option,
@@ -39,10 +40,15 @@ def root() -> None:
 def bench(
     planners: str = typer.Option("rigtree,greedy", help="comma-separated planner specs"),
     agents: str = typer.Option("3", help="team sizes, e.g. 3,5,10"),
-    seeds: str = typer.Option("0-99", help="seeds, e.g. 0-99 or 0-9,42"),
+    seeds: Optional[str] = typer.Option(None, help="seeds, e.g. 0-99 or 0-9,42 [default: "
+                                        "0-99; a suite's 100-199]"),
     workers: int = typer.Option(2, min=1, help="spawned worker processes"),
     baseline: Optional[str] = typer.Option(None, help="planner for paired differences"),
     out: Optional[Path] = typer.Option(None, help="write records.jsonl and bench.json here"),
+    family: Optional[str] = typer.Option(None, help="draw each seed's scenario from this "
+                                         "family (team size too, unless --agents)"),
+    suite: Optional[str] = typer.Option(None, help="a validation suite: its members on "
+                                        "every seed, a table row each (docs/FIELDS.md)"),
     resume: bool = typer.Option(False, "--resume", help="keep the episodes already in --out "
                                 "(records.partial.jsonl of a stopped run) and run the rest"),
     seeds_for: list[str] = typer.Option([], "--seeds-for", help="PLANNER=SEEDS: fewer seeds "
@@ -57,17 +63,19 @@ def bench(
     from launcher.report import print_summary
 
     specs = planner_list(planners)
-    sizes = int_list(agents, "--agents")
-    seed_list = seeds_option(seeds)
+    members, default_seeds = members_option(family, suite)
+    sizes = int_list(agents, "--agents") if agents is not None else None
+    seed_list = seeds_option(seeds or default_seeds)
     if baseline is not None and baseline not in specs:
         raise bad("--baseline", f"{baseline!r} is not among --planners ({planners})")
     if resume and out is None:
         raise bad("--resume", "needs --out, the directory of the bench to continue")
     own_seeds = seeds_for_option(seeds_for, specs, seed_list)
-    base_sc = make_scenario(scenario_overrides, sizes[0]).model_dump()
-    for n in sizes:
+    base_sc = make_scenario(scenario_overrides, (sizes or [3])[0]).model_dump()
+    for n in sizes or []:
         make_scenario(scenario_overrides, n)
-    total = len(sizes) * sum(len(own_seeds.get(s, seed_list)) for s in specs)
+    total = len(sizes or [0]) * len(members or [0]) * sum(len(own_seeds.get(s, seed_list))
+                                                          for s in specs)
     with Progress(disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("bench", total=total)
 
@@ -78,7 +86,8 @@ def bench(
 
         try:
             _, summary = run_bench(specs, sizes, seed_list, base_sc, workers, baseline, out,
-                                   progress, resume=resume, seeds_for=own_seeds)
+                                   progress, resume=resume, seeds_for=own_seeds,
+                                   members=members)
         except ResumeError as e:
             raise bad("--resume", str(e)) from None
     print_summary(summary)

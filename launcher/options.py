@@ -60,7 +60,9 @@ def with_scenario_options(func):
         for k in SCENARIO_FLAGS:
             kwargs.pop(k, None)
         resolved, file_agents = scenario_option(kwargs.pop("scenario_file", None), flags)
-        if agents_default is not None and kwargs.get("agents") is None:
+        # A family draws the team size unless the command fixes it.
+        if agents_default is not None and kwargs.get("agents") is None and not kwargs.get(
+                "family"):
             team = file_agents if file_agents is not None else agents_default
             kwargs["agents"] = type(agents_default)(team)
         return func(*args, scenario_overrides=resolved, **kwargs)
@@ -80,6 +82,27 @@ def scenario_option(path: Path | None, flags: dict) -> tuple[dict, int | None]:
         param = flag(e.key) if e.key in flags else ("--scenario" if path else flag(e.key
                                                                                  or "agents"))
         raise bad(param, str(e)) from None
+
+
+def members_option(family: str | None, suite: str | None):
+    """--family NAME / --suite NAME -> (bench members or None, the default seeds)."""
+    from belief_service import family as families
+    from belief_service.scenario_file import ScenarioError
+
+    if family is not None and suite is not None:
+        raise bad("--suite", "give a suite or a family, not both")
+    try:
+        if family is not None:
+            fam = families.family(family)
+            return [families.Member(fam.name, family=fam)], "0-99"
+        if suite is not None:
+            s = families.SUITE_SEEDS
+            return families.suite(suite), f"{s.start}-{s.stop - 1}"
+    except ScenarioError as e:  # a suite's raster member whose file is missing or bad
+        raise bad("--suite", str(e)) from None
+    except ValueError as e:
+        raise bad("--family" if family is not None else "--suite", str(e)) from None
+    return None, "0-99"
 
 
 def make_scenario(overrides: dict, agents: int = 3) -> Scenario:

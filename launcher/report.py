@@ -16,15 +16,18 @@ def net_calls(row: dict) -> str:
 def print_summary(summary: dict, console: Console | None = None) -> None:
     console = console or Console(width=160)
     table = Table(title="final covariance trace (lower is better) and time per episode")
-    for col in ("planner", "agents", "episodes", "trace", "time (s)", "decision p50/p95 (ms)",
-                "net calls"):
+    named = any("member" in r for r in summary["rows"])  # a suite's: grouped by member
+    for col in (["member"] if named else []) + ["planner", "agents", "episodes", "trace",
+                                                 "time (s)", "decision p50/p95 (ms)",
+                                                 "net calls"]:
         table.add_column(col)
     base = summary.get("baseline")
     if base:
         table.add_column(f"trace - {base} [95% CI]")
         table.add_column("time ratio")
     for r in summary["rows"]:
-        cells = [r["planner"], str(r["agents"]), str(r["episodes"]),
+        cells = ([r.get("member", "")] if named else []) + [
+                 r["planner"], str(r["agents"]), str(r["episodes"]),
                  f"{r['trace_mean']:.1f} +- {r['trace_std']:.1f}",
                  f"{r['time_mean_s']:.3f} +- {r['time_std_s']:.3f}",
                  f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f}", net_calls(r)]
@@ -43,15 +46,17 @@ def print_summary(summary: dict, console: Console | None = None) -> None:
 def markdown_table(summary: dict) -> str:
     """The same table as Markdown, for docs/BENCHMARKS.md."""
     base = summary.get("baseline")
-    head = ("| planner | agents | episodes | trace | time (s) | decision p50 / p95 (ms) "
-            "| net calls |")
-    sep = "|---|---|---|---|---|---|---|"
+    named = any("member" in r for r in summary["rows"])
+    head = (("| member " if named else "") + "| planner | agents | episodes | trace | time (s) "
+            "| decision p50 / p95 (ms) | net calls |")
+    sep = ("|---" if named else "") + "|---|---|---|---|---|---|---|"
     if base:
         head += f" trace - {base} [95% CI] | time ratio |"
         sep += "---|---|"
     lines = [head, sep]
     for r in summary["rows"]:
-        line = (f"| {r['planner']} | {r['agents']} | {r['episodes']} | "
+        line = ((f"| {r.get('member', '')} " if named else "") +
+                f"| {r['planner']} | {r['agents']} | {r['episodes']} | "
                 f"{r['trace_mean']:.1f} +- {r['trace_std']:.1f} | "
                 f"{r['time_mean_s']:.3f} +- {r['time_std_s']:.3f} | "
                 f"{r['decision_ms_p50']:.1f} / {r['decision_ms_p95']:.1f} | {net_calls(r)} |")

@@ -33,6 +33,7 @@ LAYERS = {
     "belief_service.procedural": WORLD,
     "belief_service.scenario_file": WORLD,
     "belief_service.fit": WORLD,
+    "belief_service.family": WORLD,
     # ... and the agent's side: intent, the planner interface, the in-process engine
     "agent_node.intent": AGENT,
     "agent_node.planners.base": AGENT,
