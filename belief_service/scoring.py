@@ -41,9 +41,11 @@ class PeerRows:
     belief only grows (new measurements append rows to its factor), so a kept point is
     brought up to date with the new rows alone (m n work for m new measurements), and only
     a point not seen before pays the full n^2 solve. Points unused for EVICT_CALLS calls
-    are dropped."""
+    are dropped first: a peer's points live until it replans, and every decision but its
+    own uses them, so a few calls suffice (a larger store costs more to bring up to date
+    than the solves it saves)."""
 
-    EVICT_CALLS = 64
+    EVICT_CALLS = 4
 
     def __init__(self, grid_size: int):
         self.n, self.calls = 0, 0
@@ -59,6 +61,7 @@ class PeerRows:
         self.calls += 1
         if gp.n < self.n or (self.n and not np.array_equal(gp.X[self.n - 1], self.last)):
             self.__init__(len(gp.grid))  # not the belief these rows were made for
+        self._evict()
         if gp.n > self.n:
             self._extend(gp)
         keys = [row.tobytes() for row in P]
@@ -76,9 +79,7 @@ class PeerRows:
             self.used = np.concatenate([self.used, np.zeros(len(fresh), dtype=np.int64)])
         cols = np.array([self.index[k] for k in keys], dtype=np.int64)
         self.used[cols] = self.calls
-        out = self.ap[:, cols], self.kpg[cols]
-        self._evict()
-        return out
+        return self.ap[:, cols], self.kpg[cols]
 
     def _extend(self, gp: GP) -> None:
         """Continue the forward substitution over the belief's new rows."""
@@ -94,7 +95,7 @@ class PeerRows:
 
     def _evict(self) -> None:
         stale = self.used < self.calls - self.EVICT_CALLS
-        if stale.sum() * 2 < len(self.used):
+        if not stale.any():
             return
         keep = np.flatnonzero(~stale)
         self.points, self.ap, self.kpg = self.points[keep], self.ap[:, keep], self.kpg[keep]
