@@ -1,0 +1,189 @@
+"""How a decision's cost grows: `python -m launcher.costbench`.
+
+Runs whole episodes in this process, on one thread, and reports the median seconds a
+decision (and its parts: observation, encoder, denoise, score, tree) against the team size
+(budget fixed) and against the budget (team fixed), per planner and scoring path, with a
+power law t = a x^b fitted to each curve (least squares in log-log). Validation seeds only
+by default: a cost figure selects nothing, but it need not touch the test seeds either.
+
+    python -m launcher.costbench --planners greedy,rigtree,aid --agents 3,5,10,20,50 \
+        --budgets 3,6,9,12 --seeds 100 --out DIR
+
+writes DIR/costbench.json; `aid plot --bench DIR` draws it. `--scoring reference,fast`
+measures the earlier scoring path beside the current one in the same run (the ratio is the
+figure that counts on a loaded machine).
+"""
+
+from __future__ import annotations
+
+from belief_service.supervise import pin_env
+
+pin_env()  # one BLAS thread, before numpy loads (docs/DESIGN.md)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+FILE = "costbench.json"
+SCORINGS = ("fast", "reference")
+
+
+def episode_cost(spec: str, agents: int, budget: float, seed: int, scoring: str) -> dict:
+    """One episode: median seconds a decision, its parts' medians, decisions, final trace."""
+    from agent_node.episode import run_episode
+    from agent_node.planners import make_planner
+    from belief_service.metric import SCORING_ENV
+    from belief_service.scenario import Scenario
+
+    if scoring not in SCORINGS:
+        raise ValueError(f"--scoring {scoring!r}: choose from {', '.join(SCORINGS)}")
+    before = os.environ.get(SCORING_ENV)
+    os.environ[SCORING_ENV] = scoring
+    try:
+        sc = Scenario(agents=agents, budget=budget)
+        planners = [make_planner(spec) for _ in range(agents)]
+        for p in planners:
+            p.warm_up()
+        t0 = time.perf_counter()
+        rec = run_episode(sc, seed, planners, planner_name=spec).record
+        wall = time.perf_counter() - t0
+    finally:
+        if before is None:
+            os.environ.pop(SCORING_ENV, None)
+        else:
+            os.environ[SCORING_ENV] = before
+    decisions = rec["decisions"]
+    parts: dict[str, list[float]] = {}
+    for d in decisions:
+        for k, v in d["timings"].items():
+            parts.setdefault(k, []).append(v)
+    return {"planner": spec, "scoring": scoring, "agents": agents, "budget": budget,
+            "seed": seed, "decisions": len(decisions), "final_trace": rec["final_trace"],
+            "episode_s": wall,
+            "decision_ms": 1e3 * statistics.median(d["seconds"] for d in decisions),
+            "parts_ms": {k: 1e3 * statistics.median(v) for k, v in parts.items()}}
+
+
+def power_fit(xs, ys) -> dict:
+    """t = a x^b by least squares on logs; b is the growth exponent."""
+    x, y = np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float))
+    if len(x) < 2 or np.ptp(x) == 0:
+        return {"a": float("nan"), "b": float("nan"), "points": len(x)}
+    b, loga = np.polyfit(x, y, 1)
+    return {"a": float(np.exp(loga)), "b": float(b), "points": len(x)}
+
+
+def curves(rows: list[dict], axis: str) -> list[dict]:
+    """Per (planner, scoring): the axis values, the median over seeds of the decision's
+    median time (and of each part), and the power-law fit."""
+    out = []
+    keys = sorted({(r["planner"], r["scoring"]) for r in rows if r["axis"] == axis})
+    for spec, scoring in keys:
+        mine = [r for r in rows if r["axis"] == axis and (r["planner"], r["scoring"]) ==
+                (spec, scoring)]
+        xs = sorted({r[axis] for r in mine})
+        at = {x: [r for r in mine if r[axis] == x] for x in xs}
+        ms = [statistics.median(r["decision_ms"] for r in at[x]) for x in xs]
+        names = sorted({k for r in mine for k in r["parts_ms"]})
+        parts = {k: [statistics.median(r["parts_ms"].get(k, 0.0) for r in at[x]) for x in xs]
+                 for k in names}
+        out.append({"planner": spec, "scoring": scoring, "axis": axis, "x": xs,
+                    "decision_ms": ms, "parts_ms": parts, "fit": power_fit(xs, ms)})
+    return out
+
+
+def run(specs, agents, budgets, seeds, scorings, fixed_agents=3, fixed_budget=3.0,
+        progress=print) -> dict:
+    """The whole measurement: team-size curves at fixed_budget, budget curves at
+    fixed_agents. Jobs run seed by seed and size by size across planners and scorings, so a
+    drift of the machine's speed touches every curve alike."""
+    jobs = [("agents", n, fixed_budget) for n in agents]
+    jobs += [("budget", fixed_agents, float(b)) for b in budgets]
+    for spec in specs:  # imports, tracing and first-call costs, outside the figures
+        for scoring in scorings:
+            episode_cost(spec, fixed_agents, min(0.5, fixed_budget), seeds[0], scoring)
+    rows = []
+    for seed in seeds:
+        for axis, n, budget in jobs:
+            for spec in specs:
+                for scoring in scorings:
+                    r = episode_cost(spec, n, budget, seed, scoring)
+                    r["axis"] = axis
+                    rows.append(r)
+                    progress(f"{spec:>22s} {scoring:9s} agents {n:3d} budget {budget:4.1f} "
+                             f"seed {seed}: {r['decision_ms']:8.2f} ms a decision "
+                             f"({r['decisions']} decisions, {r['episode_s']:.1f} s)")
+    return {"rows": rows, "curves": curves(rows, "agents") + curves(rows, "budget"),
+            "fixed": {"agents": fixed_agents, "budget": fixed_budget}}
+
+
+def main(argv=None) -> None:
+    from belief_service.scenario import parse_seeds
+    from launcher.bench import git_revision, machine
+
+    ap = argparse.ArgumentParser(prog="python -m launcher.costbench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--planners", default="greedy,rigtree,aid", help="comma-separated specs")
+    ap.add_argument("--agents", default="3,5,10,20,50", help="team sizes (budget fixed)")
+    ap.add_argument("--budgets", default="3,6,9,12", help="budgets (team fixed; '' none)")
+    ap.add_argument("--fixed-agents", type=int, default=3, help="team of the budget curve")
+    ap.add_argument("--fixed-budget", type=float, default=3.0, help="budget of the team curve")
+    ap.add_argument("--seeds", default="100", help="seeds (default: one validation seed)")
+    ap.add_argument("--scoring", default="fast", help="scoring paths: fast, reference or both")
+    ap.add_argument("--out", type=Path, required=True, help="directory for costbench.json")
+    a = ap.parse_args(argv)
+    from agent_node.planners import split_specs
+
+    def ints(text: str, flag: str, kind=int) -> list:
+        if not text.strip():
+            return []  # that curve is not measured
+        try:
+            vals = [kind(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            ap.error(f"{flag} {text!r}: a comma-separated list of numbers")
+        if min(vals) <= 0:
+            ap.error(f"{flag} {text!r}: give positive values")
+        return vals
+
+    try:
+        seeds = parse_seeds(a.seeds)
+    except ValueError as e:
+        ap.error(f"--seeds: {e}")
+    scorings = [s.strip() for s in a.scoring.split(",") if s.strip()]
+    bad = [s for s in scorings if s not in SCORINGS]
+    if bad or not scorings:
+        ap.error(f"--scoring {a.scoring!r}: choose from {', '.join(SCORINGS)}")
+    specs = split_specs(a.planners)
+    from agent_node.planners import parse_spec
+
+    for s in specs:
+        try:
+            parse_spec(s)
+        except ValueError as e:
+            ap.error(f"--planners: {e}")
+    result = run(specs, ints(a.agents, "--agents"), ints(a.budgets, "--budgets", float),
+                 seeds, scorings, a.fixed_agents, a.fixed_budget)
+    result.update({"command": ["python", "-m", "launcher.costbench",
+                               *(sys.argv[1:] if argv is None else argv)],
+                   "git_revision": git_revision(), "machine": machine(),
+                   "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                   "threads": 1})
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / FILE).write_text(json.dumps(result, indent=1) + "\n")
+    for c in result["curves"]:
+        f = c["fit"]
+        print(f"{c['planner']:>22s} {c['scoring']:9s} vs {c['axis']:6s}: "
+              + "  ".join(f"{x:g}:{t:.1f}" for x, t in zip(c["x"], c["decision_ms"],
+                                                          strict=True))
+              + f"  ms  ~ x^{f['b']:.2f}")
+    print(f"wrote {a.out / FILE}")
+
+
+if __name__ == "__main__":
+    main()
