@@ -267,3 +267,30 @@ def test_an_episode_decides_alike_on_both_paths(monkeypatch, spec):
     fast = paths()
     monkeypatch.setenv(SCORING_ENV, "reference")
     assert paths() == fast
+
+
+def test_hold_walks_on_along_the_last_plan_while_no_peer_replans_near_it():
+    """aid@hold=2: a held decision samples and scores nothing and walks the previous plan's
+    rest from where that plan left the agent; at most 2 in a row; hold=0 holds none."""
+    from agent_node.episode import run_episode
+    from agent_node.planners import make_planner, parse_spec
+    from belief_service.scenario import Scenario
+
+    sc = Scenario(agents=2, budget=1.5)
+    plans: dict[int, list] = {0: [], 1: []}
+    rec = run_episode(sc, 150, [make_planner("aid@hold=2") for _ in range(2)],
+                      on_decision=lambda i, obs, plan: plans[i].append((obs, plan))).record
+    held = [(i, k) for i in plans for k, (_, p) in enumerate(plans[i]) if p.info.get("held")]
+    assert held, "no decision was held"
+    for i, k in held:
+        obs, plan = plans[i][k]
+        before = plans[i][k - 1][1]
+        assert plan.info["evaluations"] == {} and plan.intent is before.intent
+        assert np.array_equal(plan.path, before.path[2:])  # the rest, after 2 waypoints
+        assert np.allclose(obs.position, before.path[1])
+        assert plan.info["held"] <= 2
+    assert rec["final_trace"] < rec["trace_curve"][0][1]
+    plain = run_episode(sc, 150, [make_planner("aid") for _ in range(2)]).record
+    assert not any("hold" in d["timings"] for d in plain["decisions"])
+    with pytest.raises(ValueError, match="hold"):
+        parse_spec("aid@hold=-1")

@@ -96,6 +96,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
         self.generator = torch.Generator(device=self.device)
         self.carry: tuple[np.ndarray, np.ndarray] | None = None  # (where, deltas) to warm from
+        self.last_plan = None  # (plan, where it leaves the agent, held count, peers seen)
         self.rng = planner_rng(0, 0)  # the episode's, from reset
 
     def _take(self, policy: LoadedPolicy) -> None:
@@ -133,6 +134,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self._take(policy)
         self.previous = {}
         self.carry = None  # the old policy's plan is not this one's to refine
+        self.last_plan = None
         self.roadmap = None  # the attention mask depends on the new config: rebuild
 
     def _fast(self, unet):
@@ -195,6 +197,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self.generator.manual_seed(1_000_003 * seed + agent_id)
         self.rng = planner_rng(seed, agent_id)  # random_candidates' draws
         self.carry = None
+        self.last_plan = None
 
     def _static(self, obs: Observation) -> None:
         """Per-episode tensors: the roadmap's encoding and attention mask, built once."""
@@ -269,6 +272,9 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         self.carry = (path[ta - 1].copy(), np.clip(rest, -cfg.clip_sample, cfg.clip_sample))
 
     def plan(self, obs: Observation) -> Plan:
+        held = self._held(obs)
+        if held is not None:
+            return held
         sc = self.scenario
         way, timings = self.sample_paths(obs)
         t0 = time.perf_counter()
@@ -288,9 +294,53 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         execute = float(seg[: self.execute_waypoints].sum())
         self._keep_for_warm(obs.position, path)
         timings["score"] = time.perf_counter() - t0
-        return Plan(path=path, execute=execute, chosen=best,
-                    intent=fit_intent(way.reshape(-1, 2) if self.planning.intent == "samples"
-                                      else path, path, obs.distance),
-                    info={"candidates": len(way), "best_trace": float(traces[best]),
-                          "timings": timings, "version": self.policy.version,
-                          "evaluations": self.evaluations, "warm": self.warmed})
+        out = Plan(path=path, execute=execute, chosen=best,
+                   intent=fit_intent(way.reshape(-1, 2) if self.planning.intent == "samples"
+                                     else path, path, obs.distance),
+                   info={"candidates": len(way), "best_trace": float(traces[best]),
+                         "timings": timings, "version": self.policy.version,
+                         "evaluations": self.evaluations, "warm": self.warmed})
+        self._keep_for_hold(obs, out, 0)
+        return out
+
+    def _keep_for_hold(self, obs: Observation, plan: Plan, held: int) -> None:
+        """With planning hold > 0: the plan, where it leaves the agent, and the peers' intents
+        it was made against (by the distance each was made at)."""
+        ta = self.execute_waypoints
+        if not self.planning.hold or ta >= len(plan.path):
+            self.last_plan = None
+            return
+        self.last_plan = (plan, plan.path[ta - 1].copy(), held,
+                          {j: it.distance for j, it in obs.peers.items()})
+
+    def _held(self, obs: Observation) -> Plan | None:
+        """Walk on along the last plan, with no sampling and no scoring, while (up to `hold`
+        decisions in a row) the agent stands where that plan left it and no peer's intent
+        near its rest is new: a peer that replanned within two length scales of it (a
+        kernel of 0.14 at 0.5) is worth a decision."""
+        if not self.planning.hold or self.last_plan is None:
+            return None
+        t0 = time.perf_counter()
+        plan, where, held, seen = self.last_plan
+        rest = plan.path[self.execute_waypoints:]
+        if held >= self.planning.hold or not np.allclose(obs.position, where, atol=1e-9):
+            return None
+        near = 2.0 * self.scenario.length_scale
+        for j, it in obs.peers.items():
+            if seen.get(j) == it.distance or not len(it.waypoints):
+                continue
+            d = np.linalg.norm(it.waypoints[:, None, :] - rest[None, :, :], axis=-1)
+            if d.min() <= near:
+                return None
+        pts = np.vstack([obs.position[None], rest])
+        execute = float(np.linalg.norm(np.diff(pts, axis=0), axis=1)[: self.execute_waypoints]
+                        .sum())
+        out = Plan(path=rest, execute=execute, chosen=-1, intent=plan.intent,
+                   info={"candidates": 0, "held": held + 1, "version": self.policy.version,
+                         "timings": {"hold": time.perf_counter() - t0}, "evaluations": {}})
+        if self.carry is not None:  # the warm guesses walk on by the same waypoints
+            ta, d = self.execute_waypoints, self.carry[1]
+            self.carry = (rest[min(ta, len(rest)) - 1].copy(),
+                          np.vstack([d[ta:], np.repeat(d[-1:], ta, axis=0)]))
+        self._keep_for_hold(obs, out, held + 1)
+        return out

@@ -65,6 +65,7 @@ class PlanningConfig:
     peer_intents: str = "fused"  # the peers' fused intent as a node feature, or "ignored" (zeros)
     peer_plans: str = "scored"  # score on the peers' planned waypoints, or "ignored"
     random_candidates: int = 0  # heading random walks (`shoot`'s) scored beside the network's
+    hold: int = 0  # decisions in a row that may walk on along the last plan (docs/SCORING.md)
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -92,7 +93,7 @@ class PlanningConfig:
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
-        for name in ("warm_candidates", "warm_level", "random_candidates"):
+        for name in ("warm_candidates", "warm_level", "random_candidates", "hold"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise PlanningError(f"planning {name} must be an integer >= 0, got {v!r}")
@@ -171,7 +172,7 @@ DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
                "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
                "kernels": str, "intent": str, "peer_intents": str,
-               "peer_plans": str, "random_candidates": int}
+               "peer_plans": str, "random_candidates": int, "hold": int}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
