@@ -99,10 +99,11 @@ def curves(rows: list[dict], axis: str) -> list[dict]:
 
 
 def run(specs, agents, budgets, seeds, scorings, fixed_agents=3, fixed_budget=3.0,
-        progress=print) -> dict:
+        progress=print, on_rows=None) -> dict:
     """The whole measurement: team-size curves at fixed_budget, budget curves at
     fixed_agents. Jobs run seed by seed and size by size across planners and scorings, so a
-    drift of the machine's speed touches every curve alike."""
+    drift of the machine's speed touches every curve alike. `on_rows(result)` after each
+    episode (a stopped run keeps what it measured)."""
     jobs = [("agents", n, fixed_budget) for n in agents]
     jobs += [("budget", fixed_agents, float(b)) for b in budgets]
     for spec in specs:  # imports, tracing and first-call costs, outside the figures
@@ -116,14 +117,21 @@ def run(specs, agents, budgets, seeds, scorings, fixed_agents=3, fixed_budget=3.
                     r = episode_cost(spec, n, budget, seed, scoring)
                     r["axis"] = axis
                     rows.append(r)
+                    if on_rows is not None:
+                        on_rows(summary(rows, fixed_agents, fixed_budget))
                     progress(f"{spec:>22s} {scoring:9s} agents {n:3d} budget {budget:4.1f} "
                              f"seed {seed}: {r['decision_ms']:8.2f} ms a decision "
                              f"({r['decisions']} decisions, {r['episode_s']:.1f} s)")
+    return summary(rows, fixed_agents, fixed_budget)
+
+
+def summary(rows: list[dict], fixed_agents: int, fixed_budget: float) -> dict:
     return {"rows": rows, "curves": curves(rows, "agents") + curves(rows, "budget"),
             "fixed": {"agents": fixed_agents, "budget": fixed_budget}}
 
 
 def main(argv=None) -> None:
+    from belief_service.atomic import write_text as atomic_write_text
     from belief_service.scenario import parse_seeds
     from launcher.bench import git_revision, machine
 
@@ -167,15 +175,18 @@ def main(argv=None) -> None:
             parse_spec(s)
         except ValueError as e:
             ap.error(f"--planners: {e}")
-    result = run(specs, ints(a.agents, "--agents"), ints(a.budgets, "--budgets", float),
-                 seeds, scorings, a.fixed_agents, a.fixed_budget)
-    result.update({"command": ["python", "-m", "launcher.costbench",
-                               *(sys.argv[1:] if argv is None else argv)],
-                   "git_revision": git_revision(), "machine": machine(),
-                   "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                   "threads": 1})
+    meta = {"command": ["python", "-m", "launcher.costbench",
+                        *(sys.argv[1:] if argv is None else argv)],
+            "git_revision": git_revision(), "machine": machine(),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "threads": 1}
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / FILE).write_text(json.dumps(result, indent=1) + "\n")
+
+    def write(result: dict) -> None:
+        atomic_write_text(a.out / FILE, json.dumps({**result, **meta}, indent=1) + "\n")
+
+    result = run(specs, ints(a.agents, "--agents"), ints(a.budgets, "--budgets", float),
+                 seeds, scorings, a.fixed_agents, a.fixed_budget, on_rows=write)
+    write(result)
     for c in result["curves"]:
         f = c["fit"]
         print(f"{c['planner']:>22s} {c['scoring']:9s} vs {c['axis']:6s}: "

@@ -415,3 +415,23 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
         time.sleep(0.05)
     os.kill(worker, 9)
     raise AssertionError("the pool worker outlived its killed parent")
+
+
+def test_costbench_measures_fits_and_plots(tmp_path, capsys):
+    from launcher.costbench import main
+    from launcher.plot import plot_bench
+
+    main(["--planners", "greedy", "--agents", "1,2", "--budgets", "0.5,1", "--seeds", "100",
+          "--scoring", "fast,reference", "--out", str(tmp_path)])
+    data = json.loads((tmp_path / "costbench.json").read_text())
+    assert len(data["rows"]) == 2 * 2 * 2 and data["threads"] == 1
+    assert {(c["axis"], c["scoring"]) for c in data["curves"]} == {
+        ("agents", "fast"), ("agents", "reference"), ("budget", "fast"), ("budget", "reference")}
+    for c in data["curves"]:
+        assert len(c["x"]) == 2 and min(c["decision_ms"]) > 0 and np.isfinite(c["fit"]["b"])
+        assert "score" in c["parts_ms"]
+    png = plot_bench(tmp_path)
+    assert png.name == "costbench.png" and png.stat().st_size > 0
+    with pytest.raises(SystemExit):
+        main(["--scoring", "slow", "--out", str(tmp_path)])
+    assert "--scoring" in capsys.readouterr().err
