@@ -84,6 +84,21 @@ def _read_geotiff(path: Path, band: int) -> np.ndarray:
     return np.ma.filled(data.astype(float), np.nan)  # nodata cells become NaN: refused below
 
 
+def geotiff_cell_size(path: Path) -> float | None:
+    """A projected GeoTIFF's cell side in its CRS units (square cells only), else None
+    (a geographic CRS counts in degrees: give cell_size by hand)."""
+    if path.suffix.lower() not in (".tif", ".tiff"):
+        return None
+    try:
+        import rasterio
+    except ImportError:
+        return None
+    with rasterio.open(path) as ds:
+        dx, dy = (abs(float(v)) for v in ds.res)
+        projected = ds.crs is not None and ds.crs.is_projected
+    return dx if projected and np.isclose(dx, dy) else None
+
+
 def read_raster(path: str | Path, key: str | None = None, band: int = 1) -> np.ndarray:
     """The raster's cells as float64, checked (module docstring); FieldError otherwise."""
     path = Path(path)

@@ -32,7 +32,13 @@ from pathlib import Path
 import tomllib
 from pydantic import ValidationError
 
-from belief_service.raster import FieldError, check_window, file_sha256, read_raster
+from belief_service.raster import (
+    FieldError,
+    check_window,
+    file_sha256,
+    geotiff_cell_size,
+    read_raster,
+)
 from belief_service.scenario import Scenario
 from belief_service.sources import SOURCES
 
@@ -147,6 +153,9 @@ def resolve_field(spec: dict, origin: str, base: Path, extent: float) -> dict:
         raise ScenarioError(f"{_where(origin, 'field.sha256')}: {path} has sha256 {sha[:12]}..., "
                             f"not {spec['sha256'][:12]}... (the data changed)", "field")
     cell = spec.get("cell_size")
+    if cell is None and spec.get("window") is None and extent != 1.0:
+        cell = geotiff_cell_size(path)  # a projected GeoTIFF knows its cell size
+        spec = {**spec, "cell_size": cell} if cell else spec
     if cell is not None and spec.get("window") is not None:
         raise ScenarioError(f"{_where(origin, 'field')}: give window (cells) or cell_size "
                             "(with the extent), not both", "field")

@@ -185,6 +185,15 @@ def test_geotiff_reads_its_band_and_refuses_nodata(tmp_path):
                        transform=from_origin(0, 120, 10, 10)) as ds:
         ds.write(arr, 1)
     assert np.allclose(read_raster(path), arr)
+    # a scenario in metres takes the window from the file's 10 m cells (UTM zone 31N)
+    from belief_service.scenario_file import load
+
+    with rasterio.open(path, "r+") as ds:
+        ds.crs = "EPSG:32631"
+    toml = tmp_path / "dem.toml"
+    toml.write_text("extent = 60.0\nunits = 'm'\nbudget = 180.0\nspacing = 6.0\n"
+                    "length_scale = 15.0\n[field]\nsource = 'raster'\npath = 'dem.tif'\n")
+    assert load(toml)[0]["field"]["window"] == 6.0
     arr[2, 3] = -9999.0
     with rasterio.open(path, "r+") as ds:
         ds.write(arr, 1)
