@@ -105,6 +105,8 @@ def collect(
     out: Path = typer.Option(..., help="data directory (resumable; never committed)"),
     max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
     shard_size: int = typer.Option(50, min=1, help="episodes per shard file"),
+    family: Optional[str] = typer.Option(None, help="draw each seed's scenario from this "
+                                         "family (team size too, unless --agents)"),
     scenario_overrides: dict = None,
 ):
     """Record expert demonstrations for behaviour cloning."""
@@ -115,7 +117,9 @@ def collect(
     planner_list(expert, "--expert")
     seed_list = seeds_option(seeds)
     warn_seed_range(seed_list, range(1000, 5000), "behaviour-cloning")
-    sc = make_scenario(scenario_overrides, agents)  # names --agents when it is below 1
+    members, _ = members_option(family, None)
+    fam = members[0].family if members else None
+    sc = make_scenario(scenario_overrides, agents if agents is not None else 3)  # --agents < 1
     with Progress(disable=not sys.stdout.isatty()) as prog:
         task = prog.add_task("collect", total=len(seed_list))
         written = 0
@@ -129,7 +133,7 @@ def collect(
 
         try:
             result = run_collect(out, expert, sc, seed_list, workers, max_minutes,
-                                 shard_size, advance)
+                                 shard_size, advance, family=fam, agents=agents)
         except ValueError as e:
             raise bad("--out", str(e)) from None
     typer.echo(f"collected {result['collected']} episodes, skipped {result['skipped']} "

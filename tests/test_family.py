@@ -111,3 +111,22 @@ def test_bench_family_draws_per_seed_and_names_it(tmp_path):
         assert rec["scenario"]["field"] == drawn["field"]
     bad = cli("bench", "--family", "nope", "--seeds", "0")
     assert bad.returncode == 2 and "--family" in bad.stderr and "unknown family" in bad.stderr
+
+
+def test_collect_draws_each_seeds_scenario_from_a_family_and_keeps_it(tmp_path):
+    import numpy as np
+
+    from trainer.expert_data import ExpertData
+
+    r = cli("collect", "--family", "bumps", "--expert", "greedy", "--seeds", "1000-1001",
+            "--workers", "1", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    shard = next(tmp_path.glob("shard_*.npz"))
+    with np.load(shard, allow_pickle=False) as z:
+        kept = [json.loads(str(s)) for s in z["scenario"]]
+        seeds = [int(s) for s in z["seed"]]
+    for seed, sc in zip(seeds, kept, strict=True):
+        assert sc == Member("bumps", family=family("bumps")).scenario(DEFAULT, seed, None)
+    data = ExpertData.load(tmp_path)
+    assert set(data.agent.tolist()) <= set(range(max(sc["agents"] for sc in kept)))
+    assert json.loads((tmp_path / "config.json").read_text())["family"] == "bumps"

@@ -72,6 +72,7 @@ def save_shard(out: Path, episodes: list[dict[str, np.ndarray]]) -> Path:
     seeds = [int(e["seed"]) for e in episodes]
     name = out / f"shard_{min(seeds):05d}_{max(seeds):05d}_{len(seeds)}.npz"
     per_ep = ["seed", "final_trace", "nodes", "neighbors", "pos_enc"]
+    per_ep += ["scenario"] if "scenario" in episodes[0] else []  # a family's, per episode
     per_sample = ["agent", "position", "remaining", "belief", "prev", "actions", "real"]
     arrays = {k: np.stack([e[k] for e in episodes]) for k in per_ep}
     offsets = np.cumsum([0] + [len(e["agent"]) for e in episodes])
@@ -103,7 +104,7 @@ def write_config(out: Path, config: dict) -> None:
     path = out / "config.json"
     if path.exists():
         old = json.loads(path.read_text())
-        for key in ("expert", "scenario"):
+        for key in ("expert", "scenario", "family"):
             if old.get(key) != config.get(key):
                 raise ValueError(f"{out} holds data of another {key} "
                                  f"({old.get(key)!r}); use a new --out")
@@ -173,13 +174,19 @@ class ExpertData:
 
 
 def _collect_worker(args):
-    scenario_dict, seed, expert = args
-    return collect_episode(Scenario(**scenario_dict), seed, expert)
+    scenario_dict, seed, expert, drawn = args
+    episode = collect_episode(Scenario(**scenario_dict), seed, expert)
+    if drawn:  # a family's episode keeps the scenario it was drawn (JSON, no pickle)
+        episode["scenario"] = np.array(json.dumps(scenario_dict))
+    return episode
 
 
 def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], workers: int,
-            max_minutes: float | None = None, shard_size: int = 50, progress=None) -> dict:
-    """Collect expert episodes into shards, skipping seeds already collected."""
+            max_minutes: float | None = None, shard_size: int = 50, progress=None,
+            family=None, agents: int | None = None) -> dict:
+    """Collect expert episodes into shards, skipping seeds already collected. With a
+    `family` (belief_service/family.py), each seed's scenario is drawn from it over
+    `scenario` (the team size too, unless `agents`), and stored with its episode."""
     import time
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
@@ -188,7 +195,8 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
 
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"expert": expert, "scenario": scenario.model_dump(), "seeds": seeds,
-                       "horizon": HORIZON, "step": STEP})
+                       "horizon": HORIZON, "step": STEP,
+                       **({"family": family.name} if family is not None else {})})
     have = done_seeds(out)
     todo = [s for s in seeds if s not in have]
     deadline = time.monotonic() + 60 * max_minutes if max_minutes else None
@@ -197,11 +205,17 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                              initializer=init_worker) as pool:
         sc = scenario.model_dump()
+        if family is not None:
+            from belief_service.family import Member
+
+            member = Member(family.name, family=family)
         for i in range(0, len(todo), shard_size):
             if deadline is not None and time.monotonic() > deadline:
                 break
             chunk = todo[i:i + shard_size]
-            buffer = list(pool.map(_collect_worker, [(sc, s, expert) for s in chunk]))
+            jobs = [(member.scenario(sc, s, agents), s, expert, True) if family is not None
+                    else (sc, s, expert, False) for s in chunk]
+            buffer = list(pool.map(_collect_worker, jobs))
             save_shard(out, buffer)
             written += len(buffer)
             if progress is not None:
