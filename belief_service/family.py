@@ -128,8 +128,15 @@ def family(name: str) -> Family:
 
 
 def suite(name: str) -> list[Member]:
-    """A suite's members, in order; a family's corners are `<family>-corners`."""
+    """A suite's members, in order; a family's corners are `<family>-corners`. `NAME:A,B`
+    keeps members A and B only (a slow planner run on the members that matter)."""
+    name, _, only = name.partition(":")
     if name not in SUITES:
         raise ValueError(f"unknown suite {name!r} (known: {', '.join(SUITES)})")
     members = SUITES[name] or family(name.removesuffix("-corners")).corners()
-    return [Member(k, v() if callable(v) else v) for k, v in members.items()]
+    keep = [m.strip() for m in only.split(",") if m.strip()] or list(members)
+    unknown = [m for m in keep if m not in members]
+    if unknown:
+        raise ValueError(f"suite {name!r} has no member {unknown[0]!r} (its members: "
+                         f"{', '.join(members)})")
+    return [Member(k, v() if callable(v) else v) for k, v in members.items() if k in keep]

@@ -47,7 +47,8 @@ def bench(
     out: Optional[Path] = typer.Option(None, help="write records.jsonl and bench.json here"),
     family: Optional[str] = typer.Option(None, help="draw each seed's scenario from this "
                                          "family (team size too, unless --agents)"),
-    suite: Optional[str] = typer.Option(None, help="a validation suite: its members on "
+    suite: Optional[str] = typer.Option(None, help="a validation suite (NAME, or "
+                                        "NAME:MEMBER,... for some members): its members on "
                                         "every seed, a table row each (docs/FIELDS.md)"),
     resume: bool = typer.Option(False, "--resume", help="keep the episodes already in --out "
                                 "(records.partial.jsonl of a stopped run) and run the rest"),

@@ -73,6 +73,9 @@ def test_shift_suite_members_each_change_one_setting_from_the_default():
     assert "budget=1.5" in corners and "agents=20" in corners and "plume" in corners
     with pytest.raises(ValueError, match="unknown suite"):
         suite("nope")
+    assert [m.name for m in suite("shift:hills,budget=2")] == ["budget=2", "hills"]
+    with pytest.raises(ValueError, match="no member 'budget=9'"):
+        suite("shift:budget=9")
 
 
 def test_bench_suite_groups_by_member_and_records_say_which(tmp_path):
