@@ -22,6 +22,7 @@ from agent_node.planners.base import points_at
 from belief_service.field import Environment, grid_points, new_belief
 from belief_service.gp import GP
 from belief_service.metric import covariance_trace, high_interest
+from belief_service.raster import FieldError
 from belief_service.scenario import Scenario
 from belief_service.sources import describe
 
@@ -214,7 +215,10 @@ def intent_ellipse(ax, mean, cov, color, sigmas=(1, 2)) -> None:
 def draw_episode(fig, record: dict, snap: Snapshot, agent: int = 0) -> list:
     """The six panels of Fig. 1 on `fig`; returns the six axes in reading order."""
     sc = Scenario(**record["scenario"])
-    env = Environment.make(sc, int(record["seed"]))
+    try:
+        env = Environment.make(sc, int(record["seed"]))
+    except FieldError as e:  # a raster moved or changed since the record was made
+        raise PlotError("RECORD", f"cannot rebuild the episode's truth: {e}") from None
     gp = snap.belief
     fine = grid_points(FINE)
     axes = fig.subplots(2, 3).ravel()

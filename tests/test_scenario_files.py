@@ -129,3 +129,15 @@ def test_plot_draws_the_raster_truth_and_names_the_units():
     assert "raster hills.npy" in axes[3].get_title()
     assert "2000 m square" in fig._suptitle.get_text()
     assert "of 1200 m" in fig._suptitle.get_text()  # team distance in metres: 2 x 600 m
+
+
+def test_plot_of_a_record_whose_raster_changed_names_the_problem(tmp_path):
+    np.save(tmp_path / "r.npy", np.random.default_rng(0).normal(size=(16, 16)))
+    path = write(tmp_path, "budget = 0.3\n[field]\nsource = 'raster'\npath = 'r.npy'\n")
+    out = tmp_path / "bench"
+    r = cli("bench", "--scenario", str(path), "--planners", "greedy", "--seeds", "0",
+            "--agents", "1", "--workers", "1", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    np.save(tmp_path / "r.npy", np.zeros((16, 16)) + np.arange(16))  # the data changed
+    r = cli("plot", str(out))
+    assert r.returncode == 2 and "changed since" in r.stderr and "RECORD" in r.stderr, r.stderr
