@@ -1,7 +1,8 @@
 """How a decision's cost grows: `python -m launcher.costbench`.
 
-Runs whole episodes in this process, on one thread, and reports the median seconds a
-decision (and its parts: observation, encoder, denoise, score, tree) against the team size
+Runs whole episodes in this process, on one thread, and reports the median CPU time a
+decision takes (the thread's own, robust on a shared machine), its wall time and the wall
+time of its parts (observation, encoder, denoise, score, tree) against the team size
 (budget fixed) and against the budget (team fixed), per planner and scoring path, with a
 power law t = a x^b fitted to each curve (least squares in log-log). Validation seeds only
 by default: a cost figure selects nothing, but it need not touch the test seeds either.
@@ -16,9 +17,9 @@ figure that counts on a loaded machine).
 
 from __future__ import annotations
 
-from belief_service.supervise import pin_env
+from belief_service.supervise import pin_threads
 
-pin_env()  # one BLAS thread, before numpy loads (docs/DESIGN.md)
+pin_threads()  # one BLAS and torch thread, before numpy loads (docs/DESIGN.md)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -48,8 +49,10 @@ def episode_cost(spec: str, agents: int, budget: float, seed: int, scoring: str)
     try:
         sc = Scenario(agents=agents, budget=budget)
         planners = [make_planner(spec) for _ in range(agents)]
+        cpu: list[float] = []
         for p in planners:
             p.warm_up()
+            p.plan = cpu_timed(p.plan, cpu)
         t0 = time.perf_counter()
         rec = run_episode(sc, seed, planners, planner_name=spec).record
         wall = time.perf_counter() - t0
@@ -67,7 +70,20 @@ def episode_cost(spec: str, agents: int, budget: float, seed: int, scoring: str)
             "seed": seed, "decisions": len(decisions), "final_trace": rec["final_trace"],
             "episode_s": wall,
             "decision_ms": 1e3 * statistics.median(d["seconds"] for d in decisions),
+            "decision_cpu_ms": 1e3 * statistics.median(cpu),
             "parts_ms": {k: 1e3 * statistics.median(v) for k, v in parts.items()}}
+
+
+def cpu_timed(plan, into: list[float]):
+    """plan, recording the CPU seconds of this thread each call takes: on a shared machine
+    the wall clock also counts the time other processes held the core."""
+    def timed(obs):
+        t0 = time.thread_time()
+        out = plan(obs)
+        into.append(time.thread_time() - t0)
+        return out
+
+    return timed
 
 
 def power_fit(xs, ys) -> dict:
@@ -90,11 +106,13 @@ def curves(rows: list[dict], axis: str) -> list[dict]:
         xs = sorted({r[axis] for r in mine})
         at = {x: [r for r in mine if r[axis] == x] for x in xs}
         ms = [statistics.median(r["decision_ms"] for r in at[x]) for x in xs]
+        cpu = [statistics.median(r["decision_cpu_ms"] for r in at[x]) for x in xs]
         names = sorted({k for r in mine for k in r["parts_ms"]})
         parts = {k: [statistics.median(r["parts_ms"].get(k, 0.0) for r in at[x]) for x in xs]
                  for k in names}
         out.append({"planner": spec, "scoring": scoring, "axis": axis, "x": xs,
-                    "decision_ms": ms, "parts_ms": parts, "fit": power_fit(xs, ms)})
+                    "decision_ms": ms, "decision_cpu_ms": cpu, "parts_ms": parts,
+                    "fit": power_fit(xs, cpu), "fit_wall": power_fit(xs, ms)})
     return out
 
 
@@ -121,6 +139,7 @@ def run(specs, agents, budgets, seeds, scorings, fixed_agents=3, fixed_budget=3.
                         on_rows(summary(rows, fixed_agents, fixed_budget))
                     progress(f"{spec:>22s} {scoring:9s} agents {n:3d} budget {budget:4.1f} "
                              f"seed {seed}: {r['decision_ms']:8.2f} ms a decision "
+                             f"({r['decision_cpu_ms']:.2f} CPU) "
                              f"({r['decisions']} decisions, {r['episode_s']:.1f} s)")
     return summary(rows, fixed_agents, fixed_budget)
 
@@ -190,9 +209,9 @@ def main(argv=None) -> None:
     for c in result["curves"]:
         f = c["fit"]
         print(f"{c['planner']:>22s} {c['scoring']:9s} vs {c['axis']:6s}: "
-              + "  ".join(f"{x:g}:{t:.1f}" for x, t in zip(c["x"], c["decision_ms"],
+              + "  ".join(f"{x:g}:{t:.1f}" for x, t in zip(c["x"], c["decision_cpu_ms"],
                                                           strict=True))
-              + f"  ms  ~ x^{f['b']:.2f}")
+              + f"  CPU ms  ~ x^{f['b']:.2f}")
     print(f"wrote {a.out / FILE}")
 
 

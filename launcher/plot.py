@@ -447,12 +447,13 @@ def plot_costbench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
         planners = sorted({c["planner"] for c in curves})  # one colour a planner
         for c in mine:
             label = c["planner"] + ("" if c["scoring"] == "fast" else f" ({c['scoring']})")
-            ax.loglog(c["x"], c["decision_ms"], "o-" if c["scoring"] == "fast" else "o--",
+            ax.loglog(c["x"], c.get("decision_cpu_ms", c["decision_ms"]),
+                      "o-" if c["scoring"] == "fast" else "o--",
                       color=COLORS[planners.index(c["planner"]) % len(COLORS)],
                       label=f"{label}: x^{c['fit']['b']:.2f}")
         ax.set_title(titles[axis], fontsize=10)
         ax.set_xlabel("agents" if axis == "agents" else "budget")
-        ax.set_ylabel("median ms a decision")
+        ax.set_ylabel("median CPU ms a decision")
         ax.grid(True, which="both", alpha=0.3)
         if mine:
             ax.legend(fontsize=7)
