@@ -132,4 +132,7 @@ def test_collect_draws_each_seeds_scenario_from_a_family_and_keeps_it(tmp_path):
         assert sc == Member("bumps", family=family("bumps")).scenario(DEFAULT, seed, None)
     data = ExpertData.load(tmp_path)
     assert set(data.agent.tolist()) <= set(range(max(sc["agents"] for sc in kept)))
+    _, agent = data.frames(np.arange(len(data)), mu_th=0.4)  # each episode's own mu_th
+    want = np.array([kept[e]["mu_th"] for e in data.episode], dtype=np.float32)
+    assert np.array_equal(agent[:, 1, 3], want)
     assert json.loads((tmp_path / "config.json").read_text())["family"] == "bumps"

@@ -129,6 +129,7 @@ class ExpertData:
     actions: np.ndarray  # (S, 8, 2)
     real: np.ndarray
     config: dict
+    episode_mu_th: np.ndarray | None = None  # (E,) a family's per-episode threshold
 
     def __len__(self) -> int:
         return len(self.agent)
@@ -153,20 +154,25 @@ class ExpertData:
         cat = {k: np.concatenate(v) for k, v in parts.items()}
         config = json.loads((path / "config.json").read_text()) if (
             path / "config.json").exists() else {}
+        mu_th = None
+        if "scenario" in cat:  # a family's data: each episode's own interest threshold
+            mu_th = np.array([json.loads(str(s))["mu_th"] for s in cat["scenario"]],
+                             dtype=np.float32)
         return cls(cat["nodes"], cat["neighbors"], cat["pos_enc"], cat["seed"], cat["episode"],
                    cat["agent"], cat["position"], cat["remaining"], cat["belief"], cat["prev"],
-                   cat["actions"], cat["real"], config)
+                   cat["actions"], cat["real"], config, mu_th)
 
     def frames(self, idx: np.ndarray, mu_th: float) -> tuple[np.ndarray, np.ndarray]:
         """Model inputs for samples idx: node feats (B, 2, N, 5), agent feats (B, 2, 4),
-        frames oldest first (t-1, t)."""
+        frames oldest first (t-1, t). A family's data uses each episode's own mu_th."""
         out_nodes, out_agent = [], []
         for j in (self.prev[idx], idx):
             ep = self.episode[j]
             rel = self.nodes[ep] - self.position[j][:, None, :]
             node = np.concatenate([rel, self.belief[j].astype(np.float32)], axis=-1)
-            agent = np.column_stack([self.position[j], self.remaining[j],
-                                     np.full(len(j), mu_th, dtype=np.float32)])
+            mu = (self.episode_mu_th[ep] if self.episode_mu_th is not None
+                  else np.full(len(j), mu_th, dtype=np.float32))
+            agent = np.column_stack([self.position[j], self.remaining[j], mu])
             out_nodes.append(node)
             out_agent.append(agent)
         return (np.stack(out_nodes, axis=1).astype(np.float32),
