@@ -21,6 +21,7 @@ from belief_service.scenario import VALIDATION_SEEDS, Scenario
 FAMILY_STREAM = 4  # default_rng([seed, FAMILY_STREAM]) draws the seed's scenario
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 BUMP_V = (5e-5, 2e-4)  # the paper's range of v (a bump's variance is sqrt(v))
+SOURCE_CHOICES = ("bumps", "terrain", "plume", "scenario")  # scenario: keep the base's field
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,46 @@ class Family:
     agents: tuple[int, int] = (2, 20)
     sources: tuple[str, ...] = ("bumps", "terrain", "plume")
     weights: tuple[float, ...] = (0.5, 0.25, 0.25)
+
+    @classmethod
+    def from_file(cls, path: str | Path, extent: float = 1.0) -> Family:
+        """A family of your own: a TOML file of ranges (the table above's keys, each
+        [low, high]; budget and length_scale in the scenario's units, divided by its
+        extent here), `sources` among bumps, terrain, plume and `scenario` (keep the
+        scenario's own field, e.g. your raster) with their `weights`."""
+        import tomllib
+
+        path = Path(path)
+        try:
+            raw = tomllib.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+            raise ValueError(f"{path}: cannot read it as a family ({e})") from None
+        ranges = ("budget", "length_scale", "peaks", "width", "mu_th", "agents")
+        kw: dict = {"name": str(raw.pop("name", path.stem))}
+        for key, value in raw.items():
+            if key in ranges:
+                if not (isinstance(value, list) and len(value) == 2 and all(
+                        isinstance(v, (int, float)) for v in value) and value[0] <= value[1]):
+                    raise ValueError(f"{path}: {key} must be [low, high], got {value!r}")
+                scale = extent if key in ("budget", "length_scale") else 1.0
+                kw[key] = tuple(v / scale for v in value)
+            elif key in ("sources", "weights"):
+                kw[key] = tuple(value)
+            else:
+                raise ValueError(f"{path}: unknown key {key!r} (known: name, "
+                                 f"{', '.join(ranges)}, sources, weights)")
+        fam = cls(**kw)
+        bad = [x for x in fam.sources if x not in SOURCE_CHOICES]
+        if bad or len(fam.weights) != len(fam.sources) or min(fam.weights) < 0:
+            raise ValueError(f"{path}: sources must be among {', '.join(SOURCE_CHOICES)}, "
+                             "with one weight >= 0 each")
+        total = float(sum(fam.weights))
+        if total <= 0:
+            raise ValueError(f"{path}: the weights sum to 0")
+        for key in ("agents", "peaks"):
+            if getattr(fam, key)[0] < 1:
+                raise ValueError(f"{path}: {key} must be at least 1")
+        return cls(**{**kw, "weights": tuple(w / total for w in fam.weights)})
 
     def draw(self, seed: int) -> dict:
         """The seed's settings (Scenario keyword arguments). Every value is drawn on every
@@ -53,8 +94,9 @@ class Family:
                             "width": [float(f"{v * sd ** 4:.4g}") for v in BUMP_V]},
                   "terrain": {"source": "terrain", "beta": round(float(beta), 2)},
                   "plume": {"source": "plume"}}
-        return {"budget": round(float(budget), 3), "length_scale": round(float(length_scale), 4),
-                "mu_th": round(float(mu_th), 3), "agents": agents, "field": fields[source]}
+        drawn = {"budget": round(float(budget), 3), "length_scale": round(float(length_scale), 4),
+                 "mu_th": round(float(mu_th), 3), "agents": agents}
+        return drawn if source == "scenario" else {**drawn, "field": fields[source]}
 
     def corners(self) -> dict[str, dict]:
         """One member a setting at each end of its range, the rest at the default."""
@@ -121,9 +163,13 @@ SUITES = {"shift": SHIFT, "wide-corners": None, "bumps-corners": None}
 SUITE_SEEDS = VALIDATION_SEEDS
 
 
-def family(name: str) -> Family:
+def family(name: str, extent: float = 1.0) -> Family:
+    """A named family, or one of your own from a .toml file (Family.from_file)."""
+    if name.endswith(".toml"):
+        return Family.from_file(name, extent)
     if name not in FAMILIES:
-        raise ValueError(f"unknown family {name!r} (known: {', '.join(FAMILIES)})")
+        raise ValueError(f"unknown family {name!r} (known: {', '.join(FAMILIES)}, or a "
+                         ".toml file of ranges)")
     return FAMILIES[name]
 
 

@@ -46,7 +46,8 @@ def bench(
     baseline: Optional[str] = typer.Option(None, help="planner for paired differences"),
     out: Optional[Path] = typer.Option(None, help="write records.jsonl and bench.json here"),
     family: Optional[str] = typer.Option(None, help="draw each seed's scenario from this "
-                                         "family (team size too, unless --agents)"),
+                                         "family, a name or a .toml file of ranges (team "
+                                         "size too, unless --agents)"),
     suite: Optional[str] = typer.Option(None, help="a validation suite (NAME, or "
                                         "NAME:MEMBER,... for some members): its members on "
                                         "every seed, a table row each (docs/FIELDS.md)"),
@@ -64,7 +65,7 @@ def bench(
     from launcher.report import print_summary
 
     specs = planner_list(planners)
-    members, default_seeds = members_option(family, suite)
+    members, default_seeds = members_option(family, suite, scenario_overrides)
     sizes = int_list(agents, "--agents") if agents is not None else None
     seed_list = seeds_option(seeds or default_seeds)
     if baseline is not None and baseline not in specs:
@@ -107,7 +108,8 @@ def collect(
     max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
     shard_size: int = typer.Option(50, min=1, help="episodes per shard file"),
     family: Optional[str] = typer.Option(None, help="draw each seed's scenario from this "
-                                         "family (team size too, unless --agents)"),
+                                         "family, a name or a .toml file of ranges (team "
+                                         "size too, unless --agents)"),
     scenario_overrides: dict = None,
 ):
     """Record expert demonstrations for behaviour cloning."""
@@ -118,7 +120,7 @@ def collect(
     planner_list(expert, "--expert")
     seed_list = seeds_option(seeds)
     warn_seed_range(seed_list, range(1000, 5000), "behaviour-cloning")
-    members, _ = members_option(family, None)
+    members, _ = members_option(family, None, scenario_overrides)
     fam = members[0].family if members else None
     sc = make_scenario(scenario_overrides, agents if agents is not None else 3)  # --agents < 1
     with Progress(disable=not sys.stdout.isatty()) as prog:

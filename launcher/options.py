@@ -84,8 +84,9 @@ def scenario_option(path: Path | None, flags: dict) -> tuple[dict, int | None]:
         raise bad(param, str(e)) from None
 
 
-def members_option(family: str | None, suite: str | None):
-    """--family NAME / --suite NAME -> (bench members or None, the default seeds)."""
+def members_option(family: str | None, suite: str | None, scenario: dict | None = None):
+    """--family NAME (or FILE.toml, its lengths in the scenario's units) / --suite NAME ->
+    (bench members or None, the default seeds)."""
     from belief_service import family as families
     from belief_service.scenario_file import ScenarioError
 
@@ -93,7 +94,7 @@ def members_option(family: str | None, suite: str | None):
         raise bad("--suite", "give a suite or a family, not both")
     try:
         if family is not None:
-            fam = families.family(family)
+            fam = families.family(family, (scenario or {}).get("extent", 1.0))
             return [families.Member(fam.name, family=fam)], "0-99"
         if suite is not None:
             s = families.SUITE_SEEDS

@@ -136,3 +136,29 @@ def test_collect_draws_each_seeds_scenario_from_a_family_and_keeps_it(tmp_path):
     want = np.array([kept[e]["mu_th"] for e in data.episode], dtype=np.float32)
     assert np.array_equal(agent[:, 1, 3], want)
     assert json.loads((tmp_path / "config.json").read_text())["family"] == "bumps"
+
+
+def test_a_family_of_your_own_from_a_file(tmp_path):
+    from belief_service.family import Family
+    from belief_service.scenario_file import load
+
+    examples = ROOT / "examples"
+    kw, _ = load(examples / "hills.toml")
+    fam = family(str(examples / "hills-family.toml"), kw["extent"])
+    assert fam.name == "hills" and fam.budget == (1.5, 4.5)  # metres / 2000 m
+    sc = Member("hills", family=fam).scenario({**kw, "agents": 3}, 100, None)
+    assert sc["field"] == kw["field"]  # the scenario's raster is kept
+    assert 1.5 <= sc["budget"] <= 4.5 and 2 <= sc["agents"] <= 8
+    bad = tmp_path / "f.toml"
+    bad.write_text("budget = [1.0, 2.0]\nbudgte = 3\n")
+    with pytest.raises(ValueError, match=f"{bad}: unknown key 'budgte'"):
+        Family.from_file(bad)
+    bad.write_text("budget = [3.0, 2.0]\n")
+    with pytest.raises(ValueError, match="budget must be"):
+        Family.from_file(bad)
+    r = cli("bench", "--scenario", str(examples / "hills.toml"), "--family",
+            str(examples / "hills-family.toml"), "--planners", "greedy", "--seeds", "100",
+            "--agents", "2", "--workers", "1", "--out", str(tmp_path / "b"))
+    assert r.returncode == 0, r.stderr
+    rec = json.loads((tmp_path / "b" / "records.jsonl").read_text().splitlines()[0])
+    assert rec["family"] == "hills" and rec["scenario"]["field"]["source"] == "raster"
