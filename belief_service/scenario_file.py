@@ -106,7 +106,7 @@ def resolve(raw: dict, origin: str, base: Path) -> tuple[dict, int | None]:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             kw[key] = value / extent
     if "field" in kw and kw["field"] is not None:
-        kw["field"] = resolve_field(dict(kw["field"]), origin, base, extent)
+        kw["field"] = resolve_field(dict(kw["field"]), origin, base, extent, units)
     try:
         scenario = Scenario(agents=agents if agents is not None else 3, **kw)
     except ValidationError as e:
@@ -125,7 +125,7 @@ def resolve(raw: dict, origin: str, base: Path) -> tuple[dict, int | None]:
     return out, agents
 
 
-def resolve_field(spec: dict, origin: str, base: Path, extent: float) -> dict:
+def resolve_field(spec: dict, origin: str, base: Path, extent: float, units: str = "") -> dict:
     """A [field] table checked key by key; a raster's file read, hashed and its window
     fitted (a window of extent / cell_size cells when the cell size is given)."""
     source = spec.get("source")
@@ -153,9 +153,13 @@ def resolve_field(spec: dict, origin: str, base: Path, extent: float) -> dict:
         raise ScenarioError(f"{_where(origin, 'field.sha256')}: {path} has sha256 {sha[:12]}..., "
                             f"not {spec['sha256'][:12]}... (the data changed)", "field")
     cell = spec.get("cell_size")
-    if cell is None and spec.get("window") is None and extent != 1.0:
+    if cell is None and spec.get("window") is None and units:
         cell = geotiff_cell_size(path)  # a projected GeoTIFF knows its cell size
         spec = {**spec, "cell_size": cell} if cell else spec
+    if cell is not None and not units:
+        raise ScenarioError(f"{_where(origin, 'field.cell_size')} needs the scenario's extent "
+                            "and units (extent = 2000.0, units = \"m\"), or give window "
+                            "(cells)", "field")
     if cell is not None and spec.get("window") is not None:
         raise ScenarioError(f"{_where(origin, 'field')}: give window (cells) or cell_size "
                             "(with the extent), not both", "field")

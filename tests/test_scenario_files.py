@@ -65,6 +65,7 @@ def test_a_scenario_written_back_reads_the_same(tmp_path):
     ("extent = 4000.0\nunits = 'm'\nbudget = 9000.0\nspacing = 300.0\n[field]\n"
      "source = 'raster'\npath = 'HILLS'\ncell_size = 50.0\n", "does not fit"),
     ("[field]\nsource = 'raster'\npath = 'nowhere.npy'\n", "nowhere.npy: no such file"),
+    ("[field]\nsource = 'raster'\npath = 'HILLS'\ncell_size = 50.0\n", "needs the scenario's"),
 ])
 def test_bad_scenario_files_name_the_file_and_the_problem(tmp_path, text, problem):
     path = write(tmp_path, text.replace("HILLS", str(HILLS)))
