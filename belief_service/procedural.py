@@ -37,7 +37,7 @@ class PlumeField:
     wind: np.ndarray  # (2,) unit vector
     a: float
     scale: float = 1.0
-    r0: float = 0.01
+    r0: float = 0.04  # the source's radius: its plume, not its centre, is what is mapped
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         p = np.atleast_2d(np.asarray(points, dtype=float))
