@@ -48,6 +48,9 @@ class PeerRows:
     EVICT_CALLS = 4
 
     def __init__(self, grid_size: int):
+        self._clear(grid_size)
+
+    def _clear(self, grid_size: int) -> None:
         self.n, self.calls = 0, 0
         self.index: dict[bytes, int] = {}
         self.points = np.zeros((0, 2))
@@ -60,7 +63,7 @@ class PeerRows:
         """(L^-1 K(X, P), K(P, grid) - that^T L^-1 K(X, grid)) for the belief as it is."""
         self.calls += 1
         if gp.n < self.n or (self.n and not np.array_equal(gp.X[self.n - 1], self.last)):
-            self.__init__(len(gp.grid))  # not the belief these rows were made for
+            self._clear(len(gp.grid))  # not the belief these rows were made for
         self._evict()
         if gp.n > self.n:
             self._extend(gp)
