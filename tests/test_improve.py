@@ -45,6 +45,7 @@ def test_a_round_lowers_the_imitation_loss_on_the_searchs_choices(tmp_path):
     assert row["expert"] == "shoot@candidates=16" and row["samples"] > 0
     assert set(row["validation"]) >= {"trace_mean", "traces"}
     assert done_rounds(tmp_path / "run") == result["rounds"]
+    assert json.loads((tmp_path / "run" / "baseline.json").read_text()) == result["baseline"]
     # Asked again, nothing runs: the round is kept, and another expert is refused.
     again = improve(init, tmp_path / "run", SC, cfg, log=lambda m: None)
     assert again["rounds"] == result["rounds"]

@@ -27,6 +27,7 @@ from belief_service import atomic
 from belief_service.scenario import DPPO_SEEDS, Scenario
 
 ROUNDS_FILE = "rounds.jsonl"
+BASELINE_FILE = "baseline.json"
 
 
 @dataclass
@@ -104,9 +105,12 @@ def improve(init: Path, out: Path, scenario: Scenario, cfg: ImproveConfig,
     if rows:  # resume: continue from the best round so far
         best = min(rows, key=lambda r: r["validation"]["trace_mean"])
         policy = Path(best["checkpoint"]) if best["accepted"] else init
-    baseline = rows[0]["baseline"] if rows else None
-    if baseline is None:
+    baseline_file = out / BASELINE_FILE  # the initial policy's score, kept across resumes
+    if baseline_file.exists():
+        baseline = json.loads(baseline_file.read_text())
+    else:
         baseline = validate(init, planning, scenario, cfg.validation_seeds)
+        atomic.write_text(baseline_file, json.dumps(baseline))
         log(f"improve: the initial policy scores {baseline['trace_mean']:.2f} on validation")
     for r in range(len(rows) + 1, cfg.rounds + 1):
         if rows and not rows[-1]["accepted"]:
