@@ -74,6 +74,7 @@ class AgentNode:
         self.odom_state = None  # (position, distance, remaining, done), swapped whole
         self.heartbeats = 0
         self.signature = b""  # the world's signature of the latest measurements
+        self.sent: dict[tuple[str, int], bytes] = {}  # (kind, seq) -> payload, asked again
         self.track: dict = {}
         # Built before the token is declared, so a slow load (torch, a checkpoint) is paid
         # before the episode starts; a control message naming another spec rebuilds it.
@@ -95,6 +96,7 @@ class AgentNode:
             session.declare_subscriber(ip.keys.agent_wildcard(team, "intent"), self._on_sample),
             session.declare_queryable(ip.keys.stats(team, agent_id), self._on_stats),
             session.declare_queryable(ip.keys.swap(team, agent_id), self._on_swap),
+            session.declare_queryable(ip.keys.history(team, agent_id), self._on_history),
         ]
         # Peers' odometry matters only to the async order (and the hang test there): every
         # agent decoding every peer's heartbeat costs O(N^2), which starved 50 agents on
@@ -158,6 +160,16 @@ class AgentNode:
         log.info("swap to %s: %s", req.checkpoint if req else "?", reply.reason or reply.version)
         query.reply(ip.keys.swap(self.team, self.id), ip.encode(reply))
 
+    def _on_history(self, query: zenoh.Query) -> None:
+        """A peer missed one of our batches or intents: the same payload again."""
+        want = bus.parse_history_request(bus.payload_bytes(query))
+        data = self.sent.get(want) if want is not None else None
+        if data is None:
+            query.reply_err(b"not sent")
+            return
+        self.counters.count(f"resent.{want[0]}")
+        query.reply(query.key_expr, data)  # the asker knows which kind it asked for
+
     def version(self) -> str:
         return self.planner.version
 
@@ -199,6 +211,12 @@ class AgentNode:
 
     def _put(self, kind: str, msg) -> None:
         data = ip.encode(msg)
+        if kind != "odom":
+            self.sent[(kind, msg.seq)] = data
+        if len(data) > bus.AGENT_WIRE_CAP:  # routers drop it; a peer may ask for it again
+            self.counters.count(f"sent_over_cap.{kind}")
+            log.warning("%s %d is %d bytes, over the bus's %d for agent messages", kind,
+                        getattr(msg, "seq", -1), len(data), bus.AGENT_WIRE_CAP)
         self.pub[kind].put(data)
         self.counters.count(f"sent.{kind}")
         self.counters.count(f"sent_bytes.{kind}", len(data))
@@ -251,10 +269,16 @@ class AgentNode:
         sequential = not ctl.lockstep and ctl.order == "sequential"
         missed: list[int] = []
         head, head_since = None, t0
+        asked = t0
         while not self.stop.is_set():
             blocking = [j for j in self._blocking(distance) if j not in missed]
             if not blocking:
                 break
+            now = time.monotonic()
+            progress = max([self.peers[j].last_progress for j in blocking] + [asked])
+            if now - progress >= bus.ASK_AGAIN_S:  # stalled: a message may have been lost
+                asked = now
+                bus.ask_again(self.session, self.team, self.stream, self.counters)
             if sequential:
                 first = min(blocking, key=lambda j: (self.peers[j].distance, j))
                 if first != head:  # a peer waiting behind others was not stalled

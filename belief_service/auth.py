@@ -141,8 +141,11 @@ def team_policy(p: _Policy, team: str, agents: int) -> None:
         p.allow([a], f"{a}.say", ["put"], ["ingress"],
                 [f"{base}/odom", f"{base}/measurements", f"{base}/intent"])
         p.allow([a], f"{a}.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/agent/{i}"])
-        _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap"],
-               [f"{t}/agent/*/stats", f"{t}/agent/*/swap"])
+        _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap", f"{base}/history"],
+               [f"{t}/agent/*/stats", f"{t}/agent/*/swap", f"{t}/agent/*/history"])
+    # A peer or the monitor asks an agent again for a batch or intent it missed.
+    _ask(p, [agent_user(i) for i in range(agents)] + ["monitor"], "history",
+         [f"{t}/agent/*/history"])
     for i in range(agents):  # each agent asks on its own key: the world knows who asks
         _ask(p, [agent_user(i)], f"measure.{i}", [f"{t}/world/measure/{i}"])
     _serve(p, ["world"], "world.serve", [f"{t}/world/measure/*"])

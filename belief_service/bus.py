@@ -35,10 +35,38 @@ ROUTER_LINK_LEASE_MS = 10_000
 # zenoh's own cap on a message it takes in (transport/link/rx/max_message_size), so that an
 # oversize payload is dropped on arrival instead of being reassembled and delivered to every
 # subscriber (a 50 MB one once reached them all before the codec refused it). Measured on
-# 1.10: a router with the cap delivers nothing over it. The team's messages are capped at
-# 64 KiB by the codec; training carries rollouts and weights of up to 64 MiB.
-TEAM_MAX_MESSAGE = 1 << 20
+# 1.10: a router with the cap delivers nothing over it. Training carries rollouts and
+# weights of up to 64 MiB.
+# Team messages: the codec's 64 KiB cap plus room for zenoh's own headers, so that a
+# larger payload (an insider's 100 KB envelopes) is dropped on arrival at the router and
+# costs no receiver its copy.
+TEAM_MAX_MESSAGE = 80 << 10
 TRAIN_MAX_MESSAGE = (64 << 20) + (1 << 20)
+# An agent's own messages (odometry, batches, intents) are a few KB; past AGENT_WIRE_CAP
+# every router drops one on arrival (zenoh's low-pass filter): a receiver's zenoh session
+# grew ~40 MB, whatever its callback did, while taking an insider's ~60 KB envelopes.
+AGENT_WIRE_CAP = 32 << 10
+AGENT_PUT_KINDS = ("odom", "measurements", "intent")
+# Every router limits what each client link may put on one agent's key of a kind (zenoh's
+# ingress downsampling, per link and rule): a flood from one session, even with an agent's
+# real credential, reaches no one past one message a millisecond there, while an honest
+# agent puts one batch, one intent and one odometry message a decision (a world query
+# apart) and 4 heartbeats a second. A rule an agent id (the first LIMITED_AGENTS), so that
+# a link carrying many agents (aid replay) is limited per agent. Queries (measurements, a
+# message asked for again) are not limited. Only tcp/ links: another machine's router (tls/)
+# carries many agents' traffic and enforces this on its own clients.
+AGENT_HZ = 1000.0
+CONTROL_HZ = 50.0
+LIMITED_AGENTS = 128
+
+
+def _ingress_rules() -> list[dict]:
+    rules = [{"key_expr": f"{keys.ROOT}/*/control", "freq": CONTROL_HZ}]
+    rules += [{"key_expr": f"{keys.ROOT}/*/agent/{i}/{kind}", "freq": AGENT_HZ}
+              for i in range(LIMITED_AGENTS) for kind in AGENT_PUT_KINDS]
+    return rules
+
+
 # Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
 # load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
 HEARTBEAT_S = 0.25
@@ -73,6 +101,15 @@ def config(mode: str, listen: list[str] | None = None, connect: list[str] | None
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("transport/link/tx/lease", str(lease))
     c.insert_json5("transport/link/rx/max_message_size", str(max_message))
+    if mode == "router":
+        c.insert_json5("low_pass_filter", json.dumps([{
+            "id": "agent-size", "flows": ["ingress"], "messages": ["put"],
+            "key_exprs": [f"{keys.ROOT}/*/agent/*/{k}" for k in AGENT_PUT_KINDS],
+            "size_limit": AGENT_WIRE_CAP}]))
+        c.insert_json5("downsampling", json.dumps([{
+            "id": "team-ingress", "flows": ["ingress"], "messages": ["put"],
+            "link_protocols": ["tcp"],
+            "rules": _ingress_rules()}]))
     return c
 
 
@@ -139,6 +176,33 @@ def first_line(error: Exception) -> str:
 def publisher(session: zenoh.Session, key: str, kind: str) -> zenoh.Publisher:
     """A publisher with the congestion control of its key kind."""
     return session.declare_publisher(key, congestion_control=CONGESTION[kind])
+
+
+# A wait that saw no progress for this long asks the senders again for what it misses
+# (TeamStream.missing): a message lost to a flood costs a round trip, not the episode.
+ASK_AGAIN_S = 1.0
+
+
+def ask_again(session: zenoh.Session, team: str, stream, counters) -> None:
+    """Ask each peer's history queryable for what `stream` still misses from it; the
+    answers (the payloads as first sent) go through the stream's door like any message."""
+    for agent, kind, seq in stream.missing():
+        counters.count(f"asked.{kind}")
+
+        def answer(reply, kind=kind, agent=agent) -> None:
+            if reply.ok is not None:
+                stream.offer(keys.agent_key(team, agent, kind), reply.ok.payload, asked=True)
+
+        session.get(keys.history(team, agent), answer, payload=f"{kind}:{seq}".encode(),
+                    timeout=2.0)
+
+
+def parse_history_request(payload: bytes) -> tuple[str, int] | None:
+    """`kind:seq` of a history query (None: not one)."""
+    kind, _, seq = payload.decode("ascii", "replace").partition(":")
+    if kind not in ("measurements", "intent") or not seq.isdecimal() or len(seq) > 19:
+        return None
+    return kind, int(seq)
 
 
 def payload_bytes(sample) -> bytes:

@@ -11,6 +11,7 @@ so a flood on one key delays the others by its share of the worker and never sta
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from typing import Any
 
@@ -103,3 +104,26 @@ class Inbox:
     def waiting(self) -> int:
         with self._cond:
             return self._waiting
+
+
+class RateLimit:
+    """A token bucket per queue (sender and kind): `rate` a second, a second's worth at
+    once; at most `most` buckets (more senders than that are refused)."""
+
+    def __init__(self, rate: float, most: int):
+        self.rate, self.most = rate, most
+        self._buckets: dict[tuple[str, int], list[float]] = {}  # queue -> [tokens, when]
+
+    def allow(self, queue: tuple[str, int], now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        bucket = self._buckets.get(queue)
+        if bucket is None:
+            if len(self._buckets) >= self.most:
+                return False
+            bucket = self._buckets[queue] = [self.rate, now]
+        bucket[0] = min(self.rate, bucket[0] + (now - bucket[1]) * self.rate)
+        bucket[1] = now
+        if bucket[0] < 1.0:
+            return False
+        bucket[0] -= 1.0
+        return True

@@ -55,8 +55,12 @@ class AgentView(Peer):
 
 
 class Monitor:
-    def __init__(self, session, team: str, out: Path | None, episode: str | None = None):
+    def __init__(self, session, team: str, out: Path | None, episode: str | None = None,
+                 secured: bool = False):
         self.session, self.team, self.out = session, team, out
+        # Who may have sent a stop: on a secured bus the policy lets only the launcher put
+        # control; on an open one anyone may, and the bus does not say who did.
+        self.secured = secured
         self.counters = ip.RejectCounter()
         self.cv = threading.Condition()
         self.control: ip.Control | None = None
@@ -68,6 +72,7 @@ class Monitor:
         self.measurements: list = []
         self.trace_curve: list = []
         self.stuck: list[int] = []
+        self._asked = time.monotonic()  # when we last asked the agents again
         self.score_pub = bus.publisher(session, ip.keys.score(team), "score")
         # Every agent's stream, decoded on its own worker, never on zenoh's threads.
         self.stream = TeamStream(self.counters, self.cv, me=None, episode=episode,
@@ -232,6 +237,8 @@ class Monitor:
                 self.cv.wait(0.05)
                 if self.control is not None and self._advance():
                     break
+                if self.control is not None:
+                    self._ask_if_stalled()
             if self.control is None:
                 return None
             # The last intents and odometry are sent just after the last batches.
@@ -239,7 +246,7 @@ class Monitor:
             while not (stop.is_set() or self.stopped or self._have_finals()) \
                     and time.monotonic() < deadline:
                 self.cv.wait(0.02)
-            why = self.outcome("stopped by the launcher before the end" if self.stopped else
+            why = self.outcome(self._stopped_by() if self.stopped else
                                "stopped (a signal, or the launcher went away)" if stop.is_set()
                                else None)
             record = self._record(complete=not why)
@@ -248,6 +255,22 @@ class Monitor:
         log.info("episode %s: final trace %.6f, %s", record["episode"], record["final_trace"],
                  "complete" if not why else "incomplete: " + "; ".join(why))
         return record
+
+    def _ask_if_stalled(self) -> None:
+        """No batch or intent for ASK_AGAIN_S: ask the agents again for what we miss."""
+        now = time.monotonic()
+        last = max([v.last_progress for v in self.agents.values()] + [self._asked])
+        if now - last >= bus.ASK_AGAIN_S:
+            self._asked = now
+            bus.ask_again(self.session, self.team, self.stream, self.counters)
+
+    def _stopped_by(self) -> str:
+        key = ip.keys.control(self.team)
+        if self.secured:
+            return (f"stopped by the launcher before the end (a stop on {key}, which only "
+                    "the launcher may put)")
+        return (f"stopped before the end by a stop message on {key}, sender unknown (an "
+                "open bus: any client may send one)")
 
     def outcome(self, stopped: str | None) -> list[str]:
         """Why the episode is not complete (empty: every agent spent its budget, or stopped
@@ -297,7 +320,8 @@ def main(argv=None) -> int:
     stop, session = supervise.start_bus_process(args, "monitor", log)
     if session is None:
         return 1
-    monitor = Monitor(session, args.team, args.out, args.episode)
+    monitor = Monitor(session, args.team, args.out, args.episode,
+                      secured=args.credentials is not None)
     try:
         record = monitor.run(stop)
     finally:

@@ -7,11 +7,13 @@ Why an inbox: see belief_service/inbox.py.
 
 What a stream checks, cheapest first, so that junk is refused before it costs validation:
 the key (`bad_key`), the size (`oversize`), the sender (`unknown_agent` once the team is
-known), the envelope (the codec's reasons), the sender field (`wrong_agent`), the episode
+known), the envelope (the codec's reasons; a map or list of more than PEEK_ITEMS entries
+is refused at its header), the sender field (`wrong_agent`), the episode
 (`ignored.other_episode`), the sequence number (`seq_ahead`: more than SEQ_AHEAD past the
-sender's next), then the whole message (a queue under a flood runs the envelope checks
-already at the door, so that junk cannot push real messages out); after that the stream's
-own rules: a repeat is a
+sender's next). An agent's message passes these at the door, on zenoh's thread, before it
+is queued, so that junk never takes a real message's place; then a per-sender rate limit
+(RATE_PER_S, counted as `limited.<kind>`; a message asked for again is exempt); then on the
+worker the whole message; after that the stream's own rules: a repeat is a
 `duplicates`, a skipped seq a `gaps` (the stream goes on from the newest), a batch past the
 budget or behind the sender's distance, or after its last one, is refused
 (`beyond_budget`, `distance_backwards`, `after_done`), and so is one whose values lack the
@@ -32,7 +34,14 @@ from typing import Any
 
 import intent_proto as ip
 from belief_service.control import ControlGate
-from belief_service.inbox import CONTROL, MAX_QUEUES, QUEUE_LIMIT, Inbox, payload_size
+from belief_service.inbox import (
+    CONTROL,
+    MAX_QUEUES,
+    QUEUE_LIMIT,
+    Inbox,
+    RateLimit,
+    payload_size,
+)
 from belief_service.scenario import EPS, Scenario, is_done
 from belief_service.signing import Verifier
 
@@ -50,6 +59,10 @@ PRESSURE = 4
 # This many refusals within a second is a flood (a healthy team causes none): while one
 # lasts and for HANG_S after, a peer's silence is no evidence that it hung (see gone).
 FLOOD_REFUSALS = 100
+PEEK_ITEMS = 64  # entries of one map or list in an agent message's envelope (a few)
+# An agent's messages a second per kind, past the door's checks: an honest one sends a few
+# (one batch and one intent a decision, 4 odometry), so only an insider's flood hits it.
+RATE_PER_S = 400.0
 
 KINDS = ("measurements", "intent", "odom")
 TYPES: dict[str, type[ip.Message]] = {"control": ip.Control, "measurements": ip.MeasurementBatch,
@@ -128,11 +141,14 @@ class TeamStream:
         # partition between machines); receiver time, so no clock is assumed shared.
         self.silences: list[list] = []
         self._window, self._in_window = -math.inf, 0
+        self._limit = RateLimit(RATE_PER_S, MAX_QUEUES)
 
     # --- zenoh's threads: queue only ---------------------------------------------------------
 
-    def offer(self, key: Any, payload: Any, arrived: float | None = None) -> None:
-        """A payload heard on `aid/<team>/agent/<id>/<kind>`."""
+    def offer(self, key: Any, payload: Any, arrived: float | None = None,
+              asked: bool = False) -> None:
+        """A payload heard on `aid/<team>/agent/<id>/<kind>` (`asked`: the answer of the
+        sender asked again, which the rate limit lets through)."""
         key = str(key)
         parsed = self._keys.get(key)
         if parsed is None:
@@ -154,30 +170,37 @@ class TeamStream:
         if control is not None and sender >= control.agents:
             self._refused("unknown_agent")
             return
-        self._queue((kind, sender), payload, arrived)
+        self._queue((kind, sender), payload, arrived, asked)
 
     def offer_control(self, payload: Any, arrived: float | None = None) -> None:
         """A payload heard on `aid/<team>/control`."""
         self._queue(CONTROL, payload, arrived)
 
-    def _queue(self, queue, payload, arrived) -> None:
+    def _queue(self, queue, payload, arrived, asked: bool = False) -> None:
         size = payload_size(payload)
         if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
             self._refused("oversize")
             return
         kind, sender = queue
-        if self.inbox.length(queue) >= QUEUE_LIMIT[kind] // PRESSURE:
+        pressed = self.inbox.length(queue) >= QUEUE_LIMIT[kind] // PRESSURE
+        if pressed:
+            self.flooded = time.monotonic()
+        if kind != "control" or pressed:  # control comes from the launcher alone
             reason = self._refusal(kind, sender, payload)
             if reason is not None:
                 self._refused(reason)
+                return
+            if not asked and kind != "control" and not self._limit.allow(queue):
+                self.counters.count(f"limited.{kind}")
+                self.flooded = time.monotonic()
                 return
         self.inbox.put(queue, payload, size, time.monotonic() if arrived is None else arrived)
 
     def _refusal(self, kind: str, sender: int, payload: Any) -> str | None:
         """Why the envelope alone refuses `payload` (None: it may be real; validate it)."""
-        self.flooded = time.monotonic()
         try:
-            _, body = ip.codec.peek(payload, TYPES[kind])
+            _, body = ip.codec.peek(payload, TYPES[kind],
+                                    max_items=None if kind == "control" else PEEK_ITEMS)
         except ip.DecodeError as error:
             return error.reason
         except Exception:
@@ -380,6 +403,20 @@ class TeamStream:
         peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
         peer.intent_arrived = time.monotonic() if arrived is None else arrived
         self._hooks[3](sender, peer, msg)
+
+    def missing(self) -> list[tuple[int, str, int]]:
+        """(agent, kind, seq) of what this process waits for from each unfinished peer: its
+        intent of the latest batch, or else its next batch. Asked again when a wait stalls,
+        so a message lost to a flood costs a round trip, not the run."""
+        out = []
+        for j, p in self.peers.items():
+            if p.dead:
+                continue
+            if p.intent_seq < p.batches - 1:
+                out.append((j, "intent", p.batches - 1))
+            elif not p.done:
+                out.append((j, "measurements", p.batches))
+        return out
 
     # --- liveness ----------------------------------------------------------------------------
 

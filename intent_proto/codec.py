@@ -129,7 +129,7 @@ def _as_bytes(payload: Any) -> bytes:
     raise DecodeError("not_msgpack", f"payload is a {type(payload).__name__}, not bytes")
 
 
-def _unpack(data: bytes, cap: int) -> Any:
+def _unpack(data: bytes, cap: int, items: int | None = None) -> Any:
     try:
         return msgpack.unpackb(
             data,
@@ -137,8 +137,8 @@ def _unpack(data: bytes, cap: int) -> Any:
             strict_map_key=False,  # Control.planners has int keys; the models check keys
             max_str_len=cap,
             max_bin_len=cap,
-            max_array_len=cap,
-            max_map_len=cap,
+            max_array_len=items or cap,
+            max_map_len=items or cap,
             max_ext_len=0,  # no extension types (timestamps included)
         )
     except Exception as error:  # ExtraData, FormatError, StackError, bad utf-8, ...
@@ -197,17 +197,20 @@ def _arrays(value: Any, depth: int = 0) -> Any:
 
 
 def peek(
-    payload: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None
+    payload: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None,
+    max_items: int | None = None,
 ) -> tuple[type[Message], dict]:
     """The message class and the raw unpacked body, arrays still as maps: the cheapest look
-    at a payload's fields (a receiver under a flood refuses on the episode, the sender or
-    the sequence number from this). DecodeError as decode."""
+    at a payload's fields (a receiver refuses on the episode, the sender or the sequence
+    number from this). ``max_items``: the most entries a map or list may hold (a payload
+    of agent messages has a few: their arrays are binary), so that a crafted payload of
+    thousands of tiny objects fails at its first header. DecodeError as decode."""
     allowed = _expected(expect)
     data = _as_bytes(payload)
     cap = max(t.max_bytes for t in allowed)
     if len(data) > cap:
         raise DecodeError("oversize", f"{len(data)} bytes, over the cap {cap}")
-    envelope = _unpack(data, cap)
+    envelope = _unpack(data, cap, max_items)
     cls = _check_envelope(envelope)
     if not issubclass(cls, allowed):
         names = ", ".join(t.__name__ for t in allowed)

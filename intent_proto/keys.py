@@ -16,7 +16,7 @@ import re
 
 ROOT = "aid"
 TRAIN = "train"  # aid/train/... holds the training keys, so no team may be called that
-AGENT_KINDS = ("odom", "measurements", "intent", "stats", "swap")
+AGENT_KINDS = ("odom", "measurements", "intent", "stats", "swap", "history")
 
 _NAME = re.compile(r"[A-Za-z0-9_-]+")
 
@@ -84,6 +84,15 @@ def stats(team: str, agent_id: int) -> str:
 
 def swap(team: str, agent_id: int) -> str:
     return agent_key(team, agent_id, "swap")
+
+
+def history(team: str, agent_id: int) -> str:
+    """The queryable an agent answers with a batch or intent it sent (asked again)."""
+    return agent_key(team, agent_id, "history")
+
+
+def history_wildcard(team: str) -> str:
+    return agent_wildcard(team, "history")
 
 
 def world_measure(team: str, agent_id: int | None = None) -> str:

@@ -43,8 +43,10 @@ def serve_recorder(connect, team, out, live_port, hz, duration, until_stop=False
     import json as json_mod
     import threading
 
+    from launcher.latest_run import credential
     from launcher.recorder import StartError, serve
 
+    credentials = credential(connect, team, "spy", credentials)
     stop = threading.Event()
     if duration is not None and duration <= 0:
         raise bad("--duration", f"{duration} is not a positive number of seconds")

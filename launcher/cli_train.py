@@ -251,6 +251,10 @@ def train_dppo_cmd(
     resume: bool = typer.Option(False, help="continue the run in OUT after a stop or crash"),
     connect: Optional[str] = typer.Option(None, help="join this router (tcp/HOST:PORT) "
                                           "instead of starting one"),
+    credentials: Optional[Path] = typer.Option(None, help="with --connect: the trainer's "
+                                               "login there (DIR/trainer.json of its security "
+                                               "directory; the workers use DIR's worker-<slot>"
+                                               ".json)"),
     port: str = typer.Option("7447", help="router port on 127.0.0.1; 0 or auto: a free one"),
     run_name: Optional[str] = typer.Option(None, "--run", help="run name in the keys "
                                            "aid/train/<run>/ [default: OUT's name]"),
@@ -316,6 +320,10 @@ def train_dppo_cmd(
                           max_minutes=max_minutes, resume=resume, threads=threads)
     except TrainError as e:
         raise bad(e.param, str(e)) from None
+    if credentials is not None:
+        if connect is None:
+            raise bad("--credentials", "a login is for another's router: give --connect")
+        cfg.credentials = credentials
     run_trainer("dppo", lambda: train_dppo(cfg, typer.echo), out, connect)
 
 from launcher.train_ppo import train_ppo_cmd  # noqa: E402  (IntentMAIPP's PPO)

@@ -42,8 +42,15 @@ COUNTER = {"episode_intent": "ignored.other_episode", "episode_batch": "ignored.
            "stray_stop": "rejected.stray_stop", "garbage_control": "rejected.not_msgpack",
            "huge": "rejected.oversize"}
 CONTROL_ATTACKS = frozenset({"second_start", "stray_stop", "garbage_control"})
+# What one insider can send with agent 0's own credential (the policy lets it put only on
+# agent 0's keys): another episode's intents, intents with seq ahead, ~60 KB and ~100 KB
+# envelopes, bytes that are not msgpack, a raw seq of 2^64-1.
+INSIDER = ("episode_intent", "seq_intent", "envelope_60k", "envelope_100k", "oversize",
+           "random", "seq_raw")
+OVER_THE_BUS_CAP = frozenset({"huge", "envelope_100k"})  # the router drops them on arrival
+COUNTER.update({"envelope_60k": "ignored.other_episode", "random": "rejected.not_msgpack"})
 FORGED = (10**9, 2**63 - 1, 500)
-OVERSIZE = 100_000  # over the 64 KiB cap of agent messages
+OVERSIZE = 70_000  # over the codec's 64 KiB cap of agent messages, under the router's
 
 
 def _payloads(team: str, episode: str, agent: int) -> dict[str, tuple[str, bytes]]:
@@ -83,6 +90,12 @@ def _payloads(team: str, episode: str, agent: int) -> dict[str, tuple[str, bytes
         "second_start": (ip.keys.control(team), control("start", episode, 1)),
         "stray_stop": (ip.keys.control(team), control("stop", other, 0)),
         "garbage_control": (ip.keys.control(team), b"\xc1 not msgpack"),
+        "envelope_60k": (k["intent"], ip.encode(ip.Intent(
+            agent=agent, episode=other, mean=(0.5, 0.5), cov=cov, stamp=time.time(),
+            waypoints=np.full((3700, 2), 0.5), distance=0.2, seq=1))),
+        "envelope_100k": (k["intent"], b"\x00" * 100_000),
+        "random": (k["intent"], b"\xc1" + bytes(np.random.default_rng(agent).integers(
+            0, 256, 200, dtype=np.uint8))),
     }
 
 
@@ -90,8 +103,10 @@ class Attacker:
     """A client of the team's router that sends the hostile mix; `sent` counts
     (attack, target agent) pairs."""
 
-    def __init__(self, endpoint: str, team: str, episode: str, agents: int = 3):
-        self.session = bus.open_client(endpoint)
+    def __init__(self, endpoint: str, team: str, episode: str, agents: int = 3,
+                 credentials=None, targets=None):
+        self.session = bus.open_client(endpoint, credentials)
+        self.targets = list(range(agents)) if targets is None else list(targets)
         self.team, self.agents = team, agents
         self.table = [_payloads(team, episode, j) for j in range(agents)]
         self.pubs = {}
@@ -112,12 +127,17 @@ class Attacker:
                                                             congestion_control=bus.BLOCK)
         return self.pubs[key]
 
-    def flood(self, messages: int, rate: float = 0.0, attacks=ATTACKS) -> None:
-        """Send `messages` in turn over attacks x agents, at `rate` per second (0: flat out)."""
+    def flood(self, messages: int, rate: float = 0.0, attacks=ATTACKS,
+              seconds: float | None = None) -> None:
+        """Send `messages` (or, with `seconds`, as many as fit in that time) in turn over
+        attacks x target agents, at `rate` per second (0: flat out)."""
         self.t_first = time.monotonic()
-        for i in range(messages):
+        end = None if seconds is None else self.t_first + seconds
+        for i in range(messages if end is None else 2**62):
+            if end is not None and time.monotonic() > end:
+                break
             attack = attacks[i % len(attacks)]
-            agent = (i // len(attacks)) % self.agents
+            agent = self.targets[(i // len(attacks)) % len(self.targets)]
             if attack == "huge":  # made when sent: 50 MB
                 key, payload = ip.keys.intent(self.team, agent), bytes(50 << 20)
             else:
@@ -139,7 +159,7 @@ class Attacker:
         for (attack, agent), n in self.sent.items():
             if attack == "episode_odom" and not odom:
                 continue
-            if attack == "huge":  # over zenoh's max message size: the router drops it
+            if attack in OVER_THE_BUS_CAP:  # over zenoh's max message size: never delivered
                 continue
             if attack in CONTROL_ATTACKS or agent != hearer:
                 want[COUNTER[attack]] += n
@@ -152,44 +172,124 @@ class Attacker:
         self.session.close()
 
 
+class Forger:
+    """Agent 0's credential in another process: after each of agent 0's real batches it
+    sends the next one first, with a made-up value at a point agent 0 never visited and no
+    valid signature (a compromised robot lying about the world)."""
+
+    def __init__(self, endpoint: str, team: str, episode: str, credentials=None):
+        self.session = bus.open_client(endpoint, credentials)
+        self.team, self.episode, self.sent = team, episode, 0
+        self.lock, self.closed = threading.Lock(), False
+        self.pub = self.session.declare_publisher(ip.keys.measurements(team, 0),
+                                                  congestion_control=bus.BLOCK)
+        self._sub = self.session.declare_subscriber(ip.keys.measurements(team, 0), self._on)
+
+    def _on(self, sample) -> None:
+        msg = ip.safe_decode(bus.payload_bytes(sample), ip.MeasurementBatch, ip.RejectCounter())
+        if msg is None or msg.episode != self.episode or not msg.signature or \
+                np.all(msg.values == 10.0):
+            return  # our own forgeries come back too
+        forged = ip.encode(ip.MeasurementBatch(
+            agent=0, seq=msg.seq + 1, episode=self.episode, points=np.full((1, 2), 0.5),
+            values=np.full(1, 10.0), distance=min(msg.distance + 0.1, 3.0),
+            signature=msg.signature))  # a real signature, of other values
+        with self.lock:
+            if not self.closed:
+                self.pub.put(forged)
+                self.sent += 1
+
+    def close(self) -> None:
+        with self.lock:
+            self.closed = True
+        self._sub.undeclare()
+        self.pub.undeclare()
+        self.session.close()
+
+
+def insider_flood_main() -> None:
+    """`python -c "from launcher.hostile import insider_flood_main as m; m()" ENDPOINT TEAM
+    EPISODE CREDENTIALS SECONDS RATE`: the insider's flood (RATE a second, 0: flat out) from
+    a process of its own (as a compromised robot would be), at agent 0's keys from agent 0's
+    first move on; prints what it sent as one JSON line."""
+    import sys
+
+    endpoint, team, episode, credentials, seconds, rate = sys.argv[1:7]
+    attacker = Attacker(endpoint, team, episode, credentials=credentials, targets=[0])
+    try:
+        if attacker.moved.wait(60):
+            attacker.flood(0, float(rate), INSIDER, float(seconds))
+        print(json.dumps({"sent": sum(attacker.sent.values()), "by_attack": {
+            a: n for (a, _), n in attacker.sent.items()},
+            "flood_s": (attacker.t_last - attacker.t_first) if attacker.t_last else None}),
+            flush=True)
+    finally:
+        attacker.close()
+
+
 def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float = 0.0,
                  team: str = "hostile", budget: float = 3.0, timeout: float = 300.0,
-                 attacks=ATTACKS) -> dict:
+                 attacks=ATTACKS, insider: bool = False, seconds: float | None = None,
+                 forge: bool = False) -> dict:
     """One lockstep episode with the flood from its first move; returns the summary, the
-    record, every agent's counters and the attacker's (sent, expected, duration)."""
+    record, every agent's counters and the attacker's (sent, expected, duration).
+    `insider`: on the default secured bus with agent 0's own credential, at agent 0's keys
+    only; `seconds`: flood for that long instead of `messages`; `forge`: a Forger too."""
     from belief_service.scenario import Scenario
     from launcher.run import RunConfig, RunError, run
 
     cfg = RunConfig(scenario=Scenario(agents=3, budget=budget),
                     planners={i: "rigtree" for i in range(3)}, seed=seed, lockstep=True,
                     out=out, port=0, team=team, timeout=timeout, live=False,
-                    insecure=True)  # an open bus: the attacker may say anything anywhere
+                    insecure=not insider)  # open: the attacker may say anything anywhere
     state: dict = {}
 
     def before_start(t):
-        if messages <= 0:
+        cred = t.credential("agent-0") if insider else None
+        if forge:
+            state["forger"] = Forger(t.endpoint, t.cfg.team, t.episode, cred)
+        if messages <= 0 and seconds is None:
             return
-        attacker = state["attacker"] = Attacker(t.endpoint, t.cfg.team, t.episode)
+        if insider:  # the insider's own process, with agent 0's credential
+            import subprocess
+            import sys
+
+            state["proc"] = subprocess.Popen(
+                [sys.executable, "-c", "from launcher.hostile import insider_flood_main as m; "
+                 "m()", t.endpoint, t.cfg.team, t.episode, str(cred), str(seconds or 20.0),
+                 str(rate)],
+                stdout=subprocess.PIPE, text=True)
+            return
+        attacker = state["attacker"] = Attacker(t.endpoint, t.cfg.team, t.episode,
+                                                credentials=cred,
+                                                targets=[0] if insider else None)
 
         def go():
             if attacker.moved.wait(60):
-                attacker.flood(messages, rate, attacks)
+                attacker.flood(messages, rate, attacks, seconds)
         state["thread"] = threading.Thread(target=go, daemon=True)
         state["thread"].start()
 
     def before_stop(t):
+        if "proc" in state:  # most of it never passed the router: no counts to wait for
+            try:
+                out, _ = state["proc"].communicate(timeout=(seconds or 20.0) + 90)
+                state["flood"] = json.loads(out.strip().splitlines()[-1])
+            except Exception as e:  # a flood that did not report: say so in the result
+                state["flood"] = {"error": repr(e)}
         # Every hostile message counted somewhere before the counters are read.
         if "thread" in state:
             state["thread"].join(timeout=120)
-            a = state["attacker"]
-            deadline = time.monotonic() + 60
+            # The router's per-link limits drop most of a flood before anyone counts it:
+            # wait until the counts stop growing (the queues are worked off).
+            deadline, last = time.monotonic() + 60, None
             while time.monotonic() < deadline:
                 stats = t.query_stats()
-                if all(sum(stats.get(j, {}).get(name, 0) for name in a.expected(j)) +
-                       sum(v for k, v in stats.get(j, {}).items() if k.startswith("dropped."))
-                       >= sum(a.expected(j, odom=False).values()) for j in range(3)):
+                total = sum(sum(c.values()) for c in stats.values())
+                if total == last:
                     break
-                time.sleep(0.2)
+                last = total
+                time.sleep(0.5)
 
     from rich.console import Console
 
@@ -201,8 +301,18 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
     except RunError as e:
         summary, result["exit_code"], result["error"] = None, 1, str(e)
     finally:
-        if "attacker" in state:
-            state["attacker"].close()
+        for name in ("attacker", "forger"):
+            if name in state:
+                state[name].close()
+    if "forger" in state:
+        result["forged"] = state["forger"].sent
+    if "proc" in state:
+        if state["proc"].poll() is None:
+            state["proc"].kill()
+            state["proc"].wait()
+        flood = state.get("flood", {})
+        result["sent"], result["flood_s"] = flood.get("sent"), flood.get("flood_s")
+        result["sent_by_attack"] = flood.get("by_attack")
     result["summary"] = summary
     rec_path = out / "record.jsonl"
     result["record"] = json.loads(rec_path.read_text()) if rec_path.exists() else None

@@ -32,6 +32,11 @@ from launcher import derived
 
 log = logging.getLogger("recorder")
 DEFAULT_HZ = 4.0
+# The queue between zenoh's threads and the writer: past either bound a message is dropped
+# and counted (dropped.queue), so a flood or a stalled disk cannot grow the recorder
+# without end. A 3-agent run queues a few hundred at most.
+QUEUE_MESSAGES = 100_000
+QUEUE_BYTES = 256 << 20
 
 
 class LiveSink:
@@ -68,7 +73,9 @@ class Recorder:
 
         self.team, self.hz, self.exit_on_stop = team, hz, exit_on_stop
         self.control_key = ip.keys.control(team)
-        self.queue: queue.Queue = queue.Queue()
+        self.queue: queue.Queue = queue.Queue(maxsize=QUEUE_MESSAGES)
+        self._queued_bytes = 0
+        self._bytes_lock = threading.Lock()
         self.counters = ip.RejectCounter()
         # A recorder the launcher started takes control as every process of the team does:
         # its episode's start and stop only. By hand it follows each new start. Either way
@@ -89,7 +96,23 @@ class Recorder:
         self._last_score = None  # the score last drawn (only a new one is drawn again)
 
     def put(self, key: str, payload: bytes) -> None:
-        self.queue.put((key, payload, time.time_ns()))
+        """zenoh's threads: queue it, or drop and count it when the queue is full."""
+        with self._bytes_lock:
+            if self._queued_bytes + len(payload) > QUEUE_BYTES:
+                self.counters.count("dropped.queue")
+                return
+            try:
+                self.queue.put_nowait((key, payload, time.time_ns()))
+            except queue.Full:
+                self.counters.count("dropped.queue")
+                return
+            self._queued_bytes += len(payload)
+
+    def _next(self, timeout: float | None) -> tuple[str, bytes, int]:
+        item = self.queue.get(timeout=timeout) if timeout else self.queue.get_nowait()
+        with self._bytes_lock:
+            self._queued_bytes -= len(item[1])
+        return item
 
     def _take(self, key: str, payload: bytes, log_ns: int) -> None:
         msg = None
@@ -148,7 +171,7 @@ class Recorder:
     def run(self, stop: threading.Event, deadline: float | None = None) -> None:
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             try:
-                key, payload, t = self.queue.get(timeout=0.05)
+                key, payload, t = self._next(0.05)
                 self._take(key, payload, t)
             except queue.Empty:
                 pass
@@ -157,7 +180,7 @@ class Recorder:
                 break
         while True:  # what is already queued is recorded too
             try:
-                self._take(*self.queue.get_nowait())
+                self._take(*self._next(None))
             except queue.Empty:
                 break
         self._safe_draw(time.time_ns(), force=True)

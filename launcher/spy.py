@@ -233,9 +233,11 @@ def watch(connect: str, keyexpr: str, team: str | None, duration: float | None,
     from belief_service import bus
 
     out = out or (lambda line: print(line, flush=True))  # flushed: readers follow live
+    from launcher.latest_run import credential
+
     spy = Spy(keyexpr)
     events: queue.Queue = queue.Queue()
-    session = open_session(connect, credentials)
+    session = open_session(connect, credential(connect, team, "spy", credentials))
     alive_key = ip.keys.alive_wildcard(team) if team else f"{ip.keys.ROOT}/*/alive/**"
 
     def on_sample(sample) -> None:
@@ -310,7 +312,9 @@ def stats(connect: str, team: str, timeout: float = 2.0, credentials=None) -> li
     """Every agent's stats queryable: [{agent, key, counters}] or [{key, malformed...}]."""
     import zenoh
 
-    session = open_session(connect, credentials)
+    from launcher.latest_run import credential
+
+    session = open_session(connect, credential(connect, team, "spy", credentials))
     rows = []
     # Every reply, not the latest per key: a replier may answer on the query's wildcard key.
     every = zenoh.ConsolidationMode.NONE

@@ -10,7 +10,9 @@ def request_swap(connect: str, team: str, agent: int, checkpoint: str,
                  timeout: float = 30.0, credentials=None) -> ip.SwapReply | None:
     """Send the request to the agent's swap queryable; None if no agent answered (or the
     router refused the query: only the run's operator credential may swap)."""
-    session = bus.open_client(connect, credentials)
+    from launcher.latest_run import credential
+
+    session = bus.open_client(connect, credential(connect, team, "operator", credentials))
     try:
         payload = ip.encode(ip.SwapRequest(checkpoint=checkpoint))
         for reply in session.get(ip.keys.swap(team, agent), payload=payload, timeout=timeout):

@@ -350,6 +350,7 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
             pub.put(ip.encode(ip.Odom(agent=0, position=(0.5, 0.5), distance=0.0,
                                       remaining=3.0, done=False, heartbeat=i,
                                       stamp=time.time(), episode="e0")))
+            time.sleep(0.003)  # a router keeps one a millisecond of an agent's key a link
         deadline = time.monotonic() + 10
         while m.counters.snapshot().get("decoded", 0) < 8 and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -385,6 +386,7 @@ def test_agent_counts_gaps_and_duplicates_in_a_peer_stream():
                 agent=0, episode="e1", mean=(0.5, 0.5), cov=np.eye(2) * 0.01,
                 waypoints=np.full((1, 2), 0.5), distance=0.2 * seq, stamp=time.time(),
                 seq=seq)))
+            time.sleep(0.003)  # a router keeps one a millisecond of an agent's key a link
         deadline = time.monotonic() + 10
         while node.counters.snapshot().get("decoded", 0) < 7 and time.monotonic() < deadline:
             time.sleep(0.05)

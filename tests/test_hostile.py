@@ -1,10 +1,11 @@
 """Hostile traffic against a real team: real processes, loopback zenoh, free ports.
 
-The attacker is another client of the launcher's router (launcher/hostile.py), on an
---insecure bus: under the default access control most of these messages never reach the team
-(tests/test_security.py); the defences tested here are the layer below it. Every
-case is here: floods of another episode, forged sequence numbers, oversize payloads,
-stray control, a second launch on a live team, a killed launcher.
+The attacker is another client of the launcher's router (launcher/hostile.py): on an
+--insecure bus, where it may say anything anywhere (under the default access control most
+of it never reaches the team, tests/test_security.py), and as an insider with agent 0's
+real credential on the default bus. Every case is here: floods of another episode, forged
+sequence numbers, oversize payloads, stray control, an insider's 20 s flood, forged
+measurements, a second launch on a live team, a killed launcher.
 """
 
 from __future__ import annotations
@@ -20,15 +21,16 @@ from procs import children_of
 from test_bus import ROOT, aid_run, engine_record, finish, record_of, when_moved
 
 from belief_service import bus
-from launcher.hostile import COUNTER, attacked_run
+from launcher.hostile import COUNTER, INSIDER, attacked_run
 
 pytestmark = pytest.mark.slow
 
 
 def test_soak_20000_hostile_messages_during_a_lockstep_run(tmp_path):
     """Wrong episodes, forged seqs, oversize payloads and stray control, flat out, from
-    the first move on: the episode is still exactly the bench's, and every hostile
-    message is counted, by reason, at every agent that hears it."""
+    the first move on: the episode is still exactly the bench's; the router's per-link
+    rate limit drops most of the flood, and what passes it is counted, by reason, at
+    every agent that hears it."""
     r = attacked_run(tmp_path / "run", seed=0, messages=20_000, team="soak")
     assert r["exit_code"] == 0, r.get("error") or r["record"]["outcome"]
     assert r["sent"] == 20_000
@@ -38,18 +40,68 @@ def test_soak_20000_hostile_messages_during_a_lockstep_run(tmp_path):
     assert rec["trace_curve"] == engine["trace_curve"]
     assert rec["complete"] and rec["outcome"] == []
     for j in range(3):
-        # An agent of a lockstep run stops following odometry once it starts, so the
-        # odometry attacks reach it only until then: between the two expectations.
-        got, most, least = r["stats"][str(j)], r["expected"][j], r["expected_without_odom"][j]
-        # Each message ends in its own reason, or as dropped where a queue overflowed.
-        dropped = sum(v for k, v in got.items() if k.startswith("dropped."))
+        got, most = r["stats"][str(j)], r["expected"][j]
+        # Each message that passed the router ends in its own reason (no more than sent).
         counted = {name: got.get(name, 0) for name in most}
         assert all(counted[n] <= most[n] for n in most), (j, counted, most)
-        assert sum(counted.values()) + dropped >= sum(least.values()), (j, counted, least)
-        assert sum(counted.values()) >= sum(least.values()) // 2, (j, counted, least)
-        assert got.get("gaps", 0) == 0 and got.get("duplicates", 0) == 0
+        assert sum(n > 0 for n in counted.values()) >= 3, (j, counted)  # which pass: timing
+        assert got.get("gaps", 0) == 0  # (a batch asked for again may arrive twice)
         assert got["decisions"] == 15
-    assert set(COUNTER.values()) <= set(rec["monitor_counters"])  # the monitor too
+    assert sum(name in rec["monitor_counters"] for name in set(COUNTER.values())) >= 3
+
+
+PEERS = ("agent-0", "agent-1", "agent-2", "monitor")
+
+
+def peaks(r) -> dict[str, float]:
+    return {**r["summary"]["peak_memory_mb"], "monitor": r["record"]["monitor_peak_mb"]}
+
+
+def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
+    """Agent 0's real credential on the default secured bus, from a process of its own:
+    20 s of another episode's intents, intents with seq ahead, ~60 KB, ~70 KB and ~100 KB
+    envelopes, bytes that are not msgpack and a raw seq of 2^64-1 on agent 0's keys, 20,000
+    a second from its first move (flat out, one Python sender takes a core of this 2-core
+    machine and the router another: docs/SECURITY.md has those runs too). The episode
+    completes, exactly the bench's, in at most twice
+    the undisturbed episode's time (the slower of one run before and one after: on a
+    shared machine an undisturbed episode's own time varies by a third), and no peer grows
+    more than 50 MB over it."""
+    calm = attacked_run(tmp_path / "calm", messages=0, insider=True, team="calm")
+    r = attacked_run(tmp_path / "flood", messages=0, insider=True, seconds=20.0,
+                     rate=20_000, attacks=INSIDER, team="flood")
+    again = attacked_run(tmp_path / "again", messages=0, insider=True, team="again")
+    assert calm["exit_code"] == 0 and r["exit_code"] == 0, r.get("error")
+    undisturbed = max(calm["record"]["wall_time_s"], again["record"]["wall_time_s"])
+    engine = engine_record(0, 3, 3.0)
+    rec = r["record"]
+    assert rec["complete"] and rec["outcome"] == []
+    assert rec["final_trace"] == engine["final_trace"]
+    assert rec["trace_curve"] == engine["trace_curve"]
+    assert r["flood_s"] >= 19 and r["sent"] > 200_000
+    assert rec["wall_time_s"] <= 2 * undisturbed, (rec["wall_time_s"], undisturbed)
+    grown = {p: peaks(r)[p] - peaks(calm)[p] for p in PEERS}
+    assert all(mb <= 50 for mb in grown.values()), grown
+    for j in ("1", "2"):  # what got past the router's limits was refused at the door
+        got = r["stats"][j]
+        for reason in ("ignored.other_episode", "rejected.seq_ahead", "rejected.not_msgpack"):
+            assert got.get(reason, 0) > 0, (j, reason, got)
+        assert got.get("gaps", 0) == 0 and got["decisions"] == 15
+
+
+def test_a_forged_batch_is_fused_by_no_one(tmp_path):
+    """Agent 0's credential sends, after each of agent 0's real batches, the next one first:
+    a made-up value at a point agent 0 never visited, with a real signature of other
+    values. Every peer and the monitor refuse each (rejected.bad_signature) and the record
+    is exactly the bench's (once the forgery was fused everywhere: trace 64.4 -> 48.2)."""
+    r = attacked_run(tmp_path / "run", messages=0, insider=True, forge=True, team="forge")
+    assert r["exit_code"] == 0, r.get("error")
+    assert r["forged"] >= 10
+    rec = r["record"]
+    assert rec["final_trace"] == engine_record(0, 3, 3.0)["final_trace"]
+    assert [0, 0.5, 0.5, 10.0] not in rec["measurements"]
+    for counts in (r["stats"]["1"], r["stats"]["2"], rec["monitor_counters"]):
+        assert counts["rejected.bad_signature"] >= r["forged"] - 2, counts
 
 
 def test_killed_launcher_leaves_an_incomplete_record(tmp_path):

@@ -367,9 +367,9 @@ def test_replay_reproduces_the_run(recorded, tmp_path):
     got, sent = per_key(again), per_key(recorded["mcap"])
     assert got.keys() == sent.keys()
     for key in sent:
-        if key.endswith("/odom"):  # sent with DROP, as the agents do: may lose one
-            it = iter(sent[key])
-            assert all(p in it for p in got[key]) and len(got[key]) >= 0.9 * len(sent[key])
+        if key.endswith("/odom"):  # sent with DROP, as the agents do, and the routers keep
+            it = iter(sent[key])  # one a millisecond an agent (a heartbeat beside a move's)
+            assert all(p in it for p in got[key]) and len(got[key]) >= 0.75 * len(sent[key])
         else:  # BLOCK: every payload, byte for byte, in order
             assert got[key] == sent[key], key
 

@@ -36,6 +36,7 @@ except bus.BusError as e:
 for key, payload in puts:  # hex, or zeros:N for a payload too large for a command line
     n = payload.partition("zeros:")[2]
     s.put(key, bytes(int(n)) if n else bytes.fromhex(payload))
+    time.sleep(0.01)  # under the router's per-link rate of a key (bus.AGENT_HZ)
 replies = []
 if query:
     for r in s.get(query, timeout=2.0):

@@ -166,8 +166,8 @@ def test_a_flood_on_one_key_does_not_starve_another():
 
 
 def test_a_flood_on_a_real_key_does_not_push_out_its_real_messages(monkeypatch):
-    """Forged intents on agent 0's own key, far more than its queue holds: past a quarter
-    of the limit they are refused at the door, and agent 0's real intent still gets in."""
+    """Forged intents on agent 0's own key, far more than its queue holds: they are
+    refused at the door, never queued, and agent 0's real intent still gets in."""
     monkeypatch.setitem(st.QUEUE_LIMIT, "intent", 64)
     s, c = make()
     s.offer_control(start())
@@ -176,7 +176,7 @@ def test_a_flood_on_a_real_key_does_not_push_out_its_real_messages(monkeypatch):
     for _ in range(5000):
         s.offer(key(0, "intent"), forged)
     s.offer(key(0, "intent"), intent(0, 0))
-    assert s.inbox.length(("intent", 0)) == 64 // st.PRESSURE + 1
+    assert s.inbox.length(("intent", 0)) == 1
     s.pump()
     assert s.peers[0].intent_seq == 0
     assert c.get("rejected.seq_ahead") == 5000 and c.get("dropped.intent") == 0

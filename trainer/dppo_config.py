@@ -34,6 +34,7 @@ class TrainConfig:
     run: str | None = None  # key segment aid/train/<run>/; default: the out dir's name
     port: int = bus.DEFAULT_PORT  # our router's port on 127.0.0.1 (0: a free one)
     connect: str | None = None  # join this router instead of starting one
+    credentials: Path | None = None  # our login there (its trainer.json; workers' beside it)
     eval_every: int = 10  # iterations between evaluations (0: only before and at the end)
     eval_seeds: list[int] = field(default_factory=lambda: list(range(100, 130)))
     max_minutes: float | None = None

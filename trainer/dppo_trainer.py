@@ -121,8 +121,11 @@ class Trainer:
             # another's router (--connect), its own policy applies; we have no login there.
             self.security = auth.make(c.out / "security", run=self.run,
                                       workers=c.workers + auth.HAND_SLOTS)
+        elif c.credentials is not None:  # the workers' logins are beside ours
+            self.security = Path(c.credentials).parent
         self.session, self.endpoint = supervise.open_bus(
-            c.connect, c.port, security=self.security, max_message=bus.TRAIN_MAX_MESSAGE)
+            c.connect, c.port, credentials=c.credentials, security=self.security,
+            max_message=bus.TRAIN_MAX_MESSAGE)
         self.bus_opened = time.monotonic()
         self.inbox = self.make_inbox()
         self.policy_pub = self.session.declare_publisher(ip.keys.policy(self.run),
