@@ -122,3 +122,49 @@ def test_training_credentials_need_a_router_to_log_in_to(tmp_path):
                         "--credentials", str(tmp_path / "trainer.json")], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--credentials" in r.stderr, r.stderr
+
+
+def test_a_lost_intent_is_asked_for_again_and_recovered():
+    """A peer holds agent 0's batch 0 but lost its intent 0: it asks agent 0's history
+    queryable (as a stalled wait does) and the answer, the payload as first sent, passes
+    the door like any message."""
+    import numpy as np
+
+    from belief_service.stream import TeamStream
+
+    port = bus.free_port()
+    router = bus.open_router(port)
+    sender = bus.open_client(bus.endpoint(port))
+    hearer = bus.open_client(bus.endpoint(port))
+    intent = ip.encode(ip.Intent(agent=0, episode="e1", mean=(0.5, 0.5), cov=np.eye(2) * 0.01,
+                                 waypoints=np.full((1, 2), 0.5), distance=0.0, stamp=1.0,
+                                 seq=0))
+    asked = []
+
+    def history(query):
+        asked.append(bus.parse_history_request(bus.payload_bytes(query)))
+        query.reply(query.key_expr, intent)
+
+    q = sender.declare_queryable(ip.keys.history("lost", 0), history)
+    s = TeamStream(ip.RejectCounter(), me=1)
+    try:
+        s.offer_control(ip.encode(ip.Control(action="start", episode="e1", seed=0, agents=2,
+                                             scenario=Scenario(agents=2).model_dump())))
+        s.offer(ip.keys.measurements("lost", 0), ip.encode(ip.MeasurementBatch(
+            agent=0, seq=0, episode="e1", points=np.zeros((0, 2)), values=np.zeros(0),
+            distance=0.1)))
+        s.pump()
+        assert s.missing() == [(0, "intent", 0)]
+        time.sleep(0.3)
+        bus.ask_again(hearer, "lost", s, s.counters)
+        deadline = time.monotonic() + 5
+        while s.peers[0].intent_seq < 0 and time.monotonic() < deadline:
+            s.pump()
+            time.sleep(0.02)
+        assert asked == [("intent", 0)] and s.peers[0].intent_seq == 0
+        assert s.missing() == [(0, "measurements", 1)]  # next: its batch 1
+        assert s.counters.snapshot()["asked.intent"] == 1
+    finally:
+        q.undeclare()
+        for session in (hearer, sender, router):
+            session.close()
