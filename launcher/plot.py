@@ -14,6 +14,7 @@ from pathlib import Path
 
 import matplotlib
 import matplotlib.pyplot as plt
+import matplotlib.ticker
 import numpy as np
 from matplotlib.patches import Ellipse
 
@@ -451,6 +452,11 @@ def plot_costbench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
                       "o-" if c["scoring"] == "fast" else "o--",
                       color=COLORS[planners.index(c["planner"]) % len(COLORS)],
                       label=f"{label}: x^{c['fit']['b']:.2f}")
+        xs = sorted({x for c in mine for x in c["x"]})
+        ax.set_xticks(xs, [f"{x:g}" for x in xs])  # the measured sizes, not powers of ten
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        for fmt in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
+            fmt(matplotlib.ticker.FormatStrFormatter("%g"))
         ax.set_title(titles[axis], fontsize=10)
         ax.set_xlabel("agents" if axis == "agents" else "budget")
         ax.set_ylabel("median CPU ms a decision")
