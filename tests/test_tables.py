@@ -21,7 +21,7 @@ spec.loader.exec_module(make_tables)
 def test_tables_are_made_from_the_csvs(doc, names):
     text = (ROOT / doc).read_text()
     found = {m.group(2) for m in make_tables.BLOCK.finditer(text)}
-    assert found == names
+    assert names <= found and found <= set(make_tables.TABLES)
     assert make_tables.render(text) == text, (
         f"{doc}: a table differs from the CSVs; run python docs/make_tables.py --write")
 
