@@ -25,6 +25,8 @@ from launcher.bench import paired  # noqa: E402
 BENCH = ROOT / "docs" / "bench"
 ALL = "all_planners_episodes.csv"
 ONE_STEP = "one_step_aid_episodes.csv"
+SEARCH = "search_validation_episodes.csv"
+ABLATION = "intent_ablation_episodes.csv"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
 
@@ -166,9 +168,40 @@ def table_readme() -> str:
     return "\n".join(lines)
 
 
+def table_search() -> str:
+    """Learning-free search beside the learned planners, validation seeds, 3 agents: every
+    planner in the CSV, in its order, paired with `greedy` and with `shoot` (64 paths)."""
+    g = episodes(SEARCH)
+    order = list(dict.fromkeys(p for p, _ in g))
+    lines = ["| planner | trace | time per episode | decision p50 (ms) | minus `greedy` "
+             "| minus `shoot` |", "|---|---|---|---|---|---|"]
+    for p in order:
+        eps = g[(p, 3)]
+        vs = [diff(g[(b, 3)], eps) if b != p else "" for b in ("greedy", "shoot")]
+        lines.append(f"| `{p}` | {mean(traces(eps)):.2f} +- {std(traces(eps)):.2f} | "
+                     f"{mean([e['wall_time_s'] for e in eps]):.2f} s | "
+                     f"{median([e['decision_ms_p50'] for e in eps]):.1f} | {vs[0]} | {vs[1]} |")
+    return "\n".join(lines)
+
+
+def table_intent_ablation() -> str:
+    """`aid` with its intent changed, paired with `aid` per team size (test seeds)."""
+    g = episodes(ABLATION)
+    sizes = sorted({n for _, n in g})
+    order = list(dict.fromkeys(p for p, _ in g if p != "aid"))
+    lines = ["| planner | " + " | ".join(f"{n} agents" for n in sizes) + " |",
+             "|---|" + "---|" * len(sizes)]
+    lines.append("| `aid` | " + " | ".join(
+        f"{mean(traces(g[('aid', n)])):.2f}{seeds_note(g[('aid', n)])}" for n in sizes) + " |")
+    for p in order:
+        lines.append(f"| `{p}` minus `aid` | " + " | ".join(
+            diff(g[("aid", n)], g[(p, n)]) if (p, n) in g else "" for n in sizes) + " |")
+    return "\n".join(lines)
+
+
 TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_planners_paired,
           "one-step": table_one_step, "one-step-paired": table_one_step_paired,
-          "readme": table_readme}
+          "readme": table_readme, "search": table_search, "intent-ablation": table_intent_ablation}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(.*?)(\n<!-- /table -->)", re.S)
 
 
