@@ -202,12 +202,12 @@ def table_intent_ablation() -> str:
 TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_planners_paired,
           "one-step": table_one_step, "one-step-paired": table_one_step_paired,
           "readme": table_readme, "search": table_search, "intent-ablation": table_intent_ablation}
-BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(.*?)(\n<!-- /table -->)", re.S)
+BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
 def render(text: str) -> str:
-    """`text` with every marked table made again from the CSVs."""
-    return BLOCK.sub(lambda m: m.group(1) + TABLES[m.group(2)]() + m.group(4), text)
+    """`text` with every marked table made again from the CSVs (an empty block is filled)."""
+    return BLOCK.sub(lambda m: m.group(1) + TABLES[m.group(2)]() + "\n" + m.group(4), text)
 
 
 def main(argv: list[str]) -> int:
