@@ -30,3 +30,11 @@ def test_a_changed_number_is_caught():
     text = "<!-- table:readme -->\n" + make_tables.table_readme() + "\n<!-- /table -->"
     assert make_tables.render(text) == text
     assert make_tables.render(text.replace("18.13", "18.12")) != text.replace("18.13", "18.12")
+
+
+def test_an_empty_block_is_filled():
+    text = "before\n<!-- table:readme -->\n<!-- /table -->\nafter"
+    made = make_tables.render(text)
+    assert made == ("before\n<!-- table:readme -->\n" + make_tables.table_readme()
+                    + "\n<!-- /table -->\nafter")
+    assert make_tables.render(made) == made
