@@ -9,6 +9,8 @@ measurement batches, intents, scores) and renders, when asked, the derived chann
     /aid/gp/mean       foxglove.Grid: the team GP mean on the scenario grid (field "mean")
     /aid/gp/std        foxglove.Grid: its standard deviation (field "std")
     /aid/gp/interest   foxglove.Grid: the high-interest area, 1 inside (field "interest")
+    /aid/truth         foxglove.Grid: the ground truth the world serves (synthetic bumps or a
+                       raster window), on the same grid (field "truth")
     /aid/score         JSON {distance, trace, measurements}: the monitor's score, for a Plot
 
 The team GP is the recorder's own, fed with every batch as it arrives (the monitor applies
@@ -43,14 +45,14 @@ from foxglove.messages import (
 )
 
 import intent_proto as ip
-from belief_service.field import new_belief, start_point
+from belief_service.field import Environment, new_belief, start_point
 from belief_service.metric import high_interest
 from belief_service.scenario import Scenario
 
 FRAME = "map"
-SCENE, GP_MEAN, GP_STD, INTEREST, SCORE = (
-    "/aid/scene", "/aid/gp/mean", "/aid/gp/std", "/aid/gp/interest", "/aid/score")
-GRIDS = {GP_MEAN: "mean", GP_STD: "std", INTEREST: "interest"}
+SCENE, GP_MEAN, GP_STD, INTEREST, TRUTH, SCORE = (
+    "/aid/scene", "/aid/gp/mean", "/aid/gp/std", "/aid/gp/interest", "/aid/truth", "/aid/score")
+GRIDS = {GP_MEAN: "mean", GP_STD: "std", INTEREST: "interest", TRUTH: "truth"}
 SCORE_SCHEMA = {
     "type": "object", "title": "aid.Score",
     "properties": {"distance": {"type": "number", "description": "team distance"},
@@ -102,6 +104,7 @@ class TeamView:
         self.control: ip.Control | None = None
         self.scenario: Scenario | None = None
         self.gp = None
+        self.truth: np.ndarray | None = None  # the truth on the grid, for the view only
         self.positions: dict[int, np.ndarray] = {}
         self.paths: dict[int, list] = {}
         self.intents: dict[int, ip.Intent] = {}
@@ -143,8 +146,13 @@ class TeamView:
             scenario = Scenario(**msg.scenario)
         except ValueError:
             return  # a start the monitor refuses too: nothing to draw
+        try:  # the view draws the truth the seed fixes; the team never sees it
+            env = Environment.make(scenario, msg.seed)
+        except (ValueError, OSError):
+            return  # a raster that cannot be read here: the world refuses it too
         self.control, self.scenario = msg, scenario
         self.gp = new_belief(scenario)
+        self.truth = env.measure(env.grid)
         start = start_point(msg.seed)
         self.positions = {j: start.copy() for j in range(msg.agents)}
         self.paths = {j: [start.copy()] for j in range(msg.agents)}
@@ -188,11 +196,12 @@ class TeamView:
         return SceneUpdate(entities=entities)
 
     def grids(self, stamp_ns: int) -> dict[str, Grid]:
-        """The three grids (mean, std, high-interest area) of the team GP."""
+        """The three grids of the team GP (mean, std, high-interest area) and the truth."""
         sc, gp = self.scenario, self.gp
         std = gp.grid_std()
         interest = high_interest(gp.grid_mean, gp.grid_var, sc.mu_th, sc.beta)
-        values = {GP_MEAN: gp.grid_mean, GP_STD: std, INTEREST: interest.astype(float)}
+        values = {GP_MEAN: gp.grid_mean, GP_STD: std, INTEREST: interest.astype(float),
+                  TRUTH: self.truth}
         return {topic: grid_message(values[topic], field, stamp_ns)
                 for topic, field in GRIDS.items()}
 

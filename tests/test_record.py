@@ -118,6 +118,13 @@ def test_derived_channels():
     y, x = np.unravel_index(np.argmin(std), std.shape)
     assert np.hypot(x / (n - 1) - 0.225, y / (n - 1) - 0.325) < 0.06
     assert json.loads(view.score_json()) == {"distance": 0.2, "trace": 12.5, "measurements": 2}
+    # The truth grid is the world's field of the start's seed, on the same layout.
+    from belief_service.field import Environment
+
+    env = Environment.make(view.scenario, view.control.seed)
+    truth = np.frombuffer(grids[derived.TRUTH].encode()[-4 * n * n:], "<f4").reshape(n, n)
+    want = env.measure(env.grid).reshape(n, n).T  # grid points are x major; rows along y
+    assert np.allclose(truth, want, atol=1e-6)
     other = ip.Odom(agent=0, position=np.array([0.9, 0.9]), distance=0.4, remaining=0.4,
                     done=False, heartbeat=2, stamp=1.0, episode="another")
     view.take(other)  # another episode's message changes nothing
