@@ -31,7 +31,10 @@ def summarize(team: Team, record: dict, stats: dict[int, dict]) -> dict:
                "final_trace": record["final_trace"], "wall_time_s": record["wall_time_s"],
                "complete": record["complete"], "outcome": record.get("outcome", []),
                "dead_agents": record["dead_agents"],
-               "hung_agents": record["hung_agents"], "agents": agents}
+               "hung_agents": record["hung_agents"], "agents": agents,
+               # the map's units: distances above are in unit-square terms, as in records
+               "units": record["scenario"].get("units", ""),
+               "extent": record["scenario"].get("extent", 1.0)}
     (team.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -44,11 +47,13 @@ def print_summary(summary: dict, console) -> None:
     table = Table(title=f"final trace {summary['final_trace']:.6f}  "
                         f"({summary['wall_time_s']:.2f} s, seed {summary['seed']}, {mode})",
                   title_justify="left")
-    for col in ("agent", "planner", "distance", "decisions", "fused", "rejected", "gaps",
-                "status"):
+    units, extent = summary.get("units", ""), summary.get("extent", 1.0)
+    for col in ("agent", "planner", f"distance ({units})" if units else "distance",
+                "decisions", "fused", "rejected", "gaps", "status"):
         table.add_column(col)
     for a in summary["agents"]:
-        table.add_row(*[str(a[k]) if a[k] is not None else "-" for k in
+        row = {**a, "distance": a["distance"] * extent if units else a["distance"]}
+        table.add_row(*[str(row[k]) if row[k] is not None else "-" for k in
                         ("agent", "planner", "distance", "decisions", "fused", "rejected",
                          "gaps", "status")])
     console.print(table)
