@@ -26,6 +26,7 @@ BENCH = ROOT / "docs" / "bench"
 ALL = "all_planners_episodes.csv"
 ONE_STEP = "one_step_aid_episodes.csv"
 SEARCH = "search_validation_episodes.csv"
+SEARCH_TEST = "search_test_episodes.csv"
 ABLATION = "intent_ablation_episodes.csv"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
@@ -168,10 +169,10 @@ def table_readme() -> str:
     return "\n".join(lines)
 
 
-def table_search() -> str:
-    """Learning-free search beside the learned planners, validation seeds, 3 agents: every
-    planner in the CSV, in its order, paired with `greedy` and with `shoot` (64 paths)."""
-    g = episodes(SEARCH)
+def table_search(name: str = SEARCH) -> str:
+    """Learning-free search beside the learned planners, 3 agents: every planner in the CSV,
+    in its order, paired with `greedy` and with `shoot` (64 paths)."""
+    g = episodes(name)
     order = list(dict.fromkeys(p for p, _ in g))
     lines = ["| planner | trace | time per episode | decision p50 (ms) | minus `greedy` "
              "| minus `shoot` |", "|---|---|---|---|---|---|"]
@@ -201,7 +202,9 @@ def table_intent_ablation() -> str:
 
 TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_planners_paired,
           "one-step": table_one_step, "one-step-paired": table_one_step_paired,
-          "readme": table_readme, "search": table_search, "intent-ablation": table_intent_ablation}
+          "readme": table_readme, "search": table_search,
+          "search-test": lambda: table_search(SEARCH_TEST),
+          "intent-ablation": table_intent_ablation}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
