@@ -1,8 +1,10 @@
 """Atomic file writes: write a temporary file beside the target, then rename it over the
-target, so that a reader or a crash sees the old file or the new one, never half of one."""
+target, so that a reader or a crash sees the old file or the new one, never half of one.
+And the content hash that says a file is the one a record or a config names."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import uuid
 from collections.abc import Callable
@@ -29,3 +31,12 @@ def write_bytes(path: Path, data: bytes) -> None:
 
 def write_text(path: Path, text: str) -> None:
     write(path, lambda tmp: tmp.write_text(text))
+
+
+def file_sha256(path: Path) -> str:
+    """The sha256 of a file's bytes, read a megabyte at a time."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

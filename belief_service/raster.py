@@ -17,12 +17,13 @@ obstacles, so a hole cannot be masked), and a constant raster.
 from __future__ import annotations
 
 import functools
-import hashlib
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from belief_service.atomic import file_sha256
 
 MAX_CELLS = 4096 * 4096  # 16.8 M cells, 134 MB as float64; downsample a larger raster first
 MIN_SIDE = 4
@@ -31,14 +32,6 @@ SUFFIXES = (".npy", ".npz", ".tif", ".tiff")
 
 class FieldError(ValueError):
     """A field source that cannot be used; the message names the file and the problem."""
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _check_shape(path: Path, shape: tuple) -> None:

@@ -75,12 +75,10 @@ class ShootConfig:
             raise ShootError(f"shoot elite={self.elite} exceeds candidates={self.candidates}")
         if not self.step >= 0 or not self.turn >= 0:
             raise ShootError("shoot step and turn must be numbers >= 0")
-        if self.method not in METHODS:
-            raise ShootError(f"shoot method must be one of {', '.join(METHODS)}, "
-                             f"got {self.method!r}")
-        if self.intent not in INTENTS:
-            raise ShootError(f"shoot intent must be one of {', '.join(INTENTS)}, "
-                             f"got {self.intent!r}")
+        for name, allowed in (("method", METHODS), ("intent", INTENTS)):
+            if getattr(self, name) not in allowed:
+                raise ShootError(f"shoot {name} must be one of {', '.join(allowed)}, "
+                                 f"got {getattr(self, name)!r}")
 
     @property
     def warm(self) -> int:

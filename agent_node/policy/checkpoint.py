@@ -19,7 +19,6 @@ Tensor names carry the module they belong to: `encoder.`, `denoiser.`, and when 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -94,14 +93,6 @@ class LoadedPolicy:
         return out.x0 * self.config.action_scale
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _prefixed(prefix: str, module: nn.Module) -> dict[str, Tensor]:
     return {f"{prefix}.{k}": v.detach().to("cpu").contiguous() for k, v in
             module.state_dict().items()}
@@ -132,7 +123,7 @@ def save_checkpoint(
 
     weights = directory / WEIGHTS_FILE
     atomic.write(weights, lambda p: save_file(tensors, p, metadata={"format": "pt"}))
-    sha = _sha256(weights)
+    sha = atomic.file_sha256(weights)
     meta = {
         "schema_version": SCHEMA_VERSION,
         "policy": config.to_dict(),
@@ -270,7 +261,7 @@ def load_checkpoint(
             )
     # Shapes from the header against the config, before the weights are hashed or read.
     _check_tensors(_header_shapes(directory / WEIGHTS_FILE), _expected_shapes(cfg, meta))
-    sha = _sha256(directory / WEIGHTS_FILE)
+    sha = atomic.file_sha256(directory / WEIGHTS_FILE)
     if sha != meta["weights_sha256"]:
         raise CheckpointError(
             f"sha256 mismatch for {directory / WEIGHTS_FILE}: config.json says "

@@ -36,7 +36,6 @@ from .checkpoint import (
     CheckpointError,
     _check_tensors,
     _header_shapes,
-    _sha256,
     read_config,
 )
 from .planning import PlanningConfig, PlanningError
@@ -76,7 +75,7 @@ def save_pointer(directory: str | os.PathLike, net: PointerNet, *,
     tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
     weights = directory / WEIGHTS_FILE
     atomic.write(weights, lambda p: save_file(tensors, p, metadata={"format": "pt"}))
-    sha = _sha256(weights)
+    sha = atomic.file_sha256(weights)
     meta = {"schema_version": SCHEMA_VERSION, "kind": KIND, "pointer": net.cfg.to_dict(),
             "planning": planning.to_dict(), "training": dict(training or {}),
             "evaluation": dict(evaluation or {}), "weights_sha256": sha}
@@ -115,7 +114,7 @@ def load_pointer(directory: str | os.PathLike, device: str | torch.device = "cpu
         raise CheckpointError(f"the config asks for {n} parameters, over the cap of "
                               f"{MAX_PARAMETERS}")
     _check_tensors(_header_shapes(directory / WEIGHTS_FILE), expected)
-    sha = _sha256(directory / WEIGHTS_FILE)
+    sha = atomic.file_sha256(directory / WEIGHTS_FILE)
     if sha != meta["weights_sha256"]:
         raise CheckpointError(f"sha256 mismatch for {directory / WEIGHTS_FILE}: config.json "
                               f"says {meta['weights_sha256']}, the file hashes to {sha}")
