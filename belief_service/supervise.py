@@ -33,7 +33,7 @@ KILL_WAIT_S = 2.0  # after each signal, how long the children get to exit
 # frees arrays of a few MB (the scoring's 256 x 900 kernels, the U-Net's activations), and
 # on a VM that faults fresh pages in slowly, getting them back costs more than the
 # arithmetic: np.exp of a new 256 x 900 temporary took 7-9 ms against 1 ms with these
-# (2-core Firecracker VM, docs/BENCHMARKS.md section 14). Kept memory is reused, never lost:
+# (measured on a 2-core Firecracker VM). Kept memory is reused, never lost:
 # a process stays at its peak, as it would without page reporting.
 MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": 32 << 20,  # glibc's maximum on 64-bit
               "MALLOC_TRIM_THRESHOLD_": 256 << 20, "MALLOC_TOP_PAD_": 16 << 20}

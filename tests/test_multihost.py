@@ -1,7 +1,7 @@
 """Two machines in one: two network namespaces made here, joined by a veth pair
 with link-local addresses that exist only inside them, a router in each joined over mutual
 TLS with the run's CA. Host A runs `aid run` (its router, the world, the monitor, agents
-0-1), host B a standalone router and agents 2-3 started by hand, as the README's recipe.
+0-1), host B a standalone router and agents 2-3 started by hand, as docs/BUS.md's recipe.
 
 - lockstep: the final trace equals `aid bench` exactly;
 - a 3 s partition (the veth link down, then up) during a free-running run: the team still

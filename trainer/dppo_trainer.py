@@ -76,7 +76,7 @@ class Trainer:
     def new_critic(self) -> Critic:
         """A critic whose own encoder starts as a copy of the pretrained actor's: a critic
         learned from scratch on a few hundred decisions an iteration explained none of the
-        return's variance in our first run (README, DPPO)."""
+        return's variance in our first run (docs/TRAINING.md)."""
         critic = Critic(self.base.config)
         critic.encoder.load_state_dict(self.base.encoder.state_dict())
         return critic
