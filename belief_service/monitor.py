@@ -205,6 +205,8 @@ class Monitor:
                  [start] + [p for _, p in self.agents[j].positions if p != start]
                  for j in range(ctl.agents)]
         specs = {j: ctl.planners.get(j, "?") for j in range(ctl.agents)}
+        # As a bench record: the version agent 0 planned with first (each decision has its own)
+        first = next((d["version"] for d in decisions if d["agent"] == 0), None)
         return episode_record(
             seed=ctl.seed, planner=planner_label(specs), agents=ctl.agents,
             scenario=sc.model_dump(), trace_curve=self.trace_curve,
@@ -218,6 +220,7 @@ class Monitor:
             lockstep=ctl.lockstep,
             order="lockstep" if ctl.lockstep else ctl.order,
             planners=specs,
+            planner_version=first,
             distances=[self.agents[j].distance for j in range(ctl.agents)],
             complete=complete,
             monitor_counters=self.counters.snapshot(),
