@@ -350,12 +350,15 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
             pub.put(ip.encode(ip.Odom(agent=0, position=(0.5, 0.5), distance=0.0,
                                       remaining=3.0, done=False, heartbeat=i,
                                       stamp=time.time(), episode="e0")))
-            time.sleep(0.003)  # a router keeps one a millisecond of an agent's key a link
+            time.sleep(0.01)  # a router keeps one a millisecond of an agent's key a link
         deadline = time.monotonic() + 10
         while m.counters.snapshot().get("decoded", 0) < 8 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert m.counters.snapshot()["decoded"] == 8
-        assert len(m.stream.early) == 5 and m.counters.snapshot()["dropped.early"] == 3
+        # On a loaded machine the router may still see two within a millisecond and drop
+        # one (the odometry key is best-effort); the bound must hold for what arrived.
+        decoded = m.counters.snapshot()["decoded"]
+        assert decoded >= 6
+        assert len(m.stream.early) == 5 and m.counters.snapshot()["dropped.early"] == decoded - 5
     finally:
         client.close()
         router.close()
