@@ -159,7 +159,6 @@ class ShootPlanner(BasePlanner):
     def step(self) -> float:
         return self.config.step or self.scenario.spacing
 
-
     def _warm_paths(self, position: np.ndarray, n: int) -> np.ndarray | None:
         """n paths that keep a random prefix of the previous plan's rest and walk on from
         its end, heading on from its last step; None if there is nothing to warm from."""
@@ -184,7 +183,7 @@ class ShootPlanner(BasePlanner):
 
     def _draw(self, position: np.ndarray) -> np.ndarray:
         cfg = self.config
-        warm = self._warm_paths(position, min(cfg.warm, cfg.candidates))
+        warm = self._warm_paths(position, cfg.warm)  # at most the candidates (checked)
         cold_n = cfg.candidates - (0 if warm is None else len(warm))
         cold = cold_walks(self.rng, position, cold_n, cfg.horizon, self.step, cfg.turn)
         return cold if warm is None else np.concatenate([warm, cold], axis=0)
