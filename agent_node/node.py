@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
+import resource
 import threading
 import time
 from pathlib import Path
@@ -143,6 +144,7 @@ class AgentNode:
         self.latencies.append(time.time() - msg.stamp)
 
     def _on_stats(self, query: zenoh.Query) -> None:
+        self._count_process()
         reply = ip.Stats(agent=self.id, counters=self.counters.snapshot())
         # Our own key, not the query's: a wildcard query must see one reply per agent.
         query.reply(ip.keys.stats(self.team, self.id), ip.encode(reply))
@@ -291,6 +293,7 @@ class AgentNode:
                                 "distance %.3f; deciding without it", head, quiet, distance)
                     continue
             self.cv.wait(0.1)  # every applied message notifies; the timeout is for _gone
+            self.counters.count("order.wakeups")
         waited = time.monotonic() - t0
         if waited > 1e-3:
             self.counters.count("order.waits")
@@ -376,24 +379,30 @@ class AgentNode:
                  ctl.lockstep)
         seq = 0
         while not self.stop.is_set():
+            c0 = time.thread_time_ns()
             with self.cv:
                 waited, missed = self._wait_turn(state.distance)
                 if self.stop.is_set():
                     break
                 batches, self.pending = sorted(self.pending, key=lambda b: b[0]), []
                 peers = self._peer_intents()
+            c1 = time.thread_time_ns()
             t0 = time.perf_counter()
             for _, points, values in batches:  # global event order (distance, id)
                 belief.add(points, values)
             gp_update = time.perf_counter() - t0
+            c2 = time.thread_time_ns()
+            self.counters.count("fuse.batches", len(batches))
             obs = Observation(position=state.position.copy(), remaining=sc.budget - state.distance,
                               distance=state.distance, residual=state.residual, belief=belief,
                               roadmap=roadmap, peers=peers)
             t0 = time.perf_counter()
             plan = planner.plan(obs)
             seconds = time.perf_counter() - t0
+            c3 = time.thread_time_ns()
             self.signature = b""
             meas, values, walked, rest = execute_plan(sc, self.measure, state, plan)
+            c4, t4 = time.thread_time_ns(), time.perf_counter()
             done = is_done(sc, state, walked)
             it = plan.intent
             # The track file first, so that whoever sees our batch can read it.
@@ -421,10 +430,25 @@ class AgentNode:
                                max(sc.budget - state.distance, 0.0), done)
             self._send_odom()
             self.counters.count("decisions")
+            c5 = time.thread_time_ns()
+            for name, ns in (("wait", c1 - c0), ("fuse", c2 - c1), ("plan", c3 - c2),
+                             ("move", c4 - c3), ("publish", c5 - c4)):
+                self.counters.count(f"cpu_us.{name}", ns // 1000)
+            self.counters.count("wall_us.wait", int(waited * 1e6))
+            self.counters.count("wall_us.move", int((t4 - t0 - seconds) * 1e6))
+            self.counters.count("wall_us.publish", int((time.perf_counter() - t4) * 1e6))
             seq += 1
             if done:
                 log.info("done at distance %.3f after %d decisions", state.distance, seq)
                 break
+
+    def _count_process(self) -> None:
+        """The process's CPU seconds and peak resident memory, as counters (set, not
+        added: a counter only grows, and these do too)."""
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        for name, value in (("cpu_ms.process", int((ru.ru_utime + ru.ru_stime) * 1e3)),
+                            ("rss_peak_kb", int(ru.ru_maxrss))):
+            self.counters.count(name, max(0, value - self.counters.get(name)))
 
     def _write_track(self) -> None:
         """This agent's part of the record (planning times, planned and executed paths),

@@ -178,6 +178,7 @@ class TeamStream:
 
     def _queue(self, queue, payload, arrived, asked: bool = False) -> None:
         size = payload_size(payload)
+        self.counters.count(f"recv_bytes.{queue[0]}", size)
         if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
             self._refused("oversize")
             return
@@ -251,16 +252,23 @@ class TeamStream:
         return n
 
     def handle(self, items) -> None:
+        t0 = time.thread_time_ns()
         decoded = []
         for (kind, sender), arrived, payload in items:  # decoding outside the lock
             msg = self._screen(kind, sender, payload)
             if msg is not None:
                 decoded.append((kind, sender, arrived, msg))
+        t1 = time.thread_time_ns()
         if decoded:
             with self.cv:
                 for item in decoded:
                     self._apply(*item)
                 self.cv.notify_all()
+            self.counters.count("stream.notifies")
+        # Always-on cost counters (CPU of this worker thread, microseconds): what a team's
+        # size costs each process (docs/SCALE.md).
+        self.counters.count("cpu_us.decode", (t1 - t0) // 1000)
+        self.counters.count("cpu_us.apply", (time.thread_time_ns() - t1) // 1000)
 
     def _screen(self, kind: str, sender: int, payload: Any) -> ip.Message | None:
         try:
@@ -370,9 +378,12 @@ class TeamStream:
                   "after_done" if peer.done else
                   "beyond_budget" if msg.distance > budget + EPS else
                   "distance_backwards" if msg.distance < peer.distance - EPS else None)
-        if reason is None and self.verifier is not None and len(msg.points) and not \
-                self.verifier.valid(msg.episode, sender, msg.points, msg.values, msg.signature):
-            reason = "bad_signature"  # values the world did not give: never fused
+        if reason is None and self.verifier is not None and len(msg.points):
+            t0 = time.thread_time_ns()
+            if not self.verifier.valid(msg.episode, sender, msg.points, msg.values,
+                                       msg.signature):
+                reason = "bad_signature"  # values the world did not give: never fused
+            self.counters.count("cpu_us.verify", (time.thread_time_ns() - t0) // 1000)
         if reason is not None:
             self._refused(reason)
             return

@@ -74,7 +74,8 @@ def bus_episode(sc: Scenario, spec: str, seed: int, order: str, out: Path,
             "decisions": len(record["decisions"]),
             "wait_s": waits,
             "deadline_missed": sum(1 for d in record["decisions"] if d.get("order_missed")),
-            "sent_per_agent": sent(stats), "latency_ms": [x * 1e3 for x in latencies],
+            "sent_per_agent": sent(stats), "costs": costs(stats),
+            "latency_ms": [x * 1e3 for x in latencies],
             "agent_peak_mb": float(np.mean(agent_mem)) if agent_mem else None,
             "peak_mb": mem, "paths": record["paths"]}
 
@@ -93,6 +94,52 @@ def sent(stats: dict) -> dict:
             if k.startswith(("sent.", "sent_bytes.")):
                 per.setdefault(k, []).append(v)
     return {k: float(np.mean(v)) for k, v in sorted(per.items())}
+
+
+COST_PREFIXES = ("cpu_us.", "wall_us.", "cpu_ms.", "recv_bytes.", "sent_bytes.", "order.",
+                 "stream.", "fuse.", "decisions", "rss_peak_kb")
+
+
+def costs(stats: dict) -> dict:
+    """Where an agent process's time went (its always-on cost counters), averaged over
+    the agents: CPU per part, wall time waiting and moving, wake-ups, bytes in and out."""
+    per: dict[str, list] = {}
+    for c in stats.values():
+        for k, v in c.items():
+            if k.startswith(COST_PREFIXES):
+                per.setdefault(k, []).append(v)
+    return {k: float(np.mean(v)) for k, v in sorted(per.items())}
+
+
+SPLIT = ("decode", "verify", "apply", "wait", "fuse", "plan", "move", "publish")
+
+
+def split_markdown(rows: list[dict]) -> str:
+    """Per (planner, agents, order): an agent's CPU seconds an episode by part, its wall
+    time waiting, wake-ups per decision, bytes in and out, peak memory."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r["repeat"] is None and r.get("costs"):
+            groups.setdefault((r["planner"], r["agents"], r["order"]), []).append(r)
+    head = ["planner", "agents", "order", "episode (s)", "process CPU (s)",
+            *[f"{p} CPU (s)" for p in SPLIT], "wait wall (s)", "wake-ups/decision",
+            "notifies/decision", "MB in", "MB out", "peak MB"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (planner, agents, order), rs in sorted(groups.items()):
+        def m(key, scale=1.0, rs=rs):
+            return float(np.mean([r["costs"].get(key, 0.0) for r in rs])) * scale
+
+        dec = max(m("decisions"), 1.0)
+        recv = sum(m(k) for k in {k for r in rs for k in r["costs"] if k.startswith("recv_b")})
+        out = sum(m(k) for k in {k for r in rs for k in r["costs"] if k.startswith("sent_b")})
+        cells = [planner, agents, order, f"{np.mean([r['episode_s'] for r in rs]):.2f}",
+                 f"{m('cpu_ms.process', 1e-3):.2f}",
+                 *[f"{m(f'cpu_us.{p}', 1e-6):.2f}" for p in SPLIT],
+                 f"{m('wall_us.wait', 1e-6):.2f}", f"{m('order.wakeups') / dec:.1f}",
+                 f"{m('stream.notifies') / dec:.1f}", f"{recv / 2**20:.2f}",
+                 f"{out / 2**20:.3f}", f"{m('rss_peak_kb', 1 / 1024):.0f}"]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines)
 
 
 def identical_paths(paths: list) -> bool:
@@ -268,7 +315,7 @@ def main(argv=None) -> int:
               "machine": machine(), "deadline_s": args.deadline, "summary": summary,
               "spread": spreads}
     (args.out / "busbench.json").write_text(json.dumps(report, indent=2))
-    md = markdown(summary, spreads)
+    md = markdown(summary, spreads) + "\n\n" + split_markdown(rows)
     (args.out / "busbench.md").write_text(md + "\n")
     print(md)
     return 0
