@@ -241,7 +241,8 @@ def plot(
     agent: int = typer.Option(0, help="the agent whose own intent is drawn"),
     dpi: int = typer.Option(80, min=20, max=600, help="pixels per inch of the picture"),
     bench_dir: Optional[Path] = typer.Option(None, "--bench",
-                                             help="draw a bench: Table 1 and trace curves"),
+                                             help="draw a bench (Table 1, trace curves), or a "
+                                             "costbench DIR or cost-growth CSV"),
 ):
     """Draw an episode (the paper's Fig. 1) or a bench (Table 1 and trace curves)."""
     from launcher.plot import PlotError, plot_bench, plot_record

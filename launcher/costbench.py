@@ -10,9 +10,12 @@ by default: a cost figure selects nothing, but it need not touch the test seeds 
     python -m launcher.costbench --planners greedy,rigtree,aid --agents 3,5,10,20,50 \
         --budgets 3,6,9,12 --seeds 100 --out DIR
 
-writes DIR/costbench.json; `aid plot --bench DIR` draws it. `--scoring reference,fast`
-measures the earlier scoring path beside the current one in the same run (the ratio is the
-figure that counts on a loaded machine).
+writes DIR/costbench.json; `aid plot --bench DIR` draws it. `--csv FILE` writes one row
+an episode (launcher/growth.py), the form docs/bench keeps; `aid plot --bench FILE` draws
+it with each exponent's interval. `--scoring reference,fast` measures the earlier scoring
+path beside the current one in the same run (the ratio is the figure that counts on a
+loaded machine). Whole episodes, not a few decisions of each: a decision's cost depends on
+how far into the episode it is (the belief's size, the peers' unwalked plans).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import numpy as np  # noqa: E402
+from launcher.growth import all_curves, write_csv  # noqa: E402
 
 FILE = "costbench.json"
 SCORINGS = ("fast", "reference")
@@ -50,9 +53,10 @@ def episode_cost(spec: str, agents: int, budget: float, seed: int, scoring: str)
         sc = Scenario(agents=agents, budget=budget)
         planners = [make_planner(spec) for _ in range(agents)]
         cpu: list[float] = []
+        sizes: list[tuple[int, int]] = []
         for p in planners:
             p.warm_up()
-            p.plan = cpu_timed(p.plan, cpu)
+            p.plan = cpu_timed(p.plan, cpu, sizes)
         t0 = time.perf_counter()
         rec = run_episode(sc, seed, planners, planner_name=spec).record
         wall = time.perf_counter() - t0
@@ -71,49 +75,26 @@ def episode_cost(spec: str, agents: int, budget: float, seed: int, scoring: str)
             "episode_s": wall,
             "decision_ms": 1e3 * statistics.median(d["seconds"] for d in decisions),
             "decision_cpu_ms": 1e3 * statistics.median(cpu),
+            "measurements": statistics.median(n for n, _ in sizes),
+            "peer_points": statistics.median(p for _, p in sizes),
             "parts_ms": {k: 1e3 * statistics.median(v) for k, v in parts.items()}}
 
 
-def cpu_timed(plan, into: list[float]):
-    """plan, recording the CPU seconds of this thread each call takes: on a shared machine
-    the wall clock also counts the time other processes held the core."""
+def cpu_timed(plan, into: list[float], sizes: list[tuple[int, int]] | None = None):
+    """plan, recording the CPU seconds of this thread each call takes (on a shared machine
+    the wall clock also counts the time other processes held the core) and, into `sizes`,
+    the belief's measurements and the peers' planned points it decided on."""
+    from agent_node.planners.base import peer_virtual_points
+
     def timed(obs):
         t0 = time.thread_time()
         out = plan(obs)
         into.append(time.thread_time() - t0)
+        if sizes is not None:
+            sizes.append((obs.belief.n, len(peer_virtual_points(obs.peers))))
         return out
 
     return timed
-
-
-def power_fit(xs, ys) -> dict:
-    """t = a x^b by least squares on logs; b is the growth exponent."""
-    x, y = np.log(np.asarray(xs, float)), np.log(np.asarray(ys, float))
-    if len(x) < 2 or np.ptp(x) == 0:
-        return {"a": float("nan"), "b": float("nan"), "points": len(x)}
-    b, loga = np.polyfit(x, y, 1)
-    return {"a": float(np.exp(loga)), "b": float(b), "points": len(x)}
-
-
-def curves(rows: list[dict], axis: str) -> list[dict]:
-    """Per (planner, scoring): the axis values, the median over seeds of the decision's
-    median time (and of each part), and the power-law fit."""
-    out = []
-    keys = sorted({(r["planner"], r["scoring"]) for r in rows if r["axis"] == axis})
-    for spec, scoring in keys:
-        mine = [r for r in rows if r["axis"] == axis and (r["planner"], r["scoring"]) ==
-                (spec, scoring)]
-        xs = sorted({r[axis] for r in mine})
-        at = {x: [r for r in mine if r[axis] == x] for x in xs}
-        ms = [statistics.median(r["decision_ms"] for r in at[x]) for x in xs]
-        cpu = [statistics.median(r["decision_cpu_ms"] for r in at[x]) for x in xs]
-        names = sorted({k for r in mine for k in r["parts_ms"]})
-        parts = {k: [statistics.median(r["parts_ms"].get(k, 0.0) for r in at[x]) for x in xs]
-                 for k in names}
-        out.append({"planner": spec, "scoring": scoring, "axis": axis, "x": xs,
-                    "decision_ms": ms, "decision_cpu_ms": cpu, "parts_ms": parts,
-                    "fit": power_fit(xs, cpu), "fit_wall": power_fit(xs, ms)})
-    return out
 
 
 def run(specs, agents, budgets, seeds, scorings, fixed_agents=3, fixed_budget=3.0,
@@ -145,7 +126,7 @@ def run(specs, agents, budgets, seeds, scorings, fixed_agents=3, fixed_budget=3.
 
 
 def summary(rows: list[dict], fixed_agents: int, fixed_budget: float) -> dict:
-    return {"rows": rows, "curves": curves(rows, "agents") + curves(rows, "budget"),
+    return {"rows": rows, "curves": all_curves(rows),
             "fixed": {"agents": fixed_agents, "budget": fixed_budget}}
 
 
@@ -163,8 +144,11 @@ def main(argv=None) -> None:
     ap.add_argument("--fixed-budget", type=float, default=3.0, help="budget of the team curve")
     ap.add_argument("--seeds", default="100", help="seeds (default: one validation seed)")
     ap.add_argument("--scoring", default="fast", help="scoring paths: fast, reference or both")
-    ap.add_argument("--out", type=Path, required=True, help="directory for costbench.json")
+    ap.add_argument("--out", type=Path, help="directory for costbench.json")
+    ap.add_argument("--csv", type=Path, help="also (or only) one row an episode, in this CSV")
     a = ap.parse_args(argv)
+    if a.out is None and a.csv is None:
+        ap.error("give --out DIR (costbench.json), --csv FILE, or both")
     from agent_node.planners import split_specs
 
     def ints(text: str, flag: str, kind=int) -> list:
@@ -198,10 +182,15 @@ def main(argv=None) -> None:
                         *(sys.argv[1:] if argv is None else argv)],
             "git_revision": git_revision(), "machine": machine(),
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "threads": 1}
-    a.out.mkdir(parents=True, exist_ok=True)
+    for d in (a.out, a.csv.parent if a.csv else None):
+        if d is not None:
+            d.mkdir(parents=True, exist_ok=True)
 
     def write(result: dict) -> None:
-        atomic_write_text(a.out / FILE, json.dumps({**result, **meta}, indent=1) + "\n")
+        if a.out is not None:
+            atomic_write_text(a.out / FILE, json.dumps({**result, **meta}, indent=1) + "\n")
+        if a.csv is not None:
+            write_csv(a.csv, result["rows"])
 
     result = run(specs, ints(a.agents, "--agents"), ints(a.budgets, "--budgets", float),
                  seeds, scorings, a.fixed_agents, a.fixed_budget, on_rows=write)
@@ -211,8 +200,10 @@ def main(argv=None) -> None:
         print(f"{c['planner']:>22s} {c['scoring']:9s} vs {c['axis']:6s}: "
               + "  ".join(f"{x:g}:{t:.1f}" for x, t in zip(c["x"], c["decision_cpu_ms"],
                                                           strict=True))
-              + f"  CPU ms  ~ x^{f['b']:.2f}")
-    print(f"wrote {a.out / FILE}")
+              + f"  CPU ms  ~ x^{f['b']:.2f} [{f['lo']:.2f}, {f['hi']:.2f}]")
+    for path in (a.out / FILE if a.out else None, a.csv):
+        if path is not None:
+            print(f"wrote {path}")
 
 
 if __name__ == "__main__":

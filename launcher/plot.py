@@ -1,4 +1,5 @@
-"""`aid plot`: pictures of recorded episodes (the paper's Fig. 1) and of benches (Table 1).
+"""`aid plot`: pictures of recorded episodes (the paper's Fig. 1); the bench pictures are in
+launcher/plot_bench.py, reading records in launcher/plot_records.py.
 
 An episode record holds every measurement, so the beliefs are rebuilt here with
 belief_service rather than stored: the GP from the measurements, the truth from the seed.
@@ -7,14 +8,12 @@ belief_service rather than stored: the GP from the measurements, the truth from 
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
 import matplotlib.pyplot as plt
-import matplotlib.ticker
 import numpy as np
 from matplotlib.patches import Ellipse
 
@@ -26,74 +25,20 @@ from belief_service.metric import covariance_trace, high_interest
 from belief_service.raster import FieldError
 from belief_service.scenario import Scenario
 from belief_service.sources import describe
+from launcher.plot_bench import bench_figure, plot_bench  # noqa: F401  (aid plot --bench)
+from launcher.plot_records import (  # noqa: F401  (the names `aid plot` and its tests use)
+    COLORS,
+    PlotError,
+    load_records,
+    records_file,
+    select,
+)
 
 matplotlib.use("Agg")  # files only, never a window
 
 EPS = 1e-6
 FINE = 100  # points per axis for the truth and the intent density (the GP lives on its grid)
 EXTENT = (0.0, 1.0, 0.0, 1.0)
-COLORS = plt.get_cmap("tab10").colors
-
-
-class PlotError(ValueError):
-    """A record that cannot be plotted; `param` names the argument to blame."""
-
-    def __init__(self, param: str, message: str):
-        super().__init__(message)
-        self.param = param
-
-
-# --- reading records -----------------------------------------------------------------------------
-
-
-def records_file(path: Path) -> Path:
-    """A records.jsonl/record.jsonl file, or the one inside a run or bench directory."""
-    if path.is_dir():
-        for name in ("records.jsonl", "record.jsonl"):
-            if (path / name).is_file():
-                return path / name
-        raise PlotError("RECORD", f"{path} holds no records.jsonl or record.jsonl")
-    if not path.is_file():
-        raise PlotError("RECORD", f"{path} does not exist")
-    return path
-
-
-def load_records(path: Path) -> list[dict]:
-    if path.suffix == ".mcap" and path.is_file():  # a recording: rebuilt from its messages
-        from launcher.mcap_io import RecordingError, record_from_mcap
-
-        try:
-            return [record_from_mcap(path)]
-        except RecordingError as e:
-            raise PlotError("RECORD", f"{path}: {e}" if str(path) not in str(e)
-                            else str(e)) from None
-    file = records_file(path)
-    records = []
-    for n, line in enumerate(file.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            records.append(json.loads(line))
-        except ValueError as e:
-            raise PlotError("RECORD", f"{file}:{n} is not JSON ({e})") from None
-    if not records:
-        raise PlotError("RECORD", f"{file} holds no records")
-    return records
-
-
-def select(records: list[dict], seed: int | None = None, planner: str | None = None,
-           agents: int | None = None) -> dict:
-    """The first record matching every given selector."""
-    for flag, key, value in (("--planner", "planner", planner), ("--agents", "agents", agents),
-                             ("--episode", "seed", seed)):
-        if value is None:
-            continue
-        matching = [r for r in records if r.get(key) == value]
-        if not matching:
-            have = sorted({str(r.get(key)) for r in records})
-            raise PlotError(flag, f"no record with {key} {value} (have: {', '.join(have)})")
-        records = matching
-    return records[0]
 
 
 # --- replaying an episode up to a team distance --------------------------------------------------
@@ -340,132 +285,3 @@ def plot_record(path: Path, seed=None, at=None, out=None, animate=False, planner
         plt.close(fig)
     return out
 
-
-# --- the bench picture ---------------------------------------------------------------------------
-
-
-def bench_groups(records: list[dict]) -> tuple[list[str], list[int], dict]:
-    planners = list(dict.fromkeys(r["planner"] for r in records))
-    sizes = sorted({int(r["agents"]) for r in records})
-    groups: dict[tuple[str, int], list[dict]] = {}
-    for r in records:
-        groups.setdefault((r["planner"], int(r["agents"])), []).append(r)
-    return planners, sizes, groups
-
-
-def mean_curve(recs: list[dict], xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std over episodes of trace against team distance, held after each end."""
-    ys = []
-    for r in recs:
-        c = np.asarray(r["trace_curve"], float).reshape(-1, 2)
-        ys.append(np.interp(xs, np.maximum.accumulate(c[:, 0]), c[:, 1]))
-    ys = np.array(ys)
-    return ys.mean(axis=0), ys.std(axis=0)
-
-
-def bars(ax, planners, sizes, groups, key: str, ylabel: str) -> None:
-    width = 0.8 / len(planners)
-    for k, p in enumerate(planners):
-        xs, means, stds = [], [], []
-        for j, n in enumerate(sizes):
-            if (p, n) in groups:
-                v = np.array([r[key] for r in groups[(p, n)]], float)
-                xs.append(j + (k - (len(planners) - 1) / 2) * width)
-                means.append(v.mean())
-                stds.append(v.std())
-        ax.bar(xs, means, width, yerr=stds, capsize=3, color=COLORS[k % len(COLORS)],
-               label=p)
-    ax.set_xticks(range(len(sizes)), [f"{n} agents" for n in sizes])
-    ax.set_ylabel(ylabel)
-
-
-def bench_figure(records: list[dict], dpi: int = 80):
-    planners, sizes, groups = bench_groups(records)
-    ncols = 2 + len(sizes)
-    fig, axes = plt.subplots(1, ncols, figsize=(4.2 * ncols, 3.8), dpi=dpi,
-                             layout="constrained")
-    bars(axes[0], planners, sizes, groups, "final_trace", "final covariance trace")
-    axes[0].set_title("final trace (mean +- std)")
-    axes[0].legend(fontsize=8)
-    bars(axes[1], planners, sizes, groups, "wall_time_s", "seconds per episode")
-    axes[1].set_title("time per episode (mean +- std)")
-    times = [r["wall_time_s"] for r in records if r["wall_time_s"] > 0]
-    if times and max(times) / min(times) > 50:  # planners differ by orders of magnitude
-        axes[1].set_yscale("log")
-    for ax, n in zip(axes[2:], sizes, strict=True):
-        for k, p in enumerate(planners):
-            recs = groups.get((p, n))
-            if not recs:
-                continue
-            end = max(r["trace_curve"][-1][0] for r in recs)
-            xs = np.linspace(0.0, end, 101)
-            m, s = mean_curve(recs, xs)
-            c = COLORS[k % len(COLORS)]
-            ax.plot(xs, m, color=c, label=f"{p} ({len(recs)} ep.)")
-            ax.fill_between(xs, m - s, m + s, color=c, alpha=0.2, lw=0)
-        ax.set_title(f"trace against team distance, {n} agents")
-        ax.set_xlabel("team distance")
-        ax.set_ylabel("covariance trace")
-        ax.legend(fontsize=8)
-    return fig, list(axes)
-
-
-def plot_bench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
-    """`aid plot --bench DIR`: Table 1 and the trace curves as one PNG; returns its path."""
-    if (path / "costbench.json").exists() or path.name == "costbench.json":
-        return plot_costbench(path, out, dpi)  # a costbench's directory or file
-    try:
-        records = load_records(path)
-    except PlotError as e:
-        raise PlotError("--bench", str(e)) from None
-    missing = [k for k in ("planner", "agents", "final_trace", "wall_time_s", "trace_curve")
-               if any(k not in r for r in records)]
-    if missing:
-        raise PlotError("--bench", f"records lack {', '.join(missing)}")
-    out = out or records_file(path).parent / "bench.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig, _ = bench_figure(records, dpi)
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
-    return out
-
-
-def plot_costbench(path: Path, out: Path | None = None, dpi: int = 80) -> Path:
-    """A costbench (launcher/costbench.py): decision time against team size and against
-    budget, log-log, one line per planner and scoring path, with its fitted exponent."""
-    file = path / "costbench.json" if path.is_dir() else path
-    try:
-        data = json.loads(file.read_text())
-        curves = data["curves"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise PlotError("--bench", f"{file}: not a costbench result ({e})") from None
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=dpi)
-    fixed = data.get("fixed", {})
-    titles = {"agents": f"decision time against team size (budget {fixed.get('budget')})",
-              "budget": f"decision time against budget ({fixed.get('agents')} agents)"}
-    for ax, axis in zip(axes, ("agents", "budget"), strict=True):
-        mine = [c for c in curves if c["axis"] == axis]
-        planners = sorted({c["planner"] for c in curves})  # one colour a planner
-        for c in mine:
-            label = c["planner"] + ("" if c["scoring"] == "fast" else f" ({c['scoring']})")
-            ax.loglog(c["x"], c.get("decision_cpu_ms", c["decision_ms"]),
-                      "o-" if c["scoring"] == "fast" else "o--",
-                      color=COLORS[planners.index(c["planner"]) % len(COLORS)],
-                      label=f"{label}: x^{c['fit']['b']:.2f}")
-        xs = sorted({x for c in mine for x in c["x"]})
-        ax.set_xticks(xs, [f"{x:g}" for x in xs])  # the measured sizes, not powers of ten
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        for fmt in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
-            fmt(matplotlib.ticker.FormatStrFormatter("%g"))
-        ax.set_title(titles[axis], fontsize=10)
-        ax.set_xlabel("agents" if axis == "agents" else "budget")
-        ax.set_ylabel("median CPU ms a decision")
-        ax.grid(True, which="both", alpha=0.3)
-        if mine:
-            ax.legend(fontsize=7)
-    fig.tight_layout()
-    out = out or file.parent / "costbench.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=dpi)
-    plt.close(fig)
-    return out
