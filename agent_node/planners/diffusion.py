@@ -27,7 +27,7 @@ import torch
 from agent_node.intent import fit_intent
 from agent_node.observation import build_frame, laplacian_encoding
 from agent_node.planners.base import Observation, Plan, cut_to_budget, peer_virtual_points
-from agent_node.planners.shoot import cold_walks
+from agent_node.planners.shoot import cem_refine, cold_walks
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
 from agent_node.policy.unet_gemm import GemmUnet
@@ -287,6 +287,14 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         peers = peer_virtual_points(obs.peers) if scored else np.zeros((0, 2))
         base = with_virtual(obs.belief, peers, self.virtual)
         traces = predicted_traces(base, way, sc.mu_th, sc.beta, self.virtual, mask)
+        if self.planning.refine:
+            def score(new: np.ndarray) -> np.ndarray:
+                return predicted_traces(base, new, sc.mu_th, sc.beta, self.virtual,
+                                        cut_to_budget(obs.position, new, obs.remaining))
+
+            way, traces = cem_refine(self.rng, obs.position, way, traces, score,
+                                     self.candidates, self.planning.refine,
+                                     self.planning.elite, sc.spacing)
         best = int(np.argmin(traces))
         path = way[best]
         pts = np.vstack([obs.position[None], path])

@@ -143,6 +143,27 @@ def circular_mean_std(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.arctan2(s, c), np.sqrt(-2.0 * np.log(r))
 
 
+def cem_refine(rng: np.random.Generator, start: np.ndarray, way: np.ndarray,
+               traces: np.ndarray, score, candidates: int, rounds: int, elite: int,
+               step: float) -> tuple[np.ndarray, np.ndarray]:
+    """The cross-entropy method over per-step headings: `rounds` draws of `candidates`
+    heading walks from start, each centred on the `elite` best paths so far (their circular
+    mean heading a step, their spread, at least MIN_SPREAD), scored by `score` ((n, T, 2) ->
+    (n,)); every path drawn is kept, so the best so far is never lost."""
+    horizon = way.shape[1]
+    for _ in range(rounds):
+        best = way[np.argsort(traces, kind="stable")[:elite]]
+        seg = np.diff(np.concatenate([np.broadcast_to(start, (len(best), 1, 2)), best], axis=1),
+                      axis=1)
+        mean, spread = circular_mean_std(np.arctan2(seg[..., 1], seg[..., 0]))
+        spread = np.maximum(spread, MIN_SPREAD)
+        heads = mean + spread * rng.normal(size=(candidates, horizon))
+        new = heading_walk(start, heads, step)
+        way = np.concatenate([way, new])
+        traces = np.concatenate([traces, score(new)])
+    return way, traces
+
+
 class ShootPlanner(BasePlanner):
     def __init__(self, name: str = "shoot", config: ShootConfig | None = None):
         self.name, self.config = name, config or ShootConfig()
@@ -194,21 +215,10 @@ class ShootPlanner(BasePlanner):
         return predicted_traces(base, way, sc.mu_th, sc.beta, "mean", mask)
 
     def _refine(self, obs: Observation, base, way: np.ndarray, traces: np.ndarray):
-        """The cross-entropy method over per-step headings: each draw is centred on the
-        elite paths so far (their mean heading, their spread), the best path always kept."""
         cfg = self.config
-        for _ in range(cfg.iterations - 1):
-            elite = way[np.argsort(traces, kind="stable")[: cfg.elite]]
-            seg = np.diff(np.concatenate([np.broadcast_to(obs.position, (len(elite), 1, 2)),
-                                          elite], axis=1), axis=1)
-            mean, spread = circular_mean_std(np.arctan2(seg[..., 1], seg[..., 0]))
-            spread = np.maximum(spread, MIN_SPREAD)
-            heads = mean + spread * self.rng.normal(size=(cfg.candidates, cfg.horizon))
-            new = heading_walk(obs.position, heads, self.step)
-            new_traces = self._score(obs, base, new)
-            way = np.concatenate([way, new])
-            traces = np.concatenate([traces, new_traces])
-        return way, traces
+        return cem_refine(self.rng, obs.position, way, traces,
+                          lambda new: self._score(obs, base, new), cfg.candidates,
+                          cfg.iterations - 1, cfg.elite, self.step)
 
     def plan(self, obs: Observation) -> Plan:
         cfg = self.config

@@ -30,7 +30,10 @@ Gaussian of the chosen path alone instead of all sampled waypoints, and `peer_in
 "ignored" scores the candidates without the peers' planned waypoints (both ignored: an agent
 that coordinates with nobody). `random_candidates` R > 0 scores R heading
 random walks (the `shoot` planner's cold draws, from the planner's own seeded stream) beside
-the network's `candidates`: a proposal mixture whose worth the bench measures.
+the network's `candidates`: a proposal mixture whose worth the bench measures. `refine` R > 0
+searches on from the network's proposals: R rounds of the cross-entropy method (`shoot`'s,
+agent_node/planners/shoot.py), each drawing `candidates` heading walks around the `elite`
+best paths so far, so the network proposes where to look and the search refines it.
 """
 
 from __future__ import annotations
@@ -66,6 +69,8 @@ class PlanningConfig:
     peer_plans: str = "scored"  # score on the peers' planned waypoints, or "ignored"
     random_candidates: int = 0  # heading random walks (`shoot`'s) scored beside the network's
     hold: int = 0  # decisions in a row that may walk on along the last plan (docs/SCORING.md)
+    refine: int = 0  # cross-entropy rounds of `candidates` walks after the network's draw
+    elite: int = 8  # paths a refine round is centred on
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -93,7 +98,11 @@ class PlanningConfig:
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
-        for name in ("warm_candidates", "warm_level", "random_candidates", "hold"):
+        positive_int("elite", self.elite)
+        if self.refine and self.elite > self.candidates + self.random_candidates:
+            raise PlanningError(f"planning elite={self.elite} exceeds the paths drawn before "
+                                f"refining ({self.candidates + self.random_candidates})")
+        for name in ("warm_candidates", "warm_level", "random_candidates", "hold", "refine"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise PlanningError(f"planning {name} must be an integer >= 0, got {v!r}")
@@ -172,7 +181,8 @@ DEFAULT = PlanningConfig()
 FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sampler": str,
                "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
                "kernels": str, "intent": str, "peer_intents": str,
-               "peer_plans": str, "random_candidates": int, "hold": int}
+               "peer_plans": str, "random_candidates": int, "hold": int,
+               "refine": int, "elite": int}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
