@@ -99,9 +99,6 @@ class PlanningConfig:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
         positive_int("elite", self.elite)
-        if self.refine and self.elite > self.candidates + self.random_candidates:
-            raise PlanningError(f"planning elite={self.elite} exceeds the paths drawn before "
-                                f"refining ({self.candidates + self.random_candidates})")
         for name in ("warm_candidates", "warm_level", "random_candidates", "hold", "refine"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -127,6 +124,9 @@ class PlanningConfig:
         if self.sampler == "ddim" and self.steps is not None and self.steps > denoise_steps:
             raise PlanningError(f"planning steps={self.steps} exceeds the checkpoint's "
                                 f"{denoise_steps} denoising steps")
+        if self.refine and self.elite > self.candidates + self.random_candidates:
+            raise PlanningError(f"planning elite={self.elite} exceeds the paths drawn before "
+                                f"refining ({self.candidates + self.random_candidates})")
         if self.warm_candidates > self.candidates:
             raise PlanningError(f"planning warm_candidates={self.warm_candidates} exceeds "
                                 f"candidates={self.candidates}")
