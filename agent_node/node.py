@@ -44,22 +44,23 @@ import zenoh
 
 import intent_proto as ip
 from agent_node.episode import AgentState, execute_plan, is_done
+from agent_node.fusion import FusionQueue, fuse
 from agent_node.intent import Intent
 from agent_node.planners import make_planner
 from agent_node.planners.base import LearnedPlanner, Observation, Planner
+from agent_node.turn import INTENT_TTL_S, DecisionOrder  # noqa: F401  (its public names)
 from belief_service import atomic, bus
 from belief_service.field import make_roadmap, new_belief, start_point
-from belief_service.scenario import EPS, Scenario
+from belief_service.scenario import Scenario
 from belief_service.stream import TeamStream
 
 log = logging.getLogger("agent")
 
-INTENT_TTL_S = 10.0  # free-running: a peer's intent older than this is no longer used
 MEASURE_TIMEOUT_S = 10.0  # give up on a world that does not answer
 SEND_KINDS = ("odom", "measurements", "intent")
 
 
-class AgentNode:
+class AgentNode(DecisionOrder):
     def __init__(self, session, team: str, agent_id: int, planner: str,
                  out: Path | None = None, stop: threading.Event | None = None,
                  episode: str | None = None):
@@ -70,7 +71,11 @@ class AgentNode:
         self.stop = stop or threading.Event()
         self.control: ip.Control | None = None
         self.scenario: Scenario | None = None
-        self.pending: list[tuple[tuple[float, int], np.ndarray, np.ndarray]] = []
+        # Peers' batches (and our own) wait here until we plan: fused lazily, in one block
+        # (agent_node/fusion.py); `belief` is the episode's, touched by this thread only.
+        self.queue = FusionQueue()
+        self.belief = None
+        self.waiting: set[int] | None = None  # the peers _wait_turn waits for, while it does
         self.latencies: list[float] = []  # intent publish -> fused here, seconds
         self.odom_state = None  # (position, distance, remaining, done), swapped whole
         self.heartbeats = 0
@@ -86,7 +91,8 @@ class AgentNode:
         self.stream = TeamStream(self.counters, self.cv, me=agent_id, episode=episode,
                                  died=lambda j: self.alive.died("agent", j),
                                  on_start=self._on_start, on_stop=self._on_stop,
-                                 on_batch=self._on_batch, on_intent=self._on_intent)
+                                 on_batch=self._on_batch, on_intent=self._on_intent,
+                                 wakes=self._wakes)
         self.peers = self.stream.peers  # filled in place at the start
         self.pub = {k: bus.publisher(session, ip.keys.agent_key(team, agent_id, k), k)
                     for k in SEND_KINDS}
@@ -133,7 +139,7 @@ class AgentNode:
         self.stop.set()
 
     def _on_batch(self, sender: int, _peer, msg: ip.MeasurementBatch, decided_at: float) -> None:
-        self.pending.append(((decided_at, sender), np.array(msg.points), np.array(msg.values)))
+        self.queue.put((decided_at, sender), msg.points, msg.values)
 
     def _on_intent(self, _sender: int, peer, msg: ip.Intent) -> None:
         peer.intent = Intent(np.array(msg.mean), np.array(msg.cov), np.array(msg.waypoints),
@@ -223,104 +229,6 @@ class AgentNode:
         self.counters.count(f"sent.{kind}")
         self.counters.count(f"sent_bytes.{kind}", len(data))
 
-    # --- the wait set ------------------------------------------------------------------------
-
-    def _gone(self, j: int, peer, now: float) -> bool:
-        """Dead (token gone, which a stopped process's lease expiry also brings) or, where
-        odometry is followed (async order), hung (none for HANG_S): no longer waited for."""
-        why = self.stream.gone(j, now)
-        return why == "dead" or (why == "hung" and self.odom_sub is not None)
-
-    def _blocking(self, distance: float) -> list[int]:
-        """The live peers this agent waits for before it decides at `distance`.
-
-        lockstep and sequential (the free-running default) wait for the same thing: every
-        peer's latest intent (it follows its batch at once), and every unfinished peer that
-        comes before us in (distance, id) order, until its plan and measurements for that
-        point have arrived: the engine's sequential assignment. Sequential gives up on
-        them after the control's order_deadline (see _wait_turn); lockstep never does.
-        async (the old free-running order) waits only while we are ahead of a peer.
-        """
-        now = time.monotonic()
-        me = (distance, self.id)
-        ordered = not self._async()
-        out = []
-        for j, p in self.peers.items():
-            if self._gone(j, p, now):
-                continue
-            if ordered:  # odometry is not followed here: p.odom_* stay at their start
-                if p.intent_seq < p.batches - 1 or (not p.done and (p.distance, j) < me):
-                    out.append(j)
-            elif not (p.done or p.odom_done) and distance > max(p.distance,
-                                                               p.odom_distance) + EPS:
-                out.append(j)
-        return out
-
-    def _wait_turn(self, distance: float) -> tuple[float, list[int]]:
-        """Block (holding the lock) until it is our turn to decide at `distance`; returns
-        (seconds waited, the peers given up on).
-
-        In the sequential order we give up on the head of the queue, the blocking peer
-        that comes first in (distance, id) order and so waits for nobody, once it has
-        made no progress (no batch or intent) for order_deadline seconds since it became
-        the head. A chain of peers deciding one after another keeps us waiting; a stopped
-        or lost one costs each of its followers about one deadline, not one per follower.
-        """
-        ctl = self.control
-        t0 = time.monotonic()
-        sequential = not ctl.lockstep and ctl.order == "sequential"
-        missed: list[int] = []
-        head, head_since = None, t0
-        asked = t0
-        while not self.stop.is_set():
-            blocking = [j for j in self._blocking(distance) if j not in missed]
-            if not blocking:
-                break
-            now = time.monotonic()
-            progress = max([self.peers[j].last_progress for j in blocking] + [asked])
-            if now - progress >= bus.ASK_AGAIN_S:  # stalled: a message may have been lost
-                asked = now
-                bus.ask_again(self.session, self.team, self.stream, self.counters)
-            if sequential:
-                first = min(blocking, key=lambda j: (self.peers[j].distance, j))
-                if first != head:  # a peer waiting behind others was not stalled
-                    head, head_since = first, time.monotonic()
-                quiet = time.monotonic() - max(head_since, self.peers[head].last_progress)
-                if quiet >= ctl.order_deadline:
-                    missed.append(head)
-                    self.counters.count("order.deadline_missed")
-                    log.warning("order deadline: no progress from agent %d for %.1f s at "
-                                "distance %.3f; deciding without it", head, quiet, distance)
-                    continue
-            self.cv.wait(0.1)  # every applied message notifies; the timeout is for _gone
-            self.counters.count("order.wakeups")
-        waited = time.monotonic() - t0
-        if waited > 1e-3:
-            self.counters.count("order.waits")
-        self.counters.count("order.wait_ms", int(round(waited * 1e3)))
-        return waited, missed
-
-    def _async(self) -> bool:
-        return not self.control.lockstep and self.control.order == "async"
-
-    def _peer_intents(self) -> dict[int, Intent]:
-        """Peers' latest intents in id order (the engine's dict order: first decisions
-        happen in id order at distance 0). In the async order stale ones expire, but a done
-        peer's last intent (empty waypoints) is kept, as the engine keeps it; in the ordered
-        ones an intent stands until the peer's next, as in the engine. Its age is on our
-        clock, from its arrival: the sender's may be another machine's, set otherwise."""
-        now = time.monotonic()
-        out = {}
-        for j in sorted(self.peers):
-            p = self.peers[j]
-            if p.intent is None:
-                continue
-            if (self._async() and not (p.done or p.odom_done)
-                    and now - p.intent_arrived > INTENT_TTL_S):
-                continue
-            out[j] = p.intent
-        return out
-
     # --- the episode -------------------------------------------------------------------------
 
     def measure(self, points: np.ndarray) -> np.ndarray:
@@ -359,6 +267,7 @@ class AgentNode:
 
     def _episode(self) -> None:
         ctl, sc = self.control, self.scenario
+        self._count_process("cpu_ms.startup")  # what the process cost before the episode
         spec = ctl.planners.get(self.id, self.spec)
         if spec != self.spec:
             self.planner, self.spec = make_planner(spec), spec
@@ -371,7 +280,7 @@ class AgentNode:
         start = start_point(ctl.seed)
         state = AgentState(start.copy(), path=[start.tolist()])
         roadmap = make_roadmap(sc, ctl.seed) if planner.needs_roadmap else None
-        belief = new_belief(sc)
+        belief = self.belief = new_belief(sc)
         self.track = {"agent": self.id, "planner": spec, "episode": ctl.episode,
                       "seed": ctl.seed, "decisions": [], "intents": [], "path": state.path,
                       "done": False}
@@ -384,12 +293,11 @@ class AgentNode:
                 waited, missed = self._wait_turn(state.distance)
                 if self.stop.is_set():
                     break
-                batches, self.pending = sorted(self.pending, key=lambda b: b[0]), []
+                batches = self.queue.take()  # in the global event order (distance, id)
                 peers = self._peer_intents()
             c1 = time.thread_time_ns()
             t0 = time.perf_counter()
-            for _, points, values in batches:  # global event order (distance, id)
-                belief.add(points, values)
+            fuse(belief, batches, self.counters)
             gp_update = time.perf_counter() - t0
             c2 = time.thread_time_ns()
             self.counters.count("fuse.batches", len(batches))
@@ -421,7 +329,7 @@ class AgentNode:
                 agent=self.id, seq=seq, episode=ctl.episode, points=meas, values=values,
                 distance=state.distance, signature=self.signature))
             with self.cv:  # our own batch joins the queue: it is applied in order too
-                self.pending.append(((obs.distance, self.id), meas, values))
+                self.queue.put((obs.distance, self.id), meas, values)
             self._put("intent", ip.Intent(
                 agent=self.id, episode=ctl.episode, mean=it.mean, cov=it.cov,
                 waypoints=np.zeros((0, 2)) if done else rest, distance=it.distance,
@@ -442,11 +350,11 @@ class AgentNode:
                 log.info("done at distance %.3f after %d decisions", state.distance, seq)
                 break
 
-    def _count_process(self) -> None:
-        """The process's CPU seconds and peak resident memory, as counters (set, not
-        added: a counter only grows, and these do too)."""
+    def _count_process(self, cpu: str = "cpu_ms.process") -> None:
+        """The process's CPU milliseconds so far (as `cpu`) and its peak resident memory,
+        as counters (set, not added: a counter only grows, and these do too)."""
         ru = resource.getrusage(resource.RUSAGE_SELF)
-        for name, value in (("cpu_ms.process", int((ru.ru_utime + ru.ru_stime) * 1e3)),
+        for name, value in ((cpu, int((ru.ru_utime + ru.ru_stime) * 1e3)),
                             ("rss_peak_kb", int(ru.ru_maxrss))):
             self.counters.count(name, max(0, value - self.counters.get(name)))
 

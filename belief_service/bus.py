@@ -183,10 +183,13 @@ def publisher(session: zenoh.Session, key: str, kind: str) -> zenoh.Publisher:
 ASK_AGAIN_S = 1.0
 
 
-def ask_again(session: zenoh.Session, team: str, stream, counters) -> None:
-    """Ask each peer's history queryable for what `stream` still misses from it; the
-    answers (the payloads as first sent) go through the stream's door like any message."""
+def ask_again(session: zenoh.Session, team: str, stream, counters, only=None) -> None:
+    """Ask each peer's history queryable for what `stream` still misses from it (from the
+    peers in `only`, where given); the answers (the payloads as first sent) go through the
+    stream's door like any message."""
     for agent, kind, seq in stream.missing():
+        if only is not None and agent not in only:
+            continue
         counters.count(f"asked.{kind}")
 
         def answer(reply, kind=kind, agent=agent) -> None:

@@ -108,14 +108,16 @@ class TeamStream:
     in tests) decodes and applies, holding `cv` while it changes state, and notifies it.
     Hooks, called with `cv` held: on_start(control, scenario), on_stop(control),
     on_batch(sender, peer, msg, decided_at), on_intent(sender, peer, msg) (keeps
-    `peer.intent`), on_odom(sender, peer, msg).
+    `peer.intent`), on_odom(sender, peer, msg); `wakes(kind, sender)`, where given, says
+    whether a message is worth notifying `cv` for (control always is).
     """
 
     def __init__(self, counters: ip.RejectCounter, cv: threading.Condition | None = None,
                  me: int | None = None, episode: str | None = None,
                  died: Callable[[int], bool] = lambda j: False,
                  on_start=_ignore, on_stop=_ignore, on_batch=_ignore, on_intent=_keep_intent,
-                 on_odom=_ignore, peer_type: type[Peer] = Peer):
+                 on_odom=_ignore, peer_type: type[Peer] = Peer,
+                 wakes: Callable[[str, int], bool] | None = None):
         self.counters = counters
         self.cv = cv or threading.Condition()
         self.me = me
@@ -129,6 +131,7 @@ class TeamStream:
         self.early: list = []  # (kind, sender, arrived, msg) decoded before the start
         self._died = died
         self._hooks = (on_start, on_stop, on_batch, on_intent, on_odom)
+        self._wakes = wakes
         self._peer_type = peer_type
         self._keys: dict[str, tuple[int, str]] = {}
         self._closed = threading.Event()
@@ -263,8 +266,10 @@ class TeamStream:
             with self.cv:
                 for item in decoded:
                     self._apply(*item)
-                self.cv.notify_all()
-            self.counters.count("stream.notifies")
+                if self._wakes is None or any(kind == "control" or self._wakes(kind, sender)
+                                              for kind, sender, _, _ in decoded):
+                    self.cv.notify_all()
+                    self.counters.count("stream.notifies")
         # Always-on cost counters (CPU of this worker thread, microseconds): what a team's
         # size costs each process (docs/SCALE.md).
         self.counters.count("cpu_us.decode", (t1 - t0) // 1000)

@@ -121,7 +121,7 @@ def split_markdown(rows: list[dict]) -> str:
     for r in rows:
         if r["repeat"] is None and r.get("costs"):
             groups.setdefault((r["planner"], r["agents"], r["order"]), []).append(r)
-    head = ["planner", "agents", "order", "episode (s)", "process CPU (s)",
+    head = ["planner", "agents", "order", "episode (s)", "process CPU (s)", "startup CPU (s)",
             *[f"{p} CPU (s)" for p in SPLIT], "wait wall (s)", "wake-ups/decision",
             "notifies/decision", "MB in", "MB out", "peak MB"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -133,7 +133,7 @@ def split_markdown(rows: list[dict]) -> str:
         recv = sum(m(k) for k in {k for r in rs for k in r["costs"] if k.startswith("recv_b")})
         out = sum(m(k) for k in {k for r in rs for k in r["costs"] if k.startswith("sent_b")})
         cells = [planner, agents, order, f"{np.mean([r['episode_s'] for r in rs]):.2f}",
-                 f"{m('cpu_ms.process', 1e-3):.2f}",
+                 f"{m('cpu_ms.process', 1e-3):.2f}", f"{m('cpu_ms.startup', 1e-3):.2f}",
                  *[f"{m(f'cpu_us.{p}', 1e-6):.2f}" for p in SPLIT],
                  f"{m('wall_us.wait', 1e-6):.2f}", f"{m('order.wakeups') / dec:.1f}",
                  f"{m('stream.notifies') / dec:.1f}", f"{recv / 2**20:.2f}",

@@ -38,6 +38,7 @@ LAYERS = {
     "agent_node.intent": AGENT,
     "agent_node.planners.base": AGENT,
     "agent_node.episode": AGENT,
+    "agent_node.fusion": AGENT,  # lazy fusion of queued measurements (numpy and the GP)
     # planners and the learned policy (torch)
     "agent_node.planners": PLANNERS,
     "agent_node.observation": PLANNERS,

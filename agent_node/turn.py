@@ -1,0 +1,161 @@
+"""Whose turn it is: the wait set of an agent on the bus, and the peers' intents it plans
+with (docs/DESIGN.md "Event order"; docs/guide/run.md "Decision order").
+
+A mixin of AgentNode (agent_node/node.py), which holds the state it reads: `peers` (the
+team stream's), `control`, `cv`, `counters`, `queue` and `belief`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from agent_node.fusion import BOUND_POINTS, fuse
+from agent_node.intent import Intent
+from belief_service import bus
+from belief_service.scenario import EPS
+
+log = logging.getLogger("agent")
+
+INTENT_TTL_S = 10.0  # free-running: a peer's intent older than this is no longer used
+ASK_AGAIN_MAX_S = 8.0  # a stalled wait asks again after 1, 2, 4, 8, 8, ... seconds
+
+
+class DecisionOrder:
+    """The waiting half of an agent: _wait_turn blocks until it may decide."""
+
+    def _gone(self, j: int, peer, now: float) -> bool:
+        """Dead (token gone, which a stopped process's lease expiry also brings) or, where
+        odometry is followed (async order), hung (none for HANG_S): no longer waited for."""
+        why = self.stream.gone(j, now)
+        return why == "dead" or (why == "hung" and self.odom_sub is not None)
+
+    def _blocking(self, distance: float) -> list[int]:
+        """The live peers this agent waits for before it decides at `distance`.
+
+        lockstep and sequential (the free-running default) wait for the same thing: every
+        peer's latest intent (it follows its batch at once), and every unfinished peer that
+        comes before us in (distance, id) order, until its plan and measurements for that
+        point have arrived: the engine's sequential assignment. Sequential gives up on
+        them after the control's order_deadline (see _wait_turn); lockstep never does.
+        async (the old free-running order) waits only while we are ahead of a peer.
+        """
+        now = time.monotonic()
+        me = (distance, self.id)
+        ordered = not self._async()
+        out = []
+        for j, p in self.peers.items():
+            if self._gone(j, p, now):
+                continue
+            if ordered:  # odometry is not followed here: p.odom_* stay at their start
+                if p.intent_seq < p.batches - 1 or (not p.done and (p.distance, j) < me):
+                    out.append(j)
+            elif not (p.done or p.odom_done) and distance > max(p.distance,
+                                                               p.odom_distance) + EPS:
+                out.append(j)
+        return out
+
+    def _wait_turn(self, distance: float) -> tuple[float, list[int]]:
+        """Block (holding the lock) until it is our turn to decide at `distance`; returns
+        (seconds waited, the peers given up on).
+
+        In the sequential order we give up on the head of the queue, the blocking peer
+        that comes first in (distance, id) order and so waits for nobody, once it has
+        made no progress (no batch or intent) for order_deadline seconds since it became
+        the head. A chain of peers deciding one after another keeps us waiting; a stopped
+        or lost one costs each of its followers about one deadline, not one per follower.
+        """
+        ctl = self.control
+        t0 = time.monotonic()
+        sequential = not ctl.lockstep and ctl.order == "sequential"
+        missed: list[int] = []
+        head, head_since = None, t0
+        asked, ask_after = t0, bus.ASK_AGAIN_S
+        while not self.stop.is_set():
+            blocking = [j for j in self._blocking(distance) if j not in missed]
+            self.waiting = set(blocking)  # the stream wakes us for these peers only
+            if not blocking:
+                break
+            if self.queue.points > BOUND_POINTS and self._fuse_safe_prefix(distance):
+                continue  # a long wait: what comes first was fused; the state may have moved
+            now = time.monotonic()
+            progress = max(self.peers[j].last_progress for j in blocking)
+            if progress > asked:
+                ask_after = bus.ASK_AGAIN_S
+            if now - max(progress, asked) >= ask_after:  # stalled: a message may be lost
+                # Only the peers we wait for, and less often while the stall lasts: on a
+                # loaded machine every waiting agent asking every peer each second was
+                # thousands of queries a second at 50 agents, which made it worse.
+                asked, ask_after = now, min(2 * ask_after, ASK_AGAIN_MAX_S)
+                bus.ask_again(self.session, self.team, self.stream, self.counters,
+                              only=set(blocking))
+            if sequential:
+                first = min(blocking, key=lambda j: (self.peers[j].distance, j))
+                if first != head:  # a peer waiting behind others was not stalled
+                    head, head_since = first, time.monotonic()
+                quiet = time.monotonic() - max(head_since, self.peers[head].last_progress)
+                if quiet >= ctl.order_deadline:
+                    missed.append(head)
+                    self.counters.count("order.deadline_missed")
+                    log.warning("order deadline: no progress from agent %d for %.1f s at "
+                                "distance %.3f; deciding without it", head, quiet, distance)
+                    continue
+            self.cv.wait(0.1)  # every applied message notifies; the timeout is for _gone
+            self.counters.count("order.wakeups")
+        self.waiting = None
+        waited = time.monotonic() - t0
+        if waited > 1e-3:
+            self.counters.count("order.waits")
+        self.counters.count("order.wait_ms", int(round(waited * 1e3)))
+        return waited, missed
+
+    def _async(self) -> bool:
+        return not self.control.lockstep and self.control.order == "async"
+
+    def _peer_intents(self) -> dict[int, Intent]:
+        """Peers' latest intents in id order (the engine's dict order: first decisions
+        happen in id order at distance 0). In the async order stale ones expire, but a done
+        peer's last intent (empty waypoints) is kept, as the engine keeps it; in the ordered
+        ones an intent stands until the peer's next, as in the engine. Its age is on our
+        clock, from its arrival: the sender's may be another machine's, set otherwise."""
+        now = time.monotonic()
+        out = {}
+        for j in sorted(self.peers):
+            p = self.peers[j]
+            if p.intent is None:
+                continue
+            if (self._async() and not (p.done or p.odom_done)
+                    and now - p.intent_arrived > INTENT_TTL_S):
+                continue
+            out[j] = p.intent
+        return out
+
+    def _wakes(self, _kind: str, sender: int) -> bool:
+        """Whether a message from `sender` may end our wait: one from a peer we wait for
+        (or any, while we do not wait). The rest are applied without waking us; the
+        wait's 0.1 s timeout catches whatever this misses, so it costs latency, never
+        a wrong decision (the turn is judged on the whole state when we wake)."""
+        waiting = self.waiting
+        return waiting is None or sender in waiting
+
+    def _frontier(self, distance: float) -> tuple[float, int]:
+        """The least (distance, id) at which a batch may still come: ours at `distance`,
+        or an unfinished live peer's next. No batch keyed before it can arrive any more
+        (a sender's batches come in order, each keyed by the distance after the last)."""
+        keys = [(p.distance, j) for j, p in self.peers.items()
+                if not p.done and self.stream.gone(j) != "dead"]
+        return min([(distance, self.id), *keys])
+
+    def _fuse_safe_prefix(self, distance: float) -> bool:
+        """Fuse the queued batches that come before the frontier (the lock is released
+        meanwhile: the worker goes on queueing); whether there were any. Only this thread
+        touches the belief."""
+        batches = self.queue.take(before=self._frontier(distance))
+        if not batches:
+            return False
+        self.cv.release()
+        try:
+            fuse(self.belief, batches, self.counters)
+        finally:
+            self.cv.acquire()
+        return True

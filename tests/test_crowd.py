@@ -1,0 +1,147 @@
+"""A crowd of peers: an agent's work grows with what it does, not with what it hears.
+
+An agent that is not deciding only queues its peers' measurements; at its turn they enter
+its belief in one block update (agent_node/fusion.py), which must equal the belief fused
+message by message (to float rounding: only the triangular solves group differently).
+Real zenoh sessions on loopback, a real agent node, a real planner.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import intent_proto as ip
+from agent_node.fusion import FusionQueue, fuse
+from belief_service import bus
+from belief_service.field import new_belief
+from belief_service.scenario import Scenario
+
+
+def batches(seed: int, count: int, agents: int):
+    """(key, points, values) of `count` batches of 2 points from `agents` peers."""
+    rng = np.random.default_rng(seed)
+    return [((0.1 * (k // agents), k % agents), rng.uniform(0, 1, (2, 2)), rng.normal(size=2))
+            for k in range(count)]
+
+
+def assert_same_belief(a, b):
+    """The same posterior to float rounding. Hundreds of random points in the unit square
+    make K(X, X) ill-conditioned (cond ~2e8 here), which scales the mean's rounding to
+    ~1e-8; the variance and the factor stay within 1e-12."""
+    np.testing.assert_array_equal(a.X, b.X)
+    np.testing.assert_array_equal(a.y, b.y)
+    np.testing.assert_allclose(a.grid_mean, b.grid_mean, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(a.grid_var, b.grid_var, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(a.L, b.L, rtol=0, atol=1e-10)
+
+
+def test_one_block_update_equals_message_by_message_fusion():
+    sc = Scenario(agents=20)
+    items = batches(0, 300, 19)
+    one_by_one, queued = new_belief(sc), new_belief(sc)
+    for _, points, values in sorted(items, key=lambda b: b[0]):
+        one_by_one.add(points, values)
+    q = FusionQueue()
+    for item in reversed(items):  # arrival order is not the event order
+        q.put(*item)
+    counters = ip.RejectCounter()
+    assert fuse(queued, q.take(), counters) == 600 and len(q) == 0 and q.points == 0
+    assert counters.get("gp.adds") == 1
+    assert_same_belief(queued, one_by_one)
+
+
+def test_a_queue_gives_only_what_comes_before_the_frontier():
+    q = FusionQueue()
+    for item in batches(1, 40, 4):
+        q.put(*item)
+    early = q.take(before=(0.5, 2))
+    assert [b[0] for b in early] == sorted(b[0] for b in early)
+    assert all(b[0] < (0.5, 2) for b in early) and len(early) == 22
+    assert all(b[0] >= (0.5, 2) for b in q.take()) and len(q) == 0
+
+
+@pytest.fixture
+def crowd():
+    """A router, a client that plays the peers and the world, and agent 20 of 21."""
+    from agent_node.node import AgentNode
+
+    port = bus.free_port()
+    router = bus.open_router(port)
+    client = bus.open_client(bus.endpoint(port))
+    team, me = "crowd", 20
+    node = AgentNode(router, team, me, "greedy")
+    world = client.declare_queryable(ip.keys.world_measure(team, me), lambda q: q.reply(
+        q.key_expr, ip.encode(ip.MeasureReply(values=np.zeros(
+            len(ip.decode(bus.payload_bytes(q), ip.MeasureRequest).points))))))
+    runner = threading.Thread(target=node.run, daemon=True)
+    try:
+        yield team, node, client, runner
+    finally:
+        node.stop.set()
+        runner.join(timeout=5)
+        node.close()
+        world.undeclare()
+        client.close()
+        router.close()
+
+
+def wait_for(check, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while not check():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_its_turn(crowd):
+    team, node, client, runner = crowd
+    sc = Scenario(agents=21, budget=3.0)
+    time.sleep(0.5)
+    client.declare_publisher(ip.keys.control(team)).put(ip.encode(ip.Control(
+        action="start", episode="e", seed=3, agents=21, scenario=sc.model_dump(),
+        lockstep=True)))
+    runner.start()
+    pubs = {(j, k): client.declare_publisher(ip.keys.agent_key(team, j, k),
+                                             congestion_control=bus.BLOCK)
+            for j in range(1, 21) for k in ("measurements", "intent")}
+    # Peers 1-19 each decide 25 times and say so (500 batches, 500 intents); agent 0 says
+    # nothing, so agent 20 (at distance 0, after agent 0 in the order) keeps waiting.
+    rng = np.random.default_rng(7)
+    sent = []
+    for seq in range(25):
+        for j in range(1, 20):
+            points, values = rng.uniform(0, 1, (2, 2)), rng.normal(size=2)
+            sent.append(((0.1 * seq, j), points, values))
+            pubs[(j, "measurements")].put(ip.encode(ip.MeasurementBatch(
+                agent=j, seq=seq, episode="e", points=points, values=values,
+                distance=0.1 * (seq + 1))))
+            pubs[(j, "intent")].put(ip.encode(ip.Intent(
+                agent=j, episode="e", mean=(0.5, 0.5), cov=np.eye(2) * 0.01,
+                waypoints=np.full((1, 2), 0.5), distance=0.1 * seq, stamp=time.time(),
+                seq=seq)))
+        time.sleep(0.03)  # the router keeps one message a millisecond of an agent's key
+    wait_for(lambda: node.counters.get("decoded.Intent") == 475)
+    assert node.counters.get("decoded.MeasurementBatch") == 475
+    time.sleep(0.3)
+    assert node.counters.get("decisions") == 0
+    assert node.counters.get("gp.adds") == 0 and node.counters.get("gp.points") == 0
+    assert node.queue.points == 950 and len(node.queue) == 475
+
+    # Agent 0 moves: now agent 20 comes first, fuses everything in one block and decides.
+    zero = client.declare_publisher(ip.keys.measurements(team, 0))
+    zero.put(ip.encode(ip.MeasurementBatch(agent=0, seq=0, episode="e",
+                                           points=np.full((1, 2), 0.05), values=np.ones(1),
+                                           distance=0.1)))
+    sent.append(((0.0, 0), np.full((1, 2), 0.05), np.ones(1)))
+    client.declare_publisher(ip.keys.intent(team, 0)).put(ip.encode(ip.Intent(
+        agent=0, episode="e", mean=(0.1, 0.1), cov=np.eye(2) * 0.01,
+        waypoints=np.full((1, 2), 0.1), distance=0.0, stamp=time.time(), seq=0)))
+    wait_for(lambda: node.counters.get("decisions") >= 1)
+    assert node.counters.get("gp.adds") == 1 and node.counters.get("gp.points") == 951
+    one_by_one = new_belief(sc)
+    for _, points, values in sorted(sent, key=lambda b: b[0]):
+        one_by_one.add(points, values)
+    assert_same_belief(node.belief, one_by_one)
