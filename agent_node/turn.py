@@ -19,6 +19,8 @@ log = logging.getLogger("agent")
 
 INTENT_TTL_S = 10.0  # free-running: a peer's intent older than this is no longer used
 ASK_AGAIN_MAX_S = 8.0  # a stalled wait asks again after 1, 2, 4, 8, 8, ... seconds
+HANG_POLL_S = 0.1  # the async order judges hung peers by their odometry's silence
+WAIT_POLL_S = 1.0  # the longest a wait sleeps without a notification (a stop by signal)
 
 
 class DecisionOrder:
@@ -89,6 +91,11 @@ class DecisionOrder:
                 asked, ask_after = now, min(2 * ask_after, ASK_AGAIN_MAX_S)
                 bus.ask_again(self.session, self.team, self.stream, self.counters,
                               only=set(blocking))
+            # Every message of a peer we wait for, and every change of a token, notifies:
+            # the timeout is only for what comes with time (asking again, the deadline,
+            # the async order's hang test), so a long wait is not a wake-up every 0.1 s.
+            timeout = HANG_POLL_S if self._async() else \
+                ask_after - (now - max(progress, asked))
             if sequential:
                 first = min(blocking, key=lambda j: (self.peers[j].distance, j))
                 if first != head:  # a peer waiting behind others was not stalled
@@ -100,7 +107,8 @@ class DecisionOrder:
                     log.warning("order deadline: no progress from agent %d for %.1f s at "
                                 "distance %.3f; deciding without it", head, quiet, distance)
                     continue
-            self.cv.wait(0.1)  # every applied message notifies; the timeout is for _gone
+                timeout = min(timeout, ctl.order_deadline - quiet)
+            self.cv.wait(min(max(timeout, 0.01), WAIT_POLL_S))
             self.counters.count("order.wakeups")
         self.waiting = None
         waited = time.monotonic() - t0

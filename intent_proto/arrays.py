@@ -71,7 +71,8 @@ def float_array(value: Any, shape: tuple[int | None, ...], unit_square: bool = F
 def covariance(value: Any) -> np.ndarray:
     """A 2x2 symmetric positive-definite matrix."""
     c = float_array(value, (2, 2))
-    if not np.allclose(c, c.T, rtol=0.0, atol=SYMMETRY_RTOL * np.abs(c).max()):
+    # The one off-diagonal pair, as scalars (np.allclose took most of an intent's decoding).
+    if not abs(c[0, 1] - c[1, 0]) <= SYMMETRY_RTOL * np.abs(c).max():
         raise ValueError("covariance is not symmetric")
     # A symmetric 2x2 matrix is positive definite iff its leading minors are positive.
     if not (c[0, 0] > 0.0 and c[0, 0] * c[1, 1] - c[0, 1] * c[1, 0] > 0.0):
