@@ -110,6 +110,8 @@ def collect(
     family: Optional[str] = typer.Option(None, help="draw each seed's scenario from this "
                                          "family, a name or a .toml file of ranges (team "
                                          "size too, unless --agents)"),
+    elite: int = typer.Option(0, min=0, help="also clone the search expert's E best planned "
+                              "paths of each decision (shoot's), beside the walked one"),
     scenario_overrides: dict = None,
 ):
     """Record expert demonstrations for behaviour cloning."""
@@ -136,7 +138,8 @@ def collect(
 
         try:
             result = run_collect(out, expert, sc, seed_list, workers, max_minutes,
-                                 shard_size, advance, family=fam, agents=agents)
+                                 shard_size, advance, family=fam, agents=agents,
+                                 elite=elite)
         except ValueError as e:
             raise bad("--out", str(e)) from None
     typer.echo(f"collected {result['collected']} episodes, skipped {result['skipped']} "

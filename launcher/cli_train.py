@@ -184,6 +184,8 @@ def train_improve_cmd(
     rounds: int = typer.Option(2, min=1, help="rounds at most (stops at the first that does "
                                "not improve validation)"),
     episodes: int = typer.Option(200, min=2, help="expert episodes a round"),
+    elite: int = typer.Option(0, min=0, help="also clone the search's E best planned paths "
+                              "of each decision (a shoot expert's), beside the walked one"),
     first_seed: int = typer.Option(5000, help="round r collects seeds from first_seed + "
                                    "(r - 1) * episodes (policy-improvement range 5000-9999)"),
     agents: int = typer.Option(3, min=1, help="team size"),
@@ -225,7 +227,8 @@ def train_improve_cmd(
     warn_seed_range(seed_list, range(100, 200), "validation")
     plan_cfg = planning_option(planning, "--planning")
     sc = make_scenario(scenario_overrides, agents)
-    cfg = ImproveConfig(expert=expert, rounds=rounds, episodes=episodes, first_seed=first_seed,
+    cfg = ImproveConfig(expert=expert, rounds=rounds, episodes=episodes, elite=elite,
+                        first_seed=first_seed,
                         workers=workers, preset=preset, bc_steps=bc_steps, bc_batch=bc_batch,
                         bc_lr=bc_lr, validation_seeds=seed_list, planning=plan_cfg,
                         max_minutes=max_minutes)

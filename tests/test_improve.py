@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -52,6 +53,47 @@ def test_a_round_lowers_the_imitation_loss_on_the_searchs_choices(tmp_path):
     with pytest.raises(ValueError, match="another expert"):
         improve(init, tmp_path / "run", SC, ImproveConfig(expert="greedy", rounds=1,
                 episodes=4, preset="tiny"), log=lambda m: None)
+
+
+def test_elite_data_adds_the_searchs_best_plans_beside_each_walked_path():
+    from trainer.expert_data import collect_episode
+
+    spec = "shoot@candidates=16,method=cem,iterations=2"
+    plain = collect_episode(SC, 5000, spec)
+    elite = collect_episode(SC, 5000, spec, elite=3)
+    n = len(plain["agent"])
+    assert len(elite["agent"]) == 4 * n  # every decision: its walked path and 3 plans
+    assert elite["final_trace"] == plain["final_trace"]  # recording changes no decision
+    for key in ("actions", "position", "belief", "prev", "real"):
+        assert (elite[key][:n] == plain[key]).all()
+    for key in ("agent", "position", "remaining", "belief", "prev"):  # same observation
+        assert (elite[key][n:] == plain[key].repeat(3, axis=0)).all()
+    # A planned path of the search starts at the agent and stays within its budget.
+    steps = np.linalg.norm(elite["actions"][n:], axis=-1)
+    real = elite["real"][n:]
+    assert all(steps[i, :r].sum() <= elite["remaining"][n + i] + 1e-5 for i, r in
+               enumerate(real))
+    assert real.max() == round(SC.budget / SC.spacing)  # the first plan spends it all
+
+
+def test_refine_searches_on_from_the_networks_proposals(tmp_path):
+    from agent_node.episode import run_episode
+    from agent_node.planners.diffusion import DiffusionPlanner, shared_policy
+
+    policy = shared_policy(tiny_policy(tmp_path / "p"))
+    plans = {}
+    for refine in (0, 2):
+        planners = [DiffusionPlanner(policy, options={"refine": str(refine), "elite": "2"})
+                    for _ in range(SC.agents)]
+        plans[refine] = seen = []
+        run_episode(SC, 0, planners, on_decision=lambda i, obs, plan, seen=seen:
+                    seen.append(plan))
+    assert {p.info["candidates"] for p in plans[0]} == {4}
+    assert {p.info["candidates"] for p in plans[2]} == {12}  # 4 proposals, 2 rounds of 4
+    # The first decision sees the same proposals; searching on never scores worse.
+    assert plans[2][0].info["best_trace"] <= plans[0][0].info["best_trace"] + 1e-9
+    with pytest.raises(ValueError, match="elite=8 exceeds"):
+        DiffusionPlanner(policy, options={"refine": "1"})
 
 
 def test_round_seeds_stay_in_the_policy_improvement_range():

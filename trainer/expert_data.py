@@ -16,6 +16,7 @@ import numpy as np
 
 from agent_node.episode import run_episode
 from agent_node.observation import build_frame, future_deltas, laplacian_encoding
+from agent_node.planners.base import cut_to_budget
 from belief_service import atomic
 from belief_service.field import make_roadmap
 from belief_service.scenario import Scenario
@@ -24,13 +25,19 @@ HORIZON = 8
 STEP = 0.1  # arc length between target waypoints
 
 
-def collect_episode(scenario: Scenario, seed: int, expert: str) -> dict[str, np.ndarray]:
-    """Run one expert episode and return its samples as arrays."""
+def collect_episode(scenario: Scenario, seed: int, expert: str,
+                    elite: int = 0) -> dict[str, np.ndarray]:
+    """Run one expert episode and return its samples as arrays: a sample a decision, whose
+    action is the path the agent then walked. With `elite` E > 0 and a search expert that
+    reports its best paths (plan.info["elite"], `shoot`'s), each decision adds up to E
+    samples more, the same observation with each of the search's E best planned paths (cut
+    to the remaining budget) as the action: a spread of good plans to clone, not one."""
     from agent_node.planners import make_planner
 
     roadmap = make_roadmap(scenario, seed)
     rows: list[dict] = []
     last_row: dict[int, int] = {}
+    extra: list[tuple[int, np.ndarray]] = []  # (its decision's row, planned path)
 
     def on_decision(agent: int, obs, plan) -> None:
         # The planner's own frame; only the per-node belief columns (mean, std, fused
@@ -40,6 +47,9 @@ def collect_episode(scenario: Scenario, seed: int, expert: str) -> dict[str, np.
                      "distance": obs.distance, "belief": frame.node_feats[:, 2:5],
                      "prev": last_row.get(agent, len(rows))})
         last_row[agent] = len(rows) - 1
+        for path in np.asarray(plan.info.get("elite", []))[:elite]:
+            kept = path[cut_to_budget(obs.position, path[None], obs.remaining)[0]]
+            extra.append((len(rows) - 1, np.vstack([obs.position[None], kept])))
 
     planners = [make_planner(expert) for _ in range(scenario.agents)]
     rec = run_episode(scenario, seed, planners, expert, on_decision=on_decision).record
@@ -49,6 +59,11 @@ def collect_episode(scenario: Scenario, seed: int, expert: str) -> dict[str, np.
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
         start = int(np.argmin(np.abs(cum - r["distance"])))
         d, n = future_deltas(path, start, HORIZON, STEP)
+        actions.append(d)
+        real.append(n)
+    for row, path in extra:  # after every decision's own row, so `prev` indices hold
+        rows.append(rows[row])
+        d, n = future_deltas(path, 0, HORIZON, STEP)
         actions.append(d)
         real.append(n)
     return {
@@ -180,8 +195,8 @@ class ExpertData:
 
 
 def _collect_worker(args):
-    scenario_dict, seed, expert, drawn = args
-    episode = collect_episode(Scenario(**scenario_dict), seed, expert)
+    scenario_dict, seed, expert, drawn, elite = args
+    episode = collect_episode(Scenario(**scenario_dict), seed, expert, elite)
     if drawn:  # a family's episode keeps the scenario it was drawn (JSON, no pickle)
         episode["scenario"] = np.array(json.dumps(scenario_dict))
     return episode
@@ -189,10 +204,11 @@ def _collect_worker(args):
 
 def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], workers: int,
             max_minutes: float | None = None, shard_size: int = 50, progress=None,
-            family=None, agents: int | None = None) -> dict:
+            family=None, agents: int | None = None, elite: int = 0) -> dict:
     """Collect expert episodes into shards, skipping seeds already collected. With a
     `family` (belief_service/family.py), each seed's scenario is drawn from it over
-    `scenario` (the team size too, unless `agents`), and stored with its episode."""
+    `scenario` (the team size too, unless `agents`), and stored with its episode. `elite`:
+    the search's best paths cloned beside each decision's walked one (collect_episode)."""
     import time
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
@@ -201,7 +217,7 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
 
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"expert": expert, "scenario": scenario.model_dump(), "seeds": seeds,
-                       "horizon": HORIZON, "step": STEP,
+                       "horizon": HORIZON, "step": STEP, **({"elite": elite} if elite else {}),
                        **({"family": family.name} if family is not None else {})})
     have = done_seeds(out)
     todo = [s for s in seeds if s not in have]
@@ -219,8 +235,8 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
             if deadline is not None and time.monotonic() > deadline:
                 break
             chunk = todo[i:i + shard_size]
-            jobs = [(member.scenario(sc, s, agents), s, expert, True) if family is not None
-                    else (sc, s, expert, False) for s in chunk]
+            jobs = [(member.scenario(sc, s, agents), s, expert, True, elite)
+                    if family is not None else (sc, s, expert, False, elite) for s in chunk]
             buffer = list(pool.map(_collect_worker, jobs))
             save_shard(out, buffer)
             written += len(buffer)

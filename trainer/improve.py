@@ -35,6 +35,7 @@ class ImproveConfig:
     expert: str = "shoot@candidates=256"  # the search; '{policy}': the current checkpoint
     rounds: int = 2
     episodes: int = 200  # expert episodes a round
+    elite: int = 0  # the search's best planned paths cloned beside each walked one
     first_seed: int = DPPO_SEEDS.start  # round r collects first_seed + (r - 1) * episodes ...
     workers: int = 2
     preset: str = "cpu"
@@ -123,7 +124,7 @@ def improve(init: Path, out: Path, scenario: Scenario, cfg: ImproveConfig,
         expert = cfg.expert.replace("{policy}", str(policy))
         seeds = round_seeds(cfg, r)
         log(f"improve: round {r}: {len(seeds)} episodes of {expert}")
-        collect(rdir / "data", expert, scenario, seeds, cfg.workers)
+        collect(rdir / "data", expert, scenario, seeds, cfg.workers, elite=cfg.elite)
         before = imitation_loss(policy, rdir / "data", cfg.preset)
         bc = BCConfig(preset=cfg.preset, steps=cfg.bc_steps, batch=cfg.bc_batch, lr=cfg.bc_lr,
                       warmup=cfg.bc_warmup, eval_every=max(1, cfg.bc_steps // 5),

@@ -240,5 +240,7 @@ class ShootPlanner(BasePlanner):
         return Plan(path=path, execute=execute, chosen=best,
                     intent=fit_intent(sampled, path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
-                          "timings": {"sample": t1 - t0, "score": t2 - t1}})
+                          "timings": {"sample": t1 - t0, "score": t2 - t1},
+                          # the best paths of the search, which expert data may clone
+                          "elite": way[np.argsort(traces, kind="stable")[: cfg.elite]]})
 
