@@ -28,38 +28,41 @@ MAX_CHANNELS, MAX_LEVELS = 4096, 8
 
 @dataclass(frozen=True)
 class PolicyConfig:
+    """The policy's sizes and diffusion settings, one line a field.
+
+    Units: actions enter the model as raw_delta / action_scale, so a 0.1-long step has norm
+    ~1 and the x0 clamp [-clip_sample, clip_sample] and unit-variance noise fit the data;
+    any std floor given in raw units (DPPO's 0.1) must be divided by action_scale too.
+    Prediction "x0" is a one-step student (`aid train distill --target chain`), which only
+    the planning sampler "direct" runs: from pure noise, x0 = (x - sqrt(1-abar) eps) /
+    sqrt(abar) divides by sqrt(abar_{K-1}) ~ 2e-3, so an eps head cannot give it in one call.
+    """
+
     # observation encoder (docs/DESIGN.md "Roadmap, observation, intent")
-    node_features: int = 5  # rel. x, rel. y, GP mean, GP std, fused intent
+    node_features: int = 5  # per node: rel. x, rel. y, GP mean, GP std, fused intent
     pos_enc_dim: int = 32  # Laplacian eigenvectors per node
     agent_features: int = 4  # x, y, remaining budget, mu_th
-    embed_dim: int = 64
-    n_heads: int = 8
-    n_layers: int = 3
-    ff_dim: int = 512
+    embed_dim: int = 64  # width of the encoder's embeddings (the condition is frames x this)
+    n_heads: int = 8  # attention heads per encoder layer
+    n_layers: int = 3  # transformer layers of the graph encoder
+    ff_dim: int = 512  # hidden width of each layer's feed-forward block
     attention: str = "full"  # "full" | "neighbors" (each node attends to its kNN + itself)
     frames: int = 2  # observations t-1 and t, one shared encoder
     # denoiser (conditional 1-D U-Net over the action sequence)
-    horizon: int = 8
-    action_dim: int = 2
-    unet_channels: tuple[int, ...] = (64, 128)
-    kernel_size: int = 5
-    n_groups: int = 8
-    step_embed_dim: int = 64
+    horizon: int = 8  # waypoints T of a sampled path
+    action_dim: int = 2  # A: a waypoint's (dx, dy)
+    unet_channels: tuple[int, ...] = (64, 128)  # channels per U-Net level, deepest last
+    kernel_size: int = 5  # the U-Net's 1-D convolution width (odd)
+    n_groups: int = 8  # GroupNorm groups (divides every channel count)
+    step_embed_dim: int = 64  # sinusoidal embedding of the step index k (even)
     # diffusion
-    denoise_steps: int = 20
+    denoise_steps: int = 20  # K, the steps of the noise schedule (cosine)
     ft_steps: int = 10  # the last ft_steps denoising steps are fine-tuned by DPPO
-    # Actions enter the model as raw_delta / action_scale: a 0.1-long step has norm ~1, so
-    # the x0 clamp [-clip_sample, clip_sample] and unit-variance noise fit the data. Any
-    # std floor given in raw units (DPPO's 0.1) must be divided by action_scale too.
-    action_scale: float = 0.1
-    clip_sample: float = 1.0
-    # What the denoiser outputs: "eps", the noise (every DDPM/DDIM checkpoint), or "x0", the
-    # clean action itself (a one-step student, `aid train distill --target chain`, which
-    # only planning sampler "direct" runs: from pure noise, x0 = (x - sqrt(1-abar) eps) /
-    # sqrt(abar) divides by sqrt(abar_{K-1}) ~ 2e-3, so an eps head cannot give it in one call).
-    prediction: str = "eps"
+    action_scale: float = 0.1  # raw delta / action_scale is what the model sees (see Units)
+    clip_sample: float = 1.0  # x0 predictions and actions are clamped to +-clip_sample
+    prediction: str = "eps"  # the denoiser's output: "eps" (the noise) or "x0" (the action)
     # critic: its own encoder, then a three-layer MLP to one value
-    critic_hidden: int = 256
+    critic_hidden: int = 256  # hidden width of the critic's MLP
 
     def __post_init__(self) -> None:
         # JSON gives lists; keep the dataclass hashable and comparable.
