@@ -5,21 +5,8 @@ without a router).
 
 Why an inbox: see belief_service/inbox.py.
 
-What a stream checks, cheapest first, so that junk is refused before it costs validation:
-the key (`bad_key`), the size (`oversize`), the sender (`unknown_agent` once the team is
-known), the envelope (the codec's reasons; a map or list of more than PEEK_ITEMS entries
-is refused at its header), the sender field (`wrong_agent`), the episode
-(`ignored.other_episode`), the sequence number (`seq_ahead`: more than SEQ_AHEAD past the
-sender's next). An agent's message passes these at the door, on zenoh's thread, before it
-is queued, so that junk never takes a real message's place; then a per-sender rate limit
-(RATE_PER_S, counted as `limited.<kind>`; a message asked for again is exempt); then on the
-worker the whole message; after that the stream's own rules: a repeat is a
-`duplicates`, a skipped seq a `gaps` (the stream goes on from the newest), a batch past the
-budget or behind the sender's distance, or after its last one, is refused
-(`beyond_budget`, `distance_backwards`, `after_done`), and so is one whose values lack the
-world's signature when the start message names the world's key (`bad_signature`).
-
-Control: belief_service/control.py (`ControlGate`).
+What a stream refuses at its door, and why: belief_service/door.py. Dead and hung peers:
+belief_service/peers.py. Control: belief_service/control.py (`ControlGate`).
 """
 
 from __future__ import annotations
@@ -29,67 +16,30 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import intent_proto as ip
 from belief_service.control import ControlGate
-from belief_service.inbox import (
-    CONTROL,
-    MAX_QUEUES,
-    QUEUE_LIMIT,
-    Inbox,
-    RateLimit,
-    payload_size,
+from belief_service.door import (  # noqa: F401  (the stream's public names, as before)
+    FLOOD_REFUSALS,
+    KINDS,
+    PEEK_ITEMS,
+    PRESSURE,
+    RATE_PER_S,
+    SEQ_AHEAD,
+    TYPES,
+    Door,
 )
+from belief_service.inbox import MAX_QUEUES, QUEUE_LIMIT, Inbox, RateLimit  # noqa: F401
+from belief_service.peers import HANG_S, Liveness, Peer  # noqa: F401
 from belief_service.scenario import EPS, Scenario, is_done
 from belief_service.signing import Verifier
 
 log = logging.getLogger("stream")
 
-HANG_S = 3.0  # a peer with no odometry for this long is hung
-SEQ_AHEAD = 64  # a batch or intent further ahead of its sender's next seq is forged
 # Messages decoded before the start message are kept for it (a peer may start first); a
 # team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
 EARLY_LIMIT = 10_000
-# Past a quarter of its limit a queue is under a flood: each new arrival is screened at the
-# door (its envelope's fields, on zenoh's thread) and only a plausible one joins the queue,
-# so junk at any rate cannot push the sender's real messages out.
-PRESSURE = 4
-# This many refusals within a second is a flood (a healthy team causes none): while one
-# lasts and for HANG_S after, a peer's silence is no evidence that it hung (see gone).
-FLOOD_REFUSALS = 100
-PEEK_ITEMS = 64  # entries of one map or list in an agent message's envelope (a few)
-# An agent's messages a second per kind, past the door's checks: an honest one sends a few
-# (one batch and one intent a decision, 4 odometry), so only an insider's flood hits it.
-RATE_PER_S = 400.0
-
-KINDS = ("measurements", "intent", "odom")
-TYPES: dict[str, type[ip.Message]] = {"control": ip.Control, "measurements": ip.MeasurementBatch,
-                                      "intent": ip.Intent, "odom": ip.Odom}
-
-@dataclass
-class Peer:
-    """What one process knows about one agent of the team, from that agent's stream."""
-
-    batches: int = 0  # contiguous measurement batches held (the next expected seq)
-    distance: float = 0.0  # distance after the latest held batch
-    done: bool = False  # from the latest held batch, by the engine's own test
-    intent: Any = None  # the latest intent (whatever the owner's on_intent keeps)
-    intent_seq: int = -1
-    intent_stamp: float = 0.0  # the sender's wall clock: for latency on one host only
-    intent_arrived: float = 0.0  # our monotonic clock when it arrived: for its age
-    odom_distance: float = 0.0
-    odom_done: bool = False
-    last_odom: float = field(default_factory=time.monotonic)  # arrival of the latest odom
-    last_progress: float = 0.0  # monotonic time its latest batch or intent was taken
-    dead: bool = False  # sticky mark, set by TeamStream.mark_gone
-    hung: bool = False  # set by mark_gone; cleared when its odometry comes back
-    hung_since: float = 0.0  # monotonic arrival of its last odometry before the silence
-
-    @property
-    def finished(self) -> bool:
-        return self.done or self.dead or self.hung
 
 
 def _ignore(*_args) -> None:
@@ -100,7 +50,7 @@ def _keep_intent(_sender: int, peer: Peer, msg: ip.Intent) -> None:
     peer.intent = msg
 
 
-class TeamStream:
+class TeamStream(Door, Liveness):
     """Control and every peer's stream of one team, as agent `me` (None: the monitor or
     the world, which hear every agent) hears them.
 
@@ -145,86 +95,6 @@ class TeamStream:
         self.silences: list[list] = []
         self._window, self._in_window = -math.inf, 0
         self._limit = RateLimit(RATE_PER_S, MAX_QUEUES)
-
-    # --- zenoh's threads: queue only ---------------------------------------------------------
-
-    def offer(self, key: Any, payload: Any, arrived: float | None = None,
-              asked: bool = False) -> None:
-        """A payload heard on `aid/<team>/agent/<id>/<kind>` (`asked`: the answer of the
-        sender asked again, which the rate limit lets through)."""
-        key = str(key)
-        parsed = self._keys.get(key)
-        if parsed is None:
-            try:
-                _, sender, kind = ip.keys.parse_agent_key(key)
-            except ValueError:
-                self._refused("bad_key")
-                return
-            if kind not in KINDS:
-                self._refused("bad_key")
-                return
-            parsed = (sender, kind)
-            if len(self._keys) < MAX_QUEUES:
-                self._keys[key] = parsed
-        sender, kind = parsed
-        if sender == self.me:
-            return  # our own publication echoed back by the wildcard
-        control = self.control
-        if control is not None and sender >= control.agents:
-            self._refused("unknown_agent")
-            return
-        self._queue((kind, sender), payload, arrived, asked)
-
-    def offer_control(self, payload: Any, arrived: float | None = None) -> None:
-        """A payload heard on `aid/<team>/control`."""
-        self._queue(CONTROL, payload, arrived)
-
-    def _queue(self, queue, payload, arrived, asked: bool = False) -> None:
-        size = payload_size(payload)
-        self.counters.count(f"recv_bytes.{queue[0]}", size)
-        if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
-            self._refused("oversize")
-            return
-        kind, sender = queue
-        pressed = self.inbox.length(queue) >= QUEUE_LIMIT[kind] // PRESSURE
-        if pressed:
-            self.flooded = time.monotonic()
-        if kind != "control" or pressed:  # control comes from the launcher alone
-            reason = self._refusal(kind, sender, payload)
-            if reason is not None:
-                self._refused(reason)
-                return
-            if not asked and kind != "control" and not self._limit.allow(queue):
-                self.counters.count(f"limited.{kind}")
-                self.flooded = time.monotonic()
-                return
-        self.inbox.put(queue, payload, size, time.monotonic() if arrived is None else arrived)
-
-    def _refusal(self, kind: str, sender: int, payload: Any) -> str | None:
-        """Why the envelope alone refuses `payload` (None: it may be real; validate it)."""
-        try:
-            _, body = ip.codec.peek(payload, TYPES[kind],
-                                    max_items=None if kind == "control" else PEEK_ITEMS)
-        except ip.DecodeError as error:
-            return error.reason
-        except Exception:
-            return "invalid"
-        return self.gate.screen(body) if kind == "control" else \
-            self._screen_body(kind, sender, body)
-
-    def _refused(self, reason: str) -> None:
-        """Count one refusal (rejected.<reason>, or an ignored.* as itself) and note a
-        flood. Called on zenoh's threads and the worker: the window is approximate."""
-        if reason.startswith("ignored."):
-            self.counters.count(reason)
-        else:
-            self.counters.reject(reason)
-        now = time.monotonic()
-        if now - self._window > 1.0:
-            self._window, self._in_window = now, 0
-        self._in_window += 1
-        if self._in_window >= FLOOD_REFUSALS:
-            self.flooded = now
 
     # --- the worker --------------------------------------------------------------------------
 
@@ -297,27 +167,6 @@ class TeamStream:
             self._refused("wrong_agent")
             return None
         return msg
-
-    def _screen_body(self, kind: str, sender: int, body: dict) -> str | None:
-        agent = body.get("agent")
-        if type(agent) is int and agent != sender:
-            return "wrong_agent"
-        episode = self.control.episode if self.control is not None else self.gate.expected
-        claimed = body.get("episode")
-        if episode is not None and isinstance(claimed, str) and claimed != episode:
-            return "ignored.other_episode"
-        peer = self.peers.get(sender)
-        seq = body.get("seq")
-        if peer is not None and type(seq) is int and seq > self._seq_limit(peer, kind):
-            return "seq_ahead"
-        return None
-
-    @staticmethod
-    def _seq_limit(peer: Peer, kind: str) -> int:
-        # Intent k follows batch k, but the two travel in different queues.
-        if kind == "intent":
-            return max(peer.intent_seq, peer.batches - 1) + SEQ_AHEAD
-        return peer.batches + SEQ_AHEAD
 
     # --- state (the worker, holding cv) ------------------------------------------------------
 
@@ -433,41 +282,3 @@ class TeamStream:
             elif not p.done:
                 out.append((j, "measurements", p.batches))
         return out
-
-    # --- liveness ----------------------------------------------------------------------------
-
-    def heard(self, j: int) -> float:
-        """When agent j's latest odometry arrived, counting what still waits in the inbox:
-        liveness is judged on arrivals, not on how far the worker has got."""
-        queued = self.inbox.newest(("odom", j))
-        last = self.peers[j].last_odom
-        return last if queued is None else max(last, queued)
-
-    def gone(self, j: int, now: float | None = None) -> str | None:
-        """"dead" (token gone), "hung" (no odometry for HANG_S, and no flood on our side
-        in that time: a flood may delay this, never fake it) or None."""
-        if self._died(j):
-            return "dead"
-        now = time.monotonic() if now is None else now
-        quiet = now - max(self.heard(j), self.flooded)
-        return "hung" if quiet > HANG_S else None
-
-    def mark_gone(self, now: float | None = None) -> list[tuple[int, str]]:
-        """Mark unfinished peers dead (for good) or hung (until their odometry comes back,
-        as after a partition between machines: the silence goes into `silences`); returns
-        the newly marked (id, "dead" | "hung" | "back")."""
-        marked = []
-        for j, p in self.peers.items():
-            if p.done or p.dead:
-                continue
-            why = self.gone(j, now)
-            if why == "dead" or (why == "hung" and not p.hung):
-                setattr(p, why, True)
-                p.hung_since = self.heard(j)
-                marked.append((j, why))
-            elif why is None and p.hung:
-                p.hung = False
-                self.silences.append([j, round(p.distance, 6),
-                                      round(self.heard(j) - p.hung_since, 3)])
-                marked.append((j, "back"))
-        return marked

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -34,6 +33,8 @@ import intent_proto as ip
 from belief_service import auth, bus, supervise
 from belief_service.scenario import Scenario
 from belief_service.signing import Signer
+from launcher.run_children import STOP_GRACE_S, Child, TeamChildren  # noqa: F401
+from launcher.run_display import TeamDisplay
 from launcher.run_report import print_summary, recorder_ready, summarize
 
 ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto Control.order)
@@ -41,7 +42,6 @@ ORDERS = ("sequential", "async")  # free-running decision orders (intent_proto C
 # 50 agents importing numpy, scipy and zenoh at once take over a minute on 2 cores.
 STARTUP_S = 60.0
 STARTUP_PER_CHILD_S = 2.0
-STOP_GRACE_S = 3.0  # children get this long to exit after the stop message
 
 
 @dataclass
@@ -75,14 +75,7 @@ class TeamBusy(RunError):
     """The team name is already in use on that router (another launch is live)."""
 
 
-@dataclass
-class Child:
-    name: str
-    proc: subprocess.Popen
-    log: Path
-
-
-class Team:
+class Team(TeamChildren, TeamDisplay):
     """The launcher's side of one bus run."""
 
     def __init__(self, cfg: RunConfig):
@@ -186,67 +179,6 @@ class Team:
             raise TeamBusy(f"team {cfg.team!r} is already live on {self.endpoint} "
                            f"({', '.join(live)}): choose another --team")
 
-    def _on_score(self, sample: zenoh.Sample) -> None:
-        self.score_raw = sample.payload
-
-    def _on_odom(self, sample: zenoh.Sample) -> None:
-        try:
-            agent = ip.keys.parse_agent_key(str(sample.key_expr))[1]
-        except ValueError:
-            return
-        if agent < self.n:
-            self.odom_raw[agent] = sample.payload
-
-    def latest(self) -> tuple[float | None, dict[int, ip.Odom]]:
-        """The latest score and odometry of this episode, for the display."""
-        raw = self.score_raw
-        score = None if raw is None else ip.safe_decode(raw, ip.Score, self.counters)
-        odom = {}
-        for i, raw in list(self.odom_raw.items()):
-            msg = ip.safe_decode(raw, ip.Odom, self.counters)
-            if msg is not None and msg.episode == self.episode and msg.agent == i:
-                odom[i] = msg
-        return (score.trace if score else None), odom
-
-    # --- processes ---------------------------------------------------------------------------
-
-    def spawn(self) -> None:
-        cfg, d = self.cfg, self.run_dir
-        for sub in ("logs", "agents"):
-            (d / sub).mkdir(parents=True, exist_ok=True)
-        (d / "scenario.json").write_text(json.dumps({
-            "scenario": cfg.scenario.model_dump(), "seed": cfg.seed, "lockstep": cfg.lockstep,
-            "order": "lockstep" if cfg.lockstep else cfg.order,
-            "order_deadline": cfg.order_deadline,
-            "planners": cfg.planners, "team": cfg.team, "endpoint": self.endpoint,
-            "episode": self.episode, "command": cfg.command,
-            "security": "insecure" if self.security is None else str(self.security)},
-            indent=2))
-        if cfg.record is not None or cfg.foxglove is not None:  # first: it hears everything
-            self._spawn("recorder", "launcher.recorder", [
-                "--exit-on-stop",
-                *(["--out", str(cfg.record)] if cfg.record is not None else []),
-                *(["--foxglove", str(cfg.foxglove)] if cfg.foxglove is not None else [])])
-        key = self.signer.save(d / "world-signing.key")  # 0600, read by the world only
-        self._spawn("world", "belief_service.world", ["--signing-key", str(key)])
-        self._spawn("monitor", "belief_service.monitor", ["--out", str(d)])
-        for i in range(self.n) if cfg.spawn is None else cfg.spawn:
-            self._spawn(f"agent-{i}", "agent_node", ["--id", str(i), "--planner",
-                                                     cfg.planners[i], "--out", str(d / "agents")])
-
-    def _spawn(self, name: str, module: str, args: list[str]) -> None:
-        log = self.run_dir / "logs" / f"{name}.log"
-        # --episode: the children accept control for this episode only.
-        cred = self.credential(name)  # each child gets its own identity, by file
-        proc = supervise.spawn_module(module, [
-            "--team", self.cfg.team, "--connect", self.endpoint, "--parent", str(os.getpid()),
-            "--episode", self.episode, *(["--credentials", str(cred)] if cred is not None else []),
-            *args], log)
-        self.children.append(Child(name, proc, log))
-
-    def child(self, name: str) -> Child:
-        return next(c for c in self.children if c.name == name)
-
     def check_children(self, allowed: set[str] = frozenset()) -> None:
         """RunError naming a child that exited (unless its name is allowed to)."""
         for c in self.children:
@@ -255,9 +187,6 @@ class Team:
                 raise RunError(f"{c.name} exited with {c.proc.returncode} (log {c.log}): "
                                + " | ".join(tail))
 
-    def expected(self) -> set[tuple[str, int]]:
-        rec = {("recorder", c.proc.pid) for c in self.children if c.name == "recorder"}
-        return {("world", 0), ("monitor", 0)} | {("agent", i) for i in range(self.n)} | rec
 
     def wait_ready(self) -> None:
         # Agents started by hand on other machines may take longer than spawned ones.
@@ -318,18 +247,6 @@ class Team:
         (self.run_dir / "stats.json").write_text(json.dumps(stats, indent=2, sort_keys=True))
         return stats
 
-    def peak_memory_mb(self) -> dict[str, float]:
-        """Each live child's peak resident memory (VmHWM), in MiB; Linux only."""
-        out = {}
-        for c in self.children:
-            try:
-                for line in Path(f"/proc/{c.proc.pid}/status").read_text().splitlines():
-                    if line.startswith("VmHWM:"):
-                        out[c.name] = int(line.split()[1]) / 1024.0
-            except OSError:
-                pass
-        return out
-
     def send_stop(self) -> None:
         """The stop message; only a stop naming our episode is obeyed."""
         if self.control is not None and not self.session.is_closed():
@@ -340,39 +257,12 @@ class Team:
             except Exception:
                 pass  # the children still get SIGTERM in stop()
 
-    def stop(self) -> None:
-        """Stop every child, politely first; no process is left behind."""
-        self.send_stop()
-        supervise.stop_all([c.proc for c in self.children], STOP_GRACE_S)
-
     def close(self) -> None:
         for e in [*self.entities, self.alive, self.control, self.token]:
             if e is not None:
                 e.undeclare()
         if self.session is not None:
             self.session.close()
-
-    # --- display -----------------------------------------------------------------------------
-
-    def progress(self):
-        from rich.table import Table
-
-        elapsed = 0.0 if self.t_start is None else time.monotonic() - self.t_start
-        trace, odom = self.latest()
-        trace = "-" if trace is None else f"{trace:.3f}"
-        table = Table(title=f"aid run  seed {self.cfg.seed}  team trace {trace}  "
-                            f"{elapsed:.1f} s", title_justify="left")
-        for col in ("agent", "planner", "distance", "remaining", "status"):
-            table.add_column(col)
-        for i in range(self.n):
-            o = odom.get(i)
-            status = ("dead" if self.alive.died("agent", i) else
-                      "done" if o is not None and o.done else "running")
-            table.add_row(str(i), self.cfg.planners[i],
-                          "-" if o is None else f"{o.distance:.2f}",
-                          "-" if o is None else f"{o.remaining:.2f}", status)
-        return table
-
 
 def query_stats(session, team: str, agents) -> dict[int, dict]:
     counters = ip.RejectCounter()

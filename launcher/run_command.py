@@ -72,11 +72,28 @@ def parse_run_options(overrides: dict, agents: int, planner: str, planner_for, s
                   "(or listen on tcp/)")
     if connect is not None and listen:
         raise bad("--listen", "only the launcher's own router listens: drop --connect")
+    check_capacity([planners[i] for i in (range(agents) if spawn is None else spawn)])
     return RunConfig(scenario=scenario, planners=planners, seed=seed, lockstep=lockstep,
                      order=order, order_deadline=order_deadline, out=out, port=port_n,
                      connect=connect, team=team, timeout=timeout,
                      spawn=spawn, insecure=insecure, security=security,
                      listen=list(listen or []))
+
+
+def check_capacity(specs: list[str]) -> None:
+    """A team this machine cannot start is refused, naming why (--agents); one past the
+    size measured here is warned about (launcher/capacity.py)."""
+    import typer
+
+    from launcher import capacity
+    from launcher.options import bad
+
+    try:
+        warnings = capacity.check(specs)
+    except capacity.TeamTooLarge as e:
+        raise bad("--agents", str(e)) from None
+    for w in warnings:
+        typer.echo(f"aid: warning: {w}", err=True)
 
 
 def run_command(cfg: RunConfig) -> int:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import intent_proto as ip
-from agent_node.fusion import FusionQueue, fuse
+from agent_node.fusion import BOUND_POINTS, FusionQueue, fuse
 from belief_service import bus
 from belief_service.field import new_belief
 from belief_service.scenario import Scenario
@@ -66,13 +66,13 @@ def test_a_queue_gives_only_what_comes_before_the_frontier():
 
 @pytest.fixture
 def crowd():
-    """A router, a client that plays the peers and the world, and agent 20 of 21."""
+    """A router, a client that plays the peers and the world, and agent 21 of 22."""
     from agent_node.node import AgentNode
 
     port = bus.free_port()
     router = bus.open_router(port)
     client = bus.open_client(bus.endpoint(port))
-    team, me = "crowd", 20
+    team, me = "crowd", 21
     node = AgentNode(router, team, me, "greedy")
     world = client.declare_queryable(ip.keys.world_measure(team, me), lambda q: q.reply(
         q.key_expr, ip.encode(ip.MeasureReply(values=np.zeros(
@@ -98,22 +98,23 @@ def wait_for(check, timeout=20.0):
 
 def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_its_turn(crowd):
     team, node, client, runner = crowd
-    sc = Scenario(agents=21, budget=3.0)
+    sc = Scenario(agents=22, budget=3.0)
     time.sleep(0.5)
     client.declare_publisher(ip.keys.control(team)).put(ip.encode(ip.Control(
-        action="start", episode="e", seed=3, agents=21, scenario=sc.model_dump(),
+        action="start", episode="e", seed=3, agents=22, scenario=sc.model_dump(),
         lockstep=True)))
     runner.start()
     pubs = {(j, k): client.declare_publisher(ip.keys.agent_key(team, j, k),
                                              congestion_control=bus.BLOCK)
-            for j in range(1, 21) for k in ("measurements", "intent")}
-    # Peers 1-19 each decide 25 times and say so (500 batches, 500 intents); agent 0 says
-    # nothing, so agent 20 (at distance 0, after agent 0 in the order) keeps waiting.
+            for j in range(1, 22) for k in ("measurements", "intent")}
+    # Peers 1-20 each decide 25 times and say so (500 batches of one point, 500 intents:
+    # under BOUND_POINTS, past which a waiting agent fuses what can no longer be preceded);
+    # agent 0 says nothing, so agent 21 (at distance 0, after agent 0) keeps waiting.
     rng = np.random.default_rng(7)
     sent = []
     for seq in range(25):
-        for j in range(1, 20):
-            points, values = rng.uniform(0, 1, (2, 2)), rng.normal(size=2)
+        for j in range(1, 21):
+            points, values = rng.uniform(0, 1, (1, 2)), rng.normal(size=1)
             sent.append(((0.1 * seq, j), points, values))
             pubs[(j, "measurements")].put(ip.encode(ip.MeasurementBatch(
                 agent=j, seq=seq, episode="e", points=points, values=values,
@@ -123,14 +124,14 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_its_turn(crowd):
                 waypoints=np.full((1, 2), 0.5), distance=0.1 * seq, stamp=time.time(),
                 seq=seq)))
         time.sleep(0.03)  # the router keeps one message a millisecond of an agent's key
-    wait_for(lambda: node.counters.get("decoded.Intent") == 475)
-    assert node.counters.get("decoded.MeasurementBatch") == 475
+    wait_for(lambda: node.counters.get("decoded.Intent") == 500)
+    assert node.counters.get("decoded.MeasurementBatch") == 500
     time.sleep(0.3)
     assert node.counters.get("decisions") == 0
     assert node.counters.get("gp.adds") == 0 and node.counters.get("gp.points") == 0
-    assert node.queue.points == 950 and len(node.queue) == 475
+    assert node.queue.points == 500 and len(node.queue) == 500 and 500 < BOUND_POINTS
 
-    # Agent 0 moves: now agent 20 comes first, fuses everything in one block and decides.
+    # Agent 0 moves: now agent 21 comes first, fuses everything in one block and decides.
     zero = client.declare_publisher(ip.keys.measurements(team, 0))
     zero.put(ip.encode(ip.MeasurementBatch(agent=0, seq=0, episode="e",
                                            points=np.full((1, 2), 0.05), values=np.ones(1),
@@ -140,8 +141,40 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_its_turn(crowd):
         agent=0, episode="e", mean=(0.1, 0.1), cov=np.eye(2) * 0.01,
         waypoints=np.full((1, 2), 0.1), distance=0.0, stamp=time.time(), seq=0)))
     wait_for(lambda: node.counters.get("decisions") >= 1)
-    assert node.counters.get("gp.adds") == 1 and node.counters.get("gp.points") == 951
+    assert node.counters.get("gp.adds") == 1 and node.counters.get("gp.points") == 501
     one_by_one = new_belief(sc)
     for _, points, values in sorted(sent, key=lambda b: b[0]):
         one_by_one.add(points, values)
     assert_same_belief(node.belief, one_by_one)
+
+
+def test_a_team_too_large_for_the_machine_is_refused_with_the_reason():
+    from launcher import capacity
+
+    team = ["greedy"] * 50
+    assert capacity.check(team, cores=2, free_mb=64_000, fd_limit=20_000) == []
+    with pytest.raises(capacity.TeamTooLarge, match="open files.*ulimit -n"):
+        capacity.check(team, cores=2, free_mb=64_000, fd_limit=256)
+    with pytest.raises(capacity.TeamTooLarge, match=r"50 agents \(50 learned\) need about"):
+        capacity.check(["aid"] * 50, cores=2, free_mb=8_000, fd_limit=20_000)
+    (warning,) = capacity.check(["greedy"] * 80, cores=2, free_mb=64_000, fd_limit=20_000)
+    assert "largest team measured is 50" in warning
+
+
+def test_aid_run_refuses_a_team_over_the_file_limit_at_once(tmp_path):
+    """Before anything is spawned: exit 2 naming --agents, not a hang."""
+    import resource
+    import subprocess
+    import sys
+
+    def low_limit():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (300, 300))
+
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "launcher.cli", "run", "--agents", "60",
+                          "--planner", "greedy", "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True, timeout=120, preexec_fn=low_limit)
+    assert out.returncode == 2, out.stderr
+    assert "--agents" in out.stderr and "open files" in out.stderr
+    assert not (tmp_path / "r").exists()
+    assert time.monotonic() - t0 < 60
