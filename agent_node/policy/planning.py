@@ -1,39 +1,32 @@
 """How a checkpoint plans: the `planning` block of its config.json.
 
-The diffusion planner samples `candidates` paths, scores each by the predicted covariance
-trace with virtual measurements of value `virtual` ("zero": the paper's code, "mean": the
-posterior mean), executes the best one's first `execute_waypoints` waypoints, and samples
-with `sampler` over `steps` denoising steps (only "ddpm" over all of the checkpoint's
-`denoise_steps`; "ddim" over `steps` of them, null meaning all, with noise scale `eta`, 0
-for the deterministic DDIM chain). With `warm_candidates` W > 0 (DDIM or direct), W of the
-candidates start from the previous decision's plan instead of pure noise: its remaining
-waypoints, shifted by the executed ones and extended straight, noised to the chain's step
-`warm_level` and denoised from there (SDEdit-style), so a good plan is refined rather than
-found again; at an episode's first decision, or when the agent is not where the previous plan
-left it, all candidates start from noise. Sampler "direct" is for a one-step student (a
-checkpoint whose denoiser predicts x0: `aid train distill --target chain`): one network call
-for all candidates, the cold ones from pure noise at step K-1 and the warm ones from their
-guesses noised to `warm_level`, each mapped to its action at once (`steps` and `eta` unused).
-`kernels` picks how the U-Net runs on CPU: "conv" (torch's convolutions, what the earliest
-results used) or "gemm" (the same weights re-laid out as one GEMM a convolution,
-FiLM once a step: agent_node/policy/unet_gemm.py; equal to float32 rounding, so traces
-agree statistically, not bit for bit); on a GPU both run the convolutions.
+A decision samples `candidates` paths from the network, scores each by the predicted
+covariance trace after virtual measurements at its waypoints (on top of the peers' planned
+waypoints), walks the best one's first `execute_waypoints` waypoints and publishes an intent.
+Each field of PlanningConfig is documented on its line below. What needs more than a line:
 
-A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0),
-so `diffusion` and `diffusion-ft` keep their traces. A bench may override any field with a
-spec suffix, `NAME[:DIR]@key=value[,key=value...]` (keys are the field names), e.g.
-`diffusion-ft@candidates=16,virtual=mean`.
+- Samplers: "ddpm" runs all of the checkpoint's `denoise_steps`; "ddim" runs `steps` of
+  them (None: all) with noise scale `eta` (0: the deterministic chain); "direct" is the
+  one-step student's (a checkpoint whose denoiser predicts x0, `aid train distill --target
+  chain`): one network call for all candidates (agent_node/policy/samplers.py).
+- Warm starts (SDEdit-style): `warm_candidates` W of the candidates start from the previous
+  decision's plan, its rest shifted by the executed waypoints and extended straight, noised
+  to chain step `warm_level` and denoised from there; all start from noise at an episode's
+  first decision or when the agent is not where that plan left it.
+- Kernels: on CPU "conv" runs torch's convolutions, "gemm" the same weights as one GEMM a
+  convolution (agent_node/policy/unet_gemm.py; equal to float32 rounding, so traces agree
+  statistically, not bit for bit); a GPU runs the convolutions either way.
+- Ablations: `intent` "path" publishes the chosen path's Gaussian instead of all sampled
+  waypoints'; `peer_intents` "ignored" gives the network zeros where the peers' fused intent
+  goes; `peer_plans` "ignored" scores without the peers' planned waypoints.
+- Search beside the network: `random_candidates` R scores R heading random walks (`shoot`'s
+  cold draws, from the planner's own seeded stream) beside the network's; `refine` R runs R
+  rounds of the cross-entropy method (`shoot`'s) after the network's draw, each drawing
+  `candidates` walks around the `elite` best paths so far.
 
-Two settings exist to measure what the intent is worth: `intent` "path" publishes the
-Gaussian of the chosen path alone instead of all sampled waypoints, and `peer_intents`
-"ignored" gives the network zeros where the peers' fused intent goes, and `peer_plans`
-"ignored" scores the candidates without the peers' planned waypoints (both ignored: an agent
-that coordinates with nobody). `random_candidates` R > 0 scores R heading
-random walks (the `shoot` planner's cold draws, from the planner's own seeded stream) beside
-the network's `candidates`: a proposal mixture whose worth the bench measures. `refine` R > 0
-searches on from the network's proposals: R rounds of the cross-entropy method (`shoot`'s,
-agent_node/planners/shoot.py), each drawing `candidates` heading walks around the `elite`
-best paths so far, so the network proposes where to look and the search refines it.
+A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0,
+DDPM), so `diffusion` and `diffusion-ft` keep their traces. A spec overrides any field,
+`NAME[:DIR]@key=value[,key=value...]`, e.g. `diffusion-ft@candidates=16,virtual=mean`.
 """
 
 from __future__ import annotations
@@ -55,13 +48,13 @@ class PlanningError(ValueError):
 
 @dataclass(frozen=True)
 class PlanningConfig:
-    candidates: int = 5
-    virtual: str = "zero"
-    execute_waypoints: int = 2
-    sampler: str = "ddpm"
+    candidates: int = 5  # paths the network samples a decision
+    virtual: str = "zero"  # virtual measurement values: "zero" (the paper's code) or "mean"
+    execute_waypoints: int = 2  # waypoints of the best path walked before the next decision
+    sampler: str = "ddpm"  # "ddpm", "ddim" or "direct" (the one-step student's)
     steps: int | None = None  # denoising steps; None: all of the checkpoint's
     eta: float = 0.0  # DDIM's noise scale (0 deterministic, 1 the DDPM posterior's); ddim only
-    warm_candidates: int = 0  # candidates started from the previous plan; ddim only
+    warm_candidates: int = 0  # candidates started from the previous plan; ddim and direct
     warm_level: int = 10  # the chain step (noise level k) at which they enter
     kernels: str = "conv"  # the U-Net's CPU implementation: "conv" or "gemm"
     intent: str = "samples"  # the Gaussian published: of all C x T sampled waypoints, or the path's
