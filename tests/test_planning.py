@@ -45,7 +45,8 @@ def test_planning_round_trips_through_config_json(tmp_path):
                                 "sampler": "ddpm", "steps": None, "eta": 0.0,
                                 "warm_candidates": 0, "warm_level": 10, "kernels": "conv",
                                 "intent": "samples", "peer_intents": "fused",
-                                "peer_plans": "scored", "random_candidates": 0, "hold": 0}
+                                "peer_plans": "scored", "random_candidates": 0, "hold": 0,
+                                "refine": 0, "elite": 8}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
