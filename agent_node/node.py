@@ -355,7 +355,7 @@ class AgentNode(DecisionOrder):
         as counters (set, not added: a counter only grows, and these do too)."""
         ru = resource.getrusage(resource.RUSAGE_SELF)
         for name, value in ((cpu, int((ru.ru_utime + ru.ru_stime) * 1e3)),
-                            ("rss_peak_kb", int(ru.ru_maxrss))):
+                            ("rss_peak_kb", peak_rss_kb())):
             self.counters.count(name, max(0, value - self.counters.get(name)))
 
     def _write_track(self) -> None:
@@ -379,6 +379,18 @@ class AgentNode(DecisionOrder):
             e.undeclare()
         for p in self.pub.values():
             p.undeclare()
+
+
+def peak_rss_kb() -> int:
+    """This process's peak resident memory (VmHWM) in KiB. Not ru_maxrss: that survives
+    exec, so a spawned child reports its launcher's size until it outgrows it."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def warm_up(planner: Planner) -> None:

@@ -75,13 +75,20 @@ class DecisionOrder:
         asked, ask_after = t0, bus.ASK_AGAIN_S
         while not self.stop.is_set():
             blocking = [j for j in self._blocking(distance) if j not in missed]
-            self.waiting = set(blocking)  # the stream wakes us for these peers only
             if not blocking:
                 break
+            # The stream wakes us for one peer only: the wait cannot end while any peer
+            # blocks, a peer's state moves only with its own messages (its death with its
+            # token, which wakes us too), so one is enough, and the first in the order is
+            # the one that moves next. Behind 49 peers that is 2 wake-ups a round, not 98.
+            self.waiting = {min(blocking, key=lambda j: (self.peers[j].distance, j))}
             if self.queue.points > BOUND_POINTS and self._fuse_safe_prefix(distance):
                 continue  # a long wait: what comes first was fused; the state may have moved
             now = time.monotonic()
-            progress = max(self.peers[j].last_progress for j in blocking)
+            # The team's progress, not only our blockers': behind 49 peers our head last
+            # spoke a round ago, and nothing is lost while anyone decides (a lost message
+            # stalls the whole order soon: the peers after us wait for us).
+            progress = max(p.last_progress for p in self.peers.values())
             if progress > asked:
                 ask_after = bus.ASK_AGAIN_S
             if now - max(progress, asked) >= ask_after:  # stalled: a message may be lost
@@ -139,10 +146,10 @@ class DecisionOrder:
         return out
 
     def _wakes(self, _kind: str, sender: int) -> bool:
-        """Whether a message from `sender` may end our wait: one from a peer we wait for
-        (or any, while we do not wait). The rest are applied without waking us; the
-        wait's 0.1 s timeout catches whatever this misses, so it costs latency, never
-        a wrong decision (the turn is judged on the whole state when we wake)."""
+        """Whether a message from `sender` may end our wait: one from the peer we wait on
+        (or any, while we do not wait). The rest are applied without waking us; the turn
+        is judged on the whole state when we wake, so this costs latency at worst, never
+        a wrong decision."""
         waiting = self.waiting
         return waiting is None or sender in waiting
 
