@@ -19,8 +19,9 @@ SUPPORTED_CORES = 2
 FDS_PER_AGENT = 8
 FDS_BASE = 256
 # Peak resident memory of one agent process (docs/SCALE.md), with margin: a built-in
-# planner's, a learned one's (torch and a checkpoint).
-MB_PER_AGENT = {"builtin": 160, "learned": 600}
+# planner's (155 MB measured at 50 agents), a learned one's (torch and a checkpoint: 390 MB
+# measured at 10 agents, and its belief grows with the team as a built-in's does).
+MB_PER_AGENT = {"builtin": 170, "learned": 450}
 MB_OTHERS = 400  # the launcher, the world and the monitor
 
 
