@@ -14,16 +14,17 @@ batches 0..k-1 of agent j knows j's state after k decisions exactly, and the dec
 distance of batch k is the `distance` of batch k-1 (0 for the first). Odometry is only a
 heartbeat and a progress display; it may be dropped.
 
-Event order (docs/DESIGN.md): peer batches enter the local GP sorted by (decision distance,
-agent id). With `lockstep` in the control message an agent acts only when it is the
-unfinished agent with the least (distance, id) and holds every live peer's batches and
-intents up to its turn: this reproduces run_episode exactly. Free-running, the default
-order is `sequential`: the same wait, but only up to the control's order_deadline, after
-which the agent decides with what it holds (the engine's sequential assignment without a
-global clock: an agent plans knowing the plans of the peers that come before it, and a
-slow, hung or lost peer costs at most the deadline); `async`, the old order, only waits
-while it is ahead of a live peer in distance (agents that start together then decide
-together, with the same information).
+Event order (docs/DESIGN.md): peer batches wait in a queue and enter the local GP at the
+agent's turn, sorted by (decision distance, agent id), in one block (agent_node/fusion.py);
+the wait is agent_node/turn.py's. With `lockstep` in the control message an agent acts
+only when it is the unfinished agent with the least (distance, id) and holds every live
+peer's batches and intents up to its turn: this reproduces run_episode exactly.
+Free-running, the default order is `sequential`: the same wait, but only up to the
+control's order_deadline, after which the agent decides with what it holds (the engine's
+sequential assignment without a global clock: an agent plans knowing the plans of the
+peers that come before it, and a slow, hung or lost peer costs at most the deadline);
+`async`, the old order, only waits while it is ahead of a live peer in distance (agents
+that start together then decide together, with the same information).
 A peer whose token is gone (dead; a stopped process's lease runs out within 2 s) or, in the
 async order, whose odometry stopped for HANG_S (hung) leaves the wait set. Only the async
 order follows peers' odometry at all (decoding every peer's heartbeat is O(N^2)).
