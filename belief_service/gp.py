@@ -100,8 +100,11 @@ class GP:
         if not (np.isfinite(Z).all() and np.isfinite(yz).all()):
             raise ValueError("measurement points and values must be finite")
         Kzz = self.kernel(Z, Z) + self.noise_var * np.eye(len(Z))
+        # L is ours and finite, Z and yz were checked above: no scan of L by scipy (at n
+        # = 1600 it was a fifth of an update).
         if self.n:
-            A = solve_triangular(self.L, self.kernel(self.X, Z), lower=True)  # (n,m)
+            A = solve_triangular(self.L, self.kernel(self.X, Z), lower=True,
+                                 check_finite=False)  # (n,m)
             S = Kzz - A.T @ A
             r = yz - A.T @ self.w
             Kzg = self.kernel(Z, self.grid) - A.T @ self.Vg
@@ -109,8 +112,8 @@ class GP:
             A = np.zeros((0, len(Z)))
             S, r, Kzg = Kzz, yz, self.kernel(Z, self.grid)
         L22 = np.linalg.cholesky(S)
-        w2 = solve_triangular(L22, r, lower=True)
-        V2 = solve_triangular(L22, Kzg, lower=True)
+        w2 = solve_triangular(L22, r, lower=True, check_finite=False)
+        V2 = solve_triangular(L22, Kzg, lower=True, check_finite=False)
         n, m = self.n, len(Z)
         L = np.zeros((n + m, n + m))
         L[:n, :n] = self.L

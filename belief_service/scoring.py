@@ -168,8 +168,7 @@ def fast_traces(base: GP | VirtualBelief, cand: np.ndarray, mask: np.ndarray, mu
         sel = None
 
     # The candidates' rows of L_aug^-1 K(., U): the belief's block, then the peers'.
-    flat = cand.reshape(-1, 2)
-    uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+    uniq, inverse = unique_rows(cand.reshape(-1, 2))
     inverse = inverse.reshape(C, m)
     blocks = [(gp.cross(uniq), gp.w, gp.Vg, cols)]  # (rows of U, of w, of the grid, columns)
     if pb is not None:
@@ -213,6 +212,21 @@ def fast_traces(base: GP | VirtualBelief, cand: np.ndarray, mask: np.ndarray, mu
 
 
 _CHUNK = 32768  # (candidate point, grid point) pairs a step
+
+
+def unique_rows(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """np.unique(points, axis=0, return_inverse=True) for (k, 2) points, the same rows in
+    the same order (x, then y), by a lexsort: 4x faster than numpy's sort of row records,
+    which was 4% of a decision's scoring."""
+    order = np.lexsort((points[:, 1], points[:, 0]))
+    ranked = points[order]
+    first = np.empty(len(ranked), dtype=bool)
+    first[:1] = True
+    np.not_equal(ranked[1:, 0], ranked[:-1, 0], out=first[1:])
+    first[1:] |= ranked[1:, 1] != ranked[:-1, 1]
+    inverse = np.empty(len(ranked), dtype=np.intp)
+    inverse[order] = np.cumsum(first) - 1
+    return ranked[first], inverse
 
 
 def zero_mode_keep(mean: np.ndarray, var: np.ndarray, z: np.ndarray, mu_th: float,
