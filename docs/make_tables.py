@@ -29,6 +29,7 @@ SEARCH = "search_validation_episodes.csv"
 SEARCH_TEST = "search_test_episodes.csv"
 ABLATION = "intent_ablation_episodes.csv"
 REFINE = "refine_validation_episodes.csv"
+REFINE_TEST = "refine_test_episodes.csv"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
 
@@ -186,17 +187,18 @@ def table_search(name: str = SEARCH) -> str:
     return "\n".join(lines)
 
 
-def table_refine() -> str:
+def table_refine(name: str = REFINE) -> str:
     """The network's proposals searched on (`refine`) against the search alone with as many
     paths scored a decision (cem draws of 64): each row paired with `aid` and with its twin."""
-    g = episodes(REFINE)
+    g = episodes(name)
     twin = {"aid@refine=1": "shoot@candidates=64,method=cem,iterations=2",
             "aid@refine=2": "shoot@candidates=64,method=cem,iterations=3"}
     lines = ["| planner | paths scored | trace | time per episode | decision p50 (ms) "
              "| minus `aid` | minus the search alone |", "|---|---|---|---|---|---|---|"]
     for p in dict.fromkeys(p for p, _ in g):
         eps = g[(p, 3)]
-        scored = 64 * (1 + int(p.rpartition("=")[2]) - ("shoot" in p)) if "=" in p else 64
+        scored = (64 * (1 + int(p.rpartition("=")[2]) - ("shoot" in p)) if "=" in p
+                  else 64 if p == "aid" else "")
         vs_aid = diff(g[("aid", 3)], eps) if p != "aid" else ""
         vs_twin = diff(g[(twin[p], 3)], eps) if p in twin else ""
         lines.append(f"| `{p}` | {scored} | {mean(traces(eps)):.2f} +- {std(traces(eps)):.2f} | "
@@ -224,7 +226,8 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "one-step": table_one_step, "one-step-paired": table_one_step_paired,
           "readme": table_readme, "search": table_search,
           "search-test": lambda: table_search(SEARCH_TEST),
-          "intent-ablation": table_intent_ablation, "refine": table_refine}
+          "intent-ablation": table_intent_ablation, "refine": table_refine,
+          "refine-test": lambda: table_refine(REFINE_TEST)}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
