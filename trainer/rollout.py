@@ -78,12 +78,12 @@ class RolloutPlanner(DiffusionPlanner):
         eta = self.cfg.ddim_eta  # a DDIM chain explores with DPPO's eta, not the bench's
         warm = self._warm_guesses(obs.position)
         self.warmed = 0 if warm is None else len(warm[0])
-        out = p.ddpm.sample(p.denoiser, cond, self.candidates, generator=self.generator,
-                            ft_model=p.ft_denoiser, ft_cond=ft_cond, return_chain=True,
-                            min_std=self.cfg.min_std(scale), sampler=plan.sampler,
-                            steps=plan.steps, eta=eta, warm=warm)
+        sampler = p.ddpm.sampler_for(plan, eta=eta)
+        out = sampler.sample(p.denoiser, cond, self.candidates, generator=self.generator,
+                             ft_model=p.ft_denoiser, ft_cond=ft_cond, return_chain=True,
+                             min_std=self.cfg.min_std(scale), warm=warm)
         self.evaluations = {"encoder": 1 + (p.ft_encoder is not None), "denoiser": len(out.ks)}
-        n = p.ddpm.ft_count(plan.sampler, plan.steps)
+        n = sampler.ft_count()
         chains = out.chain[0, :, -(n + 1):]  # (C, K'+1, T, A)
         lp = element_log_prob(chains[:, 1:], out.means[0, :, -n:], out.stds[0, :, -n:],
                               self.cfg, scale)  # (C, K')

@@ -235,13 +235,12 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
         plan = self.planning
         warm = self._warm_guesses(obs.position)
         with torch.backends.mkldnn.flags(enabled=self._onednn()):
-            out = p.ddpm.sample(self._fast(p.denoiser), cond, self.candidates,
-                                shape=(p.denoiser.horizon, p.denoiser.action_dim),
-                                generator=self.generator, ft_cond=ft_cond,
-                                ft_model=None if p.ft_denoiser is None else self._fast(
-                                    p.ft_denoiser),
-                                sampler=plan.sampler, steps=plan.steps, eta=plan.eta,
-                                warm=warm)
+            out = p.ddpm.sampler_for(plan).sample(
+                self._fast(p.denoiser), cond, self.candidates,
+                shape=(p.denoiser.horizon, p.denoiser.action_dim), generator=self.generator,
+                ft_cond=ft_cond,
+                ft_model=None if p.ft_denoiser is None else self._fast(p.ft_denoiser),
+                warm=warm)
         deltas = (out.x0[0] * p.config.action_scale).double().cpu().numpy()
         t3 = time.perf_counter()
         way = np.clip(obs.position + np.cumsum(deltas, axis=1), 0.0, 1.0)
