@@ -173,8 +173,9 @@ def growth_figure(rows: list[dict], dpi: int = 80):
                   for x in xs]
         ax.set_xticks(xs, labels)  # the measured sizes, not powers of ten
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        for fmt in (ax.yaxis.set_major_formatter, ax.yaxis.set_minor_formatter):
-            fmt(matplotlib.ticker.FormatStrFormatter("%g"))
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.FuncFormatter(  # 2 and 5 a decade
+            lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "25" else ""))
         held = ", ".join(f"{v:g}" for v in fixed[axis])
         ax.set_title(f"decision time against team size (budget {held})" if axis == "agents"
                      else f"decision time against budget ({held} agents)", fontsize=10)
