@@ -9,7 +9,7 @@ from pathlib import Path
 
 import intent_proto as ip
 from agent_node.node import AgentNode
-from belief_service import bus, supervise
+from belief_service.transport import bus, supervise
 
 log = logging.getLogger("agent")
 

@@ -1,10 +1,10 @@
 """One agent as a process on the bus (`python -m agent_node`).
 
 The node is thin: its peers' streams (decoding off zenoh's threads, sequence numbers,
-control, dead and hung) are belief_service.stream's, shared with the monitor; it keeps the
+control, dead and hung) are belief_service.transport.stream's, shared with the monitor; it keeps the
 agent's own belief and its peers' latest intents, and calls the same engine functions as
 the in-process simulation
-(agent_node.episode: AgentState, execute_plan, is_done) with any planner
+(agent_node.core.episode: AgentState, execute_plan, is_done) with any planner
 from make_planner. The truth stays in the world process: measurements are queries.
 
 Per decision the agent publishes exactly one MeasurementBatch (possibly empty; `seq` is the
@@ -15,7 +15,7 @@ distance of batch k is the `distance` of batch k-1 (0 for the first). Odometry i
 heartbeat and a progress display; it may be dropped.
 
 Event order (docs/DESIGN.md): peer batches wait in a queue and enter the local GP at the
-agent's turn, sorted by (decision distance, agent id), in one block (agent_node/fusion.py);
+agent's turn, sorted by (decision distance, agent id), in one block (agent_node/core/fusion.py);
 the wait is agent_node/turn.py's. With `lockstep` in the control message an agent acts
 only when it is the unfinished agent with the least (distance, id) and holds every live
 peer's batches and intents up to its turn: this reproduces run_episode exactly.
@@ -44,16 +44,17 @@ import numpy as np
 import zenoh
 
 import intent_proto as ip
-from agent_node.episode import AgentState, execute_plan, is_done
-from agent_node.fusion import FusionQueue, fuse
-from agent_node.intent import Intent
+from agent_node.core.episode import AgentState, execute_plan, is_done
+from agent_node.core.fusion import FusionQueue, fuse
+from agent_node.core.intent import Intent
+from agent_node.core.planner import LearnedPlanner, Observation, Planner
 from agent_node.planners import make_planner
-from agent_node.planners.base import LearnedPlanner, Observation, Planner
 from agent_node.turn import INTENT_TTL_S, DecisionOrder  # noqa: F401  (its public names)
-from belief_service import atomic, bus
-from belief_service.field import make_roadmap, new_belief, start_point
-from belief_service.scenario import Scenario
-from belief_service.stream import TeamStream
+from belief_service.core import atomic
+from belief_service.core.field import make_roadmap, new_belief, start_point
+from belief_service.core.scenario import Scenario
+from belief_service.transport import bus
+from belief_service.transport.stream import TeamStream
 
 log = logging.getLogger("agent")
 
@@ -73,7 +74,7 @@ class AgentNode(DecisionOrder):
         self.control: ip.Control | None = None
         self.scenario: Scenario | None = None
         # Peers' batches (and our own) wait here until we plan: fused lazily, in one block
-        # (agent_node/fusion.py); `belief` is the episode's, touched by this thread only.
+        # (agent_node/core/fusion.py); `belief` is the episode's, touched by this thread only.
         self.queue = FusionQueue()
         self.belief = None
         self.waiting: set[int] | None = None  # the peers _wait_turn waits for, while it does

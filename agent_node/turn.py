@@ -10,10 +10,10 @@ from __future__ import annotations
 import logging
 import time
 
-from agent_node.fusion import BOUND_POINTS, fuse
-from agent_node.intent import Intent
-from belief_service import bus
-from belief_service.scenario import EPS
+from agent_node.core.fusion import BOUND_POINTS, fuse
+from agent_node.core.intent import Intent
+from belief_service.core.scenario import EPS
+from belief_service.transport import bus
 
 log = logging.getLogger("agent")
 

@@ -7,7 +7,7 @@ team's covariance trace on `aid/<team>/score`, and when every agent is done, dea
 gone) or hung (no odometry for 3 s) writes RUN_DIR/record.jsonl in the docs/DESIGN.md record
 format, plus `dead_agents`, `hung_agents`, `complete` and `outcome` (why it is not
 complete: every agent must spend its budget or stop as the engine stops it), and exits.
-The agents' streams are belief_service.stream's, shared with the agent node.
+The agents' streams are belief_service.transport.stream's, shared with the agent node.
 
 Batches enter the GP in the global event order (decision distance, agent id), as in
 run_episode: a batch is applied only once no unfinished agent can still send one with a
@@ -35,12 +35,13 @@ from pathlib import Path
 import numpy as np
 
 import intent_proto as ip
-from belief_service import atomic, bus, supervise
-from belief_service.field import new_belief, start_point
-from belief_service.metric import covariance_trace
-from belief_service.record import episode_record, planner_label
-from belief_service.scenario import EPS, Scenario
-from belief_service.stream import HANG_S, KINDS, Peer, TeamStream
+from belief_service.core import atomic
+from belief_service.core.field import new_belief, start_point
+from belief_service.core.metric import covariance_trace
+from belief_service.core.record import episode_record, planner_label
+from belief_service.core.scenario import EPS, Scenario
+from belief_service.transport import bus, supervise
+from belief_service.transport.stream import HANG_S, KINDS, Peer, TeamStream
 
 log = logging.getLogger("monitor")
 FINAL_GRACE_S = 1.0  # how long to wait for the last intents and odometry after the end

@@ -2,7 +2,7 @@
 could have reached on foot, so that a compromised agent cannot map the field without
 moving.
 
-Measurements fall every `spacing` of path (agent_node.episode), so consecutive measured
+Measurements fall every `spacing` of path (agent_node.core.episode), so consecutive measured
 points are at most `spacing` apart in a straight line, the first at most `spacing` from
 the start, and a whole walk holds at most budget / spacing + 1 of them. Each agent's walk
 is followed from its last measured point; a request that breaks the chain, or the

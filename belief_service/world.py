@@ -8,7 +8,7 @@ answered with an error (the agent retries). Agent i may ask only on its own key 
 router's policy), so the key is the identity the credential proved; a request naming
 another agent is refused. It is answered only for points on a walk the agent could have
 made, at a bounded rate (belief_service.reach), and every answer is signed
-(belief_service.signing), so that peers fuse only what the world said. Refusals are
+(belief_service.transport.signing), so that peers fuse only what the world said. Refusals are
 counted (rejected.<reason>) and answered with the reason.
 """
 
@@ -23,12 +23,12 @@ from pathlib import Path
 import zenoh
 
 import intent_proto as ip
-from belief_service import bus, supervise
-from belief_service.field import Environment, start_point
+from belief_service.core.field import Environment, start_point
+from belief_service.core.scenario import Scenario
 from belief_service.reach import Reach
-from belief_service.scenario import Scenario
-from belief_service.signing import Signer
-from belief_service.stream import TeamStream
+from belief_service.transport import bus, supervise
+from belief_service.transport.signing import Signer
+from belief_service.transport.stream import TeamStream
 
 log = logging.getLogger("world")
 

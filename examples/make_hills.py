@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from belief_service.procedural import fractal_terrain
+from belief_service.core.procedural import fractal_terrain
 
 if __name__ == "__main__":
     z = fractal_terrain(np.random.default_rng(20251218), cells=64, beta=3.2)

@@ -139,7 +139,8 @@ class MeasureRequest(Message):
 
 class MeasureReply(Message):
     values: Vector
-    signature: Signature = b""  # over (episode, agent, points, values): belief_service.signing
+    signature: Signature = b""  # over (episode, agent, points, values):
+                                # belief_service.transport.signing
 
 
 class Score(Message):

@@ -9,10 +9,9 @@ from typing import Optional
 import typer
 from typer.exceptions import TyperException
 
-from launcher import cli_recordings, fit_command
-from launcher.cli_recordings import foxglove_port, record_path
-from launcher.cli_train import train_app
-from launcher.options import (
+from launcher.commands import fit as fit_command
+from launcher.commands import recordings as cli_recordings
+from launcher.commands.options import (
     bad,
     check_connect,
     check_team_option,
@@ -25,6 +24,8 @@ from launcher.options import (
     warn_seed_range,
     with_scenario_options,
 )
+from launcher.commands.recordings import foxglove_port, record_path
+from launcher.commands.train import train_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="AID: multi-agent informative path planning with diffusion intent.")
@@ -60,9 +61,9 @@ def bench(
     """Benchmark planners in-process: a Table-1-style table of final trace and time."""
     from rich.progress import Progress
 
-    from launcher.bench import ResumeError
-    from launcher.bench import bench as run_bench
-    from launcher.report import print_summary
+    from launcher.benches.bench import ResumeError
+    from launcher.benches.bench import bench as run_bench
+    from launcher.benches.report import print_summary
 
     specs = planner_list(planners)
     members, default_seeds = members_option(family, suite, scenario_overrides)
@@ -181,7 +182,7 @@ def run(
     insecure: bool = typer.Option(False, help="an open bus for debugging: no identities, "
                                   "no access control (anyone may publish as any agent)"),
     security: Optional[Path] = typer.Option(None, help="the security directory to use "
-                                            "(python -m belief_service.auth) [default: a "
+                                            "(python -m belief_service.transport.auth) [default: a "
                                             "new one in the run directory]"),
     listen: Optional[list[str]] = typer.Option(None, help="another endpoint for the "
                                                "router, e.g. tls/10.0.0.1:7448 for the "
@@ -189,7 +190,7 @@ def run(
     scenario_overrides: dict = None,
 ):
     """One episode with every agent a separate process on the zenoh bus."""
-    from launcher.run_command import parse_run_options, run_command
+    from launcher.commands.run import parse_run_options, run_command
 
     cfg = parse_run_options(scenario_overrides, agents, planner, planner_for, seed, lockstep,
                             out, port, connect, team, timeout, spawn_agents, order,
@@ -212,7 +213,7 @@ def swap(
         None, help="the operator credential (RUN_DIR/security/operator.json)"),
 ):
     """Swap one running agent's checkpoint; it validates it or refuses and keeps the old."""
-    from launcher.swap import request_swap
+    from launcher.commands.swap import request_swap
 
     check_team_option(team)
     try:
@@ -248,7 +249,7 @@ def plot(
                                              "costbench DIR or cost-growth CSV"),
 ):
     """Draw an episode (the paper's Fig. 1) or a bench (Table 1 and trace curves)."""
-    from launcher.plot import PlotError, plot_bench, plot_record
+    from launcher.recording.plot import PlotError, plot_bench, plot_record
 
     if (record is None) == (bench_dir is None):
         raise bad("RECORD", "give a RECORD to draw an episode, or --bench DIR (not both)")
@@ -282,8 +283,8 @@ def spy(
 
     from rich.console import Console
 
-    from belief_service.bus import BusError
-    from launcher import spy as spy_mod
+    from belief_service.transport.bus import BusError
+    from launcher.recording import spy as spy_mod
 
     if team is not None:
         check_team_option(team)
@@ -323,7 +324,7 @@ app.command()(fit_command.fit)
 
 def main() -> None:
     """Entry point: usage errors become one line naming the argument, exit code 2."""
-    from belief_service.supervise import keep_freed_memory, pin_env
+    from belief_service.transport.supervise import keep_freed_memory, pin_env
 
     if sys.argv[1:2] != ["train"]:  # one BLAS thread: measured faster here, and fair
         pin_env()

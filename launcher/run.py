@@ -30,9 +30,9 @@ from pathlib import Path
 import zenoh
 
 import intent_proto as ip
-from belief_service import auth, bus, supervise
-from belief_service.scenario import Scenario
-from belief_service.signing import Signer
+from belief_service.core.scenario import Scenario
+from belief_service.transport import auth, bus, supervise
+from belief_service.transport.signing import Signer
 from launcher.run_children import STOP_GRACE_S, Child, TeamChildren  # noqa: F401
 from launcher.run_display import TeamDisplay
 from launcher.run_report import print_summary, recorder_ready, summarize

@@ -11,7 +11,7 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from belief_service import supervise
+from belief_service.transport import supervise
 
 STOP_GRACE_S = 3.0  # children get this long to exit after the stop message
 
@@ -40,7 +40,7 @@ class TeamChildren:
             "security": "insecure" if self.security is None else str(self.security)},
             indent=2))
         if cfg.record is not None or cfg.foxglove is not None:  # first: it hears everything
-            self._spawn("recorder", "launcher.recorder", [
+            self._spawn("recorder", "launcher.recording.recorder", [
                 "--exit-on-stop",
                 *(["--out", str(cfg.record)] if cfg.record is not None else []),
                 *(["--foxglove", str(cfg.foxglove)] if cfg.foxglove is not None else [])])

@@ -21,7 +21,7 @@ import pytest
 from procs import children_of
 
 import intent_proto as ip
-from belief_service import bus
+from belief_service.transport import bus
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parent.parent
@@ -53,7 +53,7 @@ def record_of(out: Path) -> dict:
 def engine_record(seed: int, agents: int, budget: float, planner: str = "rigtree") -> dict:
     """The in-process engine's record, on one thread as `aid bench` runs it (and as the
     agents run: several BLAS/torch threads may sum in another order)."""
-    code = ("import json, sys; from launcher.bench import run_one; "
+    code = ("import json, sys; from launcher.benches.bench import run_one; "
             f"r = run_one({planner!r}, {agents}, {seed}, {{'budget': {budget}}}); "
             "sys.stdout.write(json.dumps(r))")
     env = {**os.environ, **{v: "1" for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
@@ -251,7 +251,7 @@ def malformed(i: int, sender: int) -> tuple[str, bytes]:
 
 
 def test_malformed_messages_are_counted_not_fatal(tmp_path):
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
     from launcher.run import RunConfig, run
 
     # Two agents: a message on agent k's key is heard by exactly one agent, the other one,
@@ -336,7 +336,7 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
     """Messages before the start message are kept for it, up to a cap; the rest are counted
     and dropped, so a flood before the start cannot grow the monitor without bound."""
     from belief_service import monitor as mon
-    from belief_service import stream
+    from belief_service.transport import stream
 
     monkeypatch.setattr(stream, "EARLY_LIMIT", 5)
     port = bus.free_port()
@@ -368,7 +368,7 @@ def test_agent_counts_gaps_and_duplicates_in_a_peer_stream():
     """A lost batch or intent is counted as a gap and a repeated one as a duplicate; the
     stream goes on from the newest, so one lost message does not stall the agent."""
     from agent_node.node import AgentNode
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
 
     port = bus.free_port()
     router = bus.open_router(port)

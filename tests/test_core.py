@@ -14,19 +14,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_node.episode import run_episode
-from agent_node.intent import INTENT_FLOOR, fit_intent, fuse_intents
+from agent_node.core.episode import run_episode
+from agent_node.core.intent import INTENT_FLOOR, fit_intent, fuse_intents
+from agent_node.core.planner import measurement_points
 from agent_node.planners import make_planner, parse_spec
-from agent_node.planners.base import measurement_points
-from belief_service.field import Environment, GaussianField, grid_points
-from belief_service.gp import GP, dense_posterior, matern32
-from belief_service.metric import (
+from belief_service.core.field import Environment, GaussianField, grid_points
+from belief_service.core.gp import GP, dense_posterior, matern32
+from belief_service.core.metric import (
     covariance_trace,
     predicted_trace_naive,
     predicted_traces,
     with_virtual,
 )
-from belief_service.scenario import Scenario, parse_seeds
+from belief_service.core.scenario import Scenario, parse_seeds
 
 LS, NOISE = 0.25, 1e-6
 
@@ -118,7 +118,7 @@ def test_vectorised_predicted_trace_equals_naive_refit(mode):
     naive = [predicted_trace_naive(Xp, yp, c, grid, LS, NOISE, 0.4, 1.0, mode) for c in cands]
     np.testing.assert_allclose(fast, naive, atol=1e-8)
     if mode == "mean":  # scored on the grid points that can still be of interest only
-        from belief_service.metric import _traces_on, high_interest
+        from belief_service.core.metric import _traces_on, high_interest
 
         eager = base.gp()  # the belief conditioned on the peers, as a copy
         assert not high_interest(eager.grid_mean, eager.grid_var, 0.4, 1.0).all()
@@ -345,7 +345,7 @@ FAULTS = """
 import resource, sys
 import numpy as np
 if sys.argv[1] == "tuned":
-    from belief_service.supervise import keep_freed_memory
+    from belief_service.transport.supervise import keep_freed_memory
     assert keep_freed_memory()
 x = np.random.default_rng(0).random((256, 900))  # a 1.8 MB array: the scoring's kernel size
 np.exp(x - 0.5)
@@ -370,7 +370,7 @@ def test_freed_memory_is_kept_for_reuse():
 
 
 def test_children_inherit_the_allocator_settings_and_a_users_value_wins(monkeypatch):
-    from belief_service import supervise
+    from belief_service.transport import supervise
 
     monkeypatch.setenv("MALLOC_TOP_PAD_", "4096")
     assert supervise.child_env()["MALLOC_TOP_PAD_"] == "4096"
@@ -385,7 +385,7 @@ POOL_SCRIPT = """
 import os, sys, time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
-from belief_service.supervise import init_worker
+from belief_service.transport.supervise import init_worker
 
 def worker_pid():
     return os.getpid()
@@ -418,8 +418,8 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
 
 
 def test_costbench_measures_fits_and_plots(tmp_path, capsys):
-    from launcher.costbench import main
-    from launcher.plot import plot_bench
+    from launcher.benches.costbench import main
+    from launcher.recording.plot import plot_bench
 
     main(["--planners", "greedy", "--agents", "1,2", "--budgets", "0.5,1", "--seeds", "100",
           "--scoring", "fast,reference", "--out", str(tmp_path)])

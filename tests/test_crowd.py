@@ -1,7 +1,7 @@
 """A crowd of peers: an agent's work grows with what it does, not with what it hears.
 
 An agent that is not deciding only queues its peers' measurements; at its turn they enter
-its belief in one block update (agent_node/fusion.py), which must equal the belief fused
+its belief in one block update (agent_node/core/fusion.py), which must equal the belief fused
 message by message (to float rounding: only the triangular solves group differently).
 Real zenoh sessions on loopback, a real agent node, a real planner.
 """
@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 import intent_proto as ip
-from agent_node.fusion import BOUND_POINTS, FusionQueue, fuse
-from belief_service import bus
-from belief_service.field import new_belief
-from belief_service.scenario import Scenario
+from agent_node.core.fusion import BOUND_POINTS, FusionQueue, fuse
+from belief_service.core.field import new_belief
+from belief_service.core.scenario import Scenario
+from belief_service.transport import bus
 
 
 def batches(seed: int, count: int, agents: int):

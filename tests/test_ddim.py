@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.config import PolicyConfig
@@ -20,9 +20,9 @@ from agent_node.policy.ddpm import DDPM, ddim_steps
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import PlanningConfig, PlanningError
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.scenario import Scenario
-from trainer import dppo_core as core
-from trainer.rollout import RolloutPlanner, batch_from_payloads, collect_episode
+from belief_service.core.scenario import Scenario
+from trainer.dppo import core
+from trainer.dppo.rollout import RolloutPlanner, batch_from_payloads, collect_episode
 
 SC = Scenario(agents=2, budget=0.5)
 

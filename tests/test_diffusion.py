@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.config import PolicyConfig
 from agent_node.policy.ddpm import DDPM
 from agent_node.policy.encoder import EncoderInput, ObservationEncoder
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
 
 
 def tiny_checkpoint(path, seed=0):

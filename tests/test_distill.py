@@ -11,14 +11,14 @@ import sys
 import pytest
 import torch
 
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
 from trainer.distill import DistillConfig, distill
 from trainer.expert_data import collect_episode, save_shard, write_config
 

@@ -22,7 +22,7 @@ import torch
 from procs import acknowledged_ids, children_of, kill_mid_iteration
 
 import intent_proto as ip
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy import (
     DDPM,
@@ -33,10 +33,10 @@ from agent_node.policy import (
     load_checkpoint,
     save_checkpoint,
 )
-from belief_service.scenario import Scenario
-from trainer import dppo_core as core
-from trainer.dppo_inbox import Inbox
-from trainer.rollout import (
+from belief_service.core.scenario import Scenario
+from trainer.dppo import core
+from trainer.dppo.inbox import Inbox
+from trainer.dppo.rollout import (
     RolloutPlanner,
     batch_from_payloads,
     collect_episode,
@@ -155,7 +155,7 @@ def test_shaped_rewards_sum_to_the_terminal_reward(tmp_path):
     """Per agent, shaped rewards sum to r_f minus the potential at its first decision, and
     each one is the change of -5 sqrt(trace / trace0) since that agent's previous decision."""
     from agent_node.planners import make_planner
-    from trainer.rollout import shaped_rewards, terminal_rewards
+    from trainer.dppo.rollout import shaped_rewards, terminal_rewards
 
     sc = Scenario(agents=3, budget=0.6)
     rec = run_episode(sc, 5003, [make_planner("greedy") for _ in range(3)]).record

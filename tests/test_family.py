@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from belief_service.family import FAMILIES, Member, family, suite
-from belief_service.field import Environment
-from belief_service.scenario import Scenario
+from belief_service.core.family import FAMILIES, Member, family, suite
+from belief_service.core.field import Environment
+from belief_service.core.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = Scenario().model_dump()
@@ -139,8 +139,8 @@ def test_collect_draws_each_seeds_scenario_from_a_family_and_keeps_it(tmp_path):
 
 
 def test_a_family_of_your_own_from_a_file(tmp_path):
-    from belief_service.family import Family
-    from belief_service.scenario_file import load
+    from belief_service.core.family import Family
+    from belief_service.core.scenario_file import load
 
     examples = ROOT / "examples"
     kw, _ = load(examples / "hills.toml")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from belief_service import bus
+from belief_service.transport import bus
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parent.parent

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from belief_service.field import Environment, GaussianField, grid_points
-from belief_service.raster import MAX_CELLS, FieldError, RasterField, bilinear, read_raster
-from belief_service.scenario import Scenario
-from belief_service.sources import Raster
+from belief_service.core.field import Environment, GaussianField, grid_points
+from belief_service.core.raster import MAX_CELLS, FieldError, RasterField, bilinear, read_raster
+from belief_service.core.scenario import Scenario
+from belief_service.core.sources import Raster
 
 
 def save(tmp_path, name, arr):
@@ -186,7 +186,7 @@ def test_geotiff_reads_its_band_and_refuses_nodata(tmp_path):
         ds.write(arr, 1)
     assert np.allclose(read_raster(path), arr)
     # a scenario in metres takes the window from the file's 10 m cells (UTM zone 31N)
-    from belief_service.scenario_file import load
+    from belief_service.core.scenario_file import load
 
     with rasterio.open(path, "r+") as ds:
         ds.crs = "EPSG:32631"

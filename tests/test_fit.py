@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from belief_service.fit import fit_matern
-from belief_service.gp import matern32
-from belief_service.scenario_file import load
+from belief_service.core.fit import fit_matern
+from belief_service.core.gp import matern32
+from belief_service.core.scenario_file import load
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -43,8 +43,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from belief_service.scenario import Scenario
-from launcher.bench import run_one
+from belief_service.core.scenario import Scenario
+from launcher.benches.bench import run_one
 
 HERE = Path(__file__).parent / "golden"
 OLD_NAME, BENCH_NAME = "diffusion_3agents_seeds0-4.json", "bench_3agents_seeds0-19.json"

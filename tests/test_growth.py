@@ -9,9 +9,9 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from launcher.growth import COLUMNS, all_curves, power_fit, read_csv, write_csv
-from launcher.plot_bench import growth_figure, plot_bench
-from launcher.plot_records import PlotError
+from launcher.benches.growth import COLUMNS, all_curves, power_fit, read_csv, write_csv
+from launcher.recording.plot_bench import growth_figure, plot_bench
+from launcher.recording.plot_records import PlotError
 
 
 def test_power_fit_recovers_the_exponent_and_its_interval_holds_it():
@@ -92,7 +92,7 @@ def test_bad_growth_csv_names_the_problem(tmp_path, text, says):
 
 
 def test_costbench_writes_the_growth_csv(tmp_path, capsys):
-    from launcher.costbench import main
+    from launcher.benches.costbench import main
 
     path = tmp_path / "g" / "growth.csv"
     main(["--planners", "greedy", "--agents", "1,2", "--budgets", "0.5", "--seeds", "100",

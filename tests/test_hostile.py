@@ -1,6 +1,6 @@
 """Hostile traffic against a real team: real processes, loopback zenoh, free ports.
 
-The attacker is another client of the launcher's router (launcher/hostile.py): on an
+The attacker is another client of the launcher's router (launcher/benches/hostile.py): on an
 --insecure bus, where it may say anything anywhere (under the default access control most
 of it never reaches the team, tests/test_security.py), and as an insider with agent 0's
 real credential on the default bus. Every case is here: floods of another episode, forged
@@ -20,8 +20,8 @@ import pytest
 from procs import children_of
 from test_bus import ROOT, aid_run, engine_record, finish, record_of, when_moved
 
-from belief_service import bus
-from launcher.hostile import COUNTER, INSIDER, attacked_run
+from belief_service.transport import bus
+from launcher.benches.hostile import COUNTER, INSIDER, attacked_run
 
 pytestmark = pytest.mark.slow
 

@@ -19,7 +19,7 @@ from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
 from trainer.improve import ImproveConfig, done_rounds, improve, round_seeds
 
 SC = Scenario(agents=2, budget=0.6)
@@ -77,7 +77,7 @@ def test_elite_data_adds_the_searchs_best_plans_beside_each_walked_path():
 
 
 def test_refine_searches_on_from_the_networks_proposals(tmp_path):
-    from agent_node.episode import run_episode
+    from agent_node.core.episode import run_episode
     from agent_node.planners.diffusion import DiffusionPlanner, shared_policy
 
     policy = shared_policy(tiny_policy(tmp_path / "p"))

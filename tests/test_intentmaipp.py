@@ -16,17 +16,17 @@ import pytest
 import torch
 from procs import acknowledged_ids, kill_mid_iteration
 
-from agent_node.episode import run_episode
-from agent_node.observation import laplacian_encoding
+from agent_node.core.episode import run_episode
 from agent_node.planners import make_planner, parse_spec
 from agent_node.planners.intentmaipp import IntentMAIPPPlanner
 from agent_node.policy import CheckpointError
+from agent_node.policy.observation import laplacian_encoding
 from agent_node.policy.pointer import NEG, PointerConfig, PointerNet, RoadmapTables, walk
 from agent_node.policy.pointer_checkpoint import load_pointer, save_pointer
-from belief_service.field import Roadmap
-from belief_service.scenario import Scenario
-from trainer.ppo_core import Batch, Learner, PPOConfig
-from trainer.ppo_rollout import batch_from_payloads, check_payload, collect_episode
+from belief_service.core.field import Roadmap
+from belief_service.core.scenario import Scenario
+from trainer.ppo.core import Batch, Learner, PPOConfig
+from trainer.ppo.rollout import batch_from_payloads, check_payload, collect_episode
 
 ROOT = Path(__file__).resolve().parent.parent
 SC = Scenario(agents=2, budget=0.5)
@@ -293,9 +293,9 @@ def test_aid_run_with_intentmaipp_agents_and_a_swap(tmp_path):
     wrong kind, with the reason) and keeps its weights."""
     from agent_node.policy import ObservationEncoder, PolicyConfig, save_checkpoint
     from agent_node.policy.unet import ConditionalUnet1D
-    from belief_service.bus import free_port
+    from belief_service.transport.bus import free_port
+    from launcher.commands.swap import request_swap
     from launcher.run import RunConfig, run
-    from launcher.swap import request_swap
 
     a, b = tiny_checkpoint(tmp_path / "a", 0), tiny_checkpoint(tmp_path / "b", 1)
     va, vb = load_pointer(a).version, load_pointer(b).version
@@ -326,7 +326,7 @@ def test_aid_run_with_intentmaipp_agents_and_a_swap(tmp_path):
 
 
 def test_a_run_from_a_trained_checkpoint_goes_on_with_new_seeds():
-    from trainer.ppo import _after_init_seeds
+    from trainer.ppo.run import _after_init_seeds
 
     assert _after_init_seeds({"training": {"seeds": "5000-5399"}}, 5000) == 5400
     assert _after_init_seeds({}, 5000) == 5000  # untrained (or hand-made): the first seed

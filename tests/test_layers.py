@@ -20,39 +20,17 @@ PACKAGES = ("intent_proto", "belief_service", "agent_node", "trainer", "launcher
 WIRE, WORLD, AGENT, PLANNERS, TRANSPORT, PROCESSES, LEARNING, LAUNCHER = range(8)
 LAYERS = {
     "intent_proto": WIRE,  # messages, codec, keys
-    # the simulation core: the world and the belief ...
-    "belief_service.scenario": WORLD,
-    "belief_service.field": WORLD,
-    "belief_service.gp": WORLD,
-    "belief_service.metric": WORLD,
-    "belief_service.scoring": WORLD,
-    "belief_service.record": WORLD,
-    "belief_service.atomic": WORLD,
-    "belief_service.sources": WORLD,  # field sources: specs, rasters, generators
-    "belief_service.raster": WORLD,
-    "belief_service.procedural": WORLD,
-    "belief_service.scenario_file": WORLD,
-    "belief_service.fit": WORLD,
-    "belief_service.family": WORLD,
-    # ... and the agent's side: intent, the planner interface, the in-process engine
-    "agent_node.intent": AGENT,
-    "agent_node.planners.base": AGENT,
-    "agent_node.episode": AGENT,
-    "agent_node.fusion": AGENT,  # lazy fusion of queued measurements (numpy and the GP)
-    # planners and the learned policy (torch)
-    "agent_node.planners": PLANNERS,
-    "agent_node.observation": PLANNERS,
-    "agent_node.policy": PLANNERS,
-    # the bus: peer streams, zenoh helpers, process supervision
-    "belief_service": TRANSPORT,
-    # the bus processes
-    "belief_service.world": PROCESSES,
-    "belief_service.monitor": PROCESSES,
-    "agent_node": PROCESSES,
+    "belief_service.core": WORLD,  # the simulation core: scenario, field, GP, metric, records
+    "agent_node.core": AGENT,  # intent, the planner interface, fusion, the in-process engine
+    "agent_node.planners": PLANNERS,  # the planners
+    "agent_node.policy": PLANNERS,  # the learned policy (torch) and what it sees
+    "belief_service.transport": TRANSPORT,  # the bus: streams, zenoh, auth, supervision
+    "belief_service": PROCESSES,  # the world and monitor processes
+    "agent_node": PROCESSES,  # the agent process
     "trainer": LEARNING,
     "launcher": LAUNCHER,
 }
-CORE = [m for m, layer in LAYERS.items() if layer in (WORLD, AGENT)]
+CORE = ["belief_service.core", "agent_node.core"]  # the packages; core_modules() their files
 
 
 def layer(module: str) -> int:
@@ -103,6 +81,12 @@ def imports_in(source: str, package: str) -> list[tuple[int, str]]:
     return [(line, m) for line, m in found if m.split(".")[0] in PACKAGES]
 
 
+def core_modules() -> list[str]:
+    """Every module of the core packages (CORE), the packages included."""
+    return [m for m in map(module_name, all_modules())
+            if any(m == c or m.startswith(c + ".") for c in CORE)]
+
+
 def all_modules() -> list[Path]:
     return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
 
@@ -125,11 +109,11 @@ def test_imports_follow_the_layer_order():
 
 def test_the_checker_sees_a_wrong_import():
     """The check can fail: an upward import, lazy inside a function, is found."""
-    source = (ROOT / "belief_service" / "gp.py").read_text()
-    source += "\n\ndef f():\n    from launcher.bench import run_one\n"
+    source = (ROOT / "belief_service" / "core" / "gp.py").read_text()
+    source += "\n\ndef f():\n    from launcher.benches.bench import run_one\n"
     found = [m for _, m in imports_in(source, "belief_service")]
-    assert "launcher.bench" in found
-    assert layer("launcher.bench") > layer("belief_service.gp")
+    assert "launcher.benches.bench" in found
+    assert layer("launcher.benches.bench") > layer("belief_service.core.gp")
 
 
 def test_packages_form_no_cycle():
@@ -151,9 +135,10 @@ def test_packages_form_no_cycle():
 def test_core_loads_no_torch_no_zenoh_nothing_above(banned):
     """Importing the whole core loads neither torch nor zenoh, and of the project only the
     core (and the packages holding it, whose __init__ imports nothing at load)."""
-    allowed = set(CORE) | {"agent_node", "agent_node.planners", "belief_service"}
+    core = core_modules()
+    allowed = set(core) | {"agent_node", "belief_service"}
     code = ("import importlib, sys\n"
-            f"for m in {CORE!r}: importlib.import_module(m)\n"
+            f"for m in {core!r}: importlib.import_module(m)\n"
             f"bad = [m for m in sys.modules if m.split('.')[0] in {banned!r}]\n"
             "assert not bad, bad\n"
             f"ours = [m for m in sys.modules if m.split('.')[0] in {PACKAGES!r}]\n"
@@ -167,8 +152,8 @@ def test_planners_and_learning_load_no_zenoh():
     """The planners, the policy and the in-process learning never load the bus."""
     mods = ["agent_node.planners", "agent_node.planners.rigtree", "agent_node.planners.greedy",
             "agent_node.planners.random", "agent_node.planners.diffusion",
-            "agent_node.observation", "agent_node.policy", "trainer.bc", "trainer.dppo_core",
-            "trainer.expert_data", "launcher.bench"]
+            "agent_node.policy.observation", "agent_node.policy", "trainer.bc", "trainer.dppo.core",
+            "trainer.expert_data", "launcher.benches.bench"]
     code = ("import importlib, sys\n"
             f"for m in {mods!r}: importlib.import_module(m)\n"
             "bad = [m for m in sys.modules if m.split('.')[0] == 'zenoh']\n"

@@ -16,8 +16,8 @@ from __future__ import annotations
 import pytest
 from test_bus import engine_record
 
-from belief_service import auth
-from launcher.netns import ADDR, TEAM, Hosts, NetnsError, two_host_run
+from belief_service.transport import auth
+from launcher.benches.netns import ADDR, TEAM, Hosts, NetnsError, two_host_run
 
 pytestmark = pytest.mark.slow
 

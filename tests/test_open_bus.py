@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 import intent_proto as ip
-from belief_service import auth, bus
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
+from belief_service.transport import auth, bus
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -54,7 +54,7 @@ def test_a_stop_on_an_open_bus_is_not_said_to_be_the_launchers():
 
 
 def test_the_recorders_queue_is_bounded_and_counts_what_it_drops(tmp_path, monkeypatch):
-    from launcher import recorder
+    from launcher.recording import recorder
 
     monkeypatch.setattr(recorder, "QUEUE_MESSAGES", 5)
     rec = recorder.Recorder("t", out=tmp_path / "r.mcap")
@@ -130,7 +130,7 @@ def test_a_lost_intent_is_asked_for_again_and_recovered():
     the door like any message."""
     import numpy as np
 
-    from belief_service.stream import TeamStream
+    from belief_service.transport.stream import TeamStream
 
     port = bus.free_port()
     router = bus.open_router(port)

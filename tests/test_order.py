@@ -13,7 +13,7 @@ import signal
 
 import pytest
 
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
 from launcher.run import RunConfig, run
 
 pytestmark = pytest.mark.slow
@@ -33,7 +33,7 @@ def bus_run(tmp_path, name: str, seed: int, order: str, agents: int = 3, deadlin
 
 
 def engine_trace(seed: int, agents: int = 3) -> float:
-    from agent_node.episode import run_episode
+    from agent_node.core.episode import run_episode
     from agent_node.planners import make_planner
 
     sc = Scenario(agents=agents, budget=3.0)

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from agent_node.planners import RETIRED, make_planner, parse_spec
-from belief_service import bus
+from belief_service.transport import bus
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = "py:examples/planners/max_std.py:MaxStdPlanner"
@@ -69,7 +69,7 @@ def test_example_in_aid_bench(tmp_path):
 def test_bench_record_names_the_checkpoint_version():
     """A name says which planner; the record also says which weights it ran."""
     from agent_node.policy.checkpoint import load_checkpoint
-    from launcher.bench import run_one
+    from launcher.benches.bench import run_one
 
     record = run_one("aid-fast", 1, 0, {"budget": 0.3})
     assert record["planner_version"] == load_checkpoint(ROOT / "checkpoints/aid-fast").version
@@ -89,7 +89,7 @@ def test_example_on_the_bus_is_the_engine(tmp_path):
     record = json.loads((out / "record.jsonl").read_text().splitlines()[0])
     assert record["complete"] and record["planner"] == EXAMPLE
     assert {d["version"] for d in record["decisions"]} == {"max-std"}  # what each decision ran
-    code = ("import json, sys; from launcher.bench import run_one; "
+    code = ("import json, sys; from launcher.benches.bench import run_one; "
             f"sys.stdout.write(json.dumps(run_one({EXAMPLE!r}, 2, 3, {{'budget': 1.0}})))")
     engine = json.loads(subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
                                        capture_output=True, text=True, timeout=120).stdout)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
 from agent_node.planners import make_planner, parse_spec, split_options, split_specs
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -20,7 +20,7 @@ from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import DEFAULT, PlanningConfig, PlanningError
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
 
 SC = Scenario(agents=2, budget=0.5)
 
@@ -173,8 +173,8 @@ def test_collect_with_greedy_as_the_expert_feeds_bc(tmp_path):
 
 
 def test_dppo_rollouts_plan_in_the_checkpoints_scoring(tmp_path):
-    from trainer.dppo_core import DPPOConfig
-    from trainer.rollout import RolloutPlanner, collect_episode
+    from trainer.dppo.core import DPPOConfig
+    from trainer.dppo.rollout import RolloutPlanner, collect_episode
 
     policy = load_checkpoint(tiny(tmp_path / "ck", PlanningConfig(candidates=3, virtual="mean")))
     planner = RolloutPlanner(policy, DPPOConfig())
@@ -188,9 +188,9 @@ def test_intent_ablations_change_what_is_published_and_what_is_seen(tmp_path):
     """intent=path publishes the chosen path's Gaussian; peer_intents=ignored plans as if no
     peer had published one (the same draws, so the same plan as an agent with no peers'
     intents, while the scoring still sees their planned waypoints)."""
-    from agent_node.intent import fit_intent
-    from agent_node.planners.base import Observation
-    from belief_service.field import Environment, new_belief
+    from agent_node.core.intent import fit_intent
+    from agent_node.core.planner import Observation
+    from belief_service.core.field import Environment, new_belief
 
     ck = tiny(tmp_path / "ck", PlanningConfig(candidates=4, virtual="mean"))
     env = Environment.make(SC, 3)

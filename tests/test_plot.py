@@ -11,10 +11,10 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
 from agent_node.planners import make_planner
-from belief_service.scenario import Scenario
-from launcher import plot
+from belief_service.core.scenario import Scenario
+from launcher.recording import plot
 
 ROOT = Path(__file__).resolve().parent.parent
 

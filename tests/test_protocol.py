@@ -1,12 +1,12 @@
-"""Every registered planner has the whole Planner protocol (agent_node/planners/base.py),
+"""Every registered planner has the whole Planner protocol (agent_node/core/planner.py),
 so that the engine and the agent node call it without probing; a learned one can swap."""
 
 import inspect
 
 import pytest
 
+from agent_node.core.planner import LearnedPlanner, Planner
 from agent_node.planners import NAMES, make_planner
-from agent_node.planners.base import LearnedPlanner, Planner
 
 
 def members(protocol) -> set[str]:

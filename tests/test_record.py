@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import intent_proto as ip
-from belief_service import bus
-from launcher import derived
-from launcher.mcap_io import RecordingError, read_raw, record_from_mcap
+from belief_service.transport import bus
+from launcher.recording import derived
+from launcher.recording.mcap_io import RecordingError, read_raw, record_from_mcap
 
 ROOT = Path(__file__).resolve().parent.parent
 BUDGET = 0.8
@@ -32,7 +32,7 @@ def aid(*args, timeout=120):
 
 
 def control(action="start") -> ip.Control:
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
 
     return ip.Control(action=action, episode=EPISODE, seed=0, agents=2,
                       scenario=Scenario(agents=2, budget=BUDGET).model_dump())
@@ -61,7 +61,7 @@ def some_messages() -> list[tuple[str, ip.Message | bytes]]:
 
 def fed_recording(path: Path):
     """A recording made by the recorder fed by hand (no bus)."""
-    from launcher.recorder import Recorder
+    from launcher.recording.recorder import Recorder
 
     rec = Recorder("t", out=path)
     sent = []
@@ -119,7 +119,7 @@ def test_derived_channels():
     assert np.hypot(x / (n - 1) - 0.225, y / (n - 1) - 0.325) < 0.06
     assert json.loads(view.score_json()) == {"distance": 0.2, "trace": 12.5, "measurements": 2}
     # The truth grid is the world's field of the start's seed, on the same layout.
-    from belief_service.field import Environment
+    from belief_service.core.field import Environment
 
     env = Environment.make(view.scenario, view.control.seed)
     truth = np.frombuffer(grids[derived.TRUTH].encode()[-4 * n * n:], "<f4").reshape(n, n)
@@ -148,7 +148,7 @@ def test_corrupted_files_are_refused_naming_the_file(tmp_path):
     for path in (bad, cut, tmp_path / "missing.mcap"):
         with pytest.raises(RecordingError, match=str(path)):
             read_raw(path)
-    from launcher.plot import PlotError, plot_record
+    from launcher.recording.plot import PlotError, plot_record
 
     with pytest.raises(PlotError, match="bad-chunk.mcap"):
         plot_record(bad)
@@ -234,7 +234,7 @@ def recorder_ready(session, team: str, timeout: float = 60.0) -> None:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """A lockstep 3-agent run with --record and --foxglove, a WebSocket client on it."""
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
     from launcher.run import RunConfig, run
 
     tmp = tmp_path_factory.mktemp("recorded")
@@ -293,7 +293,7 @@ def test_recording_holds_every_message_the_monitor_counted(recorded):
         [(d["agent"], d["distance"]) for d in record["decisions"]]
     assert rebuilt["final_trace"] == record["final_trace"]
     assert [p[-1] for p in rebuilt["paths"]] == [p[-1] for p in record["paths"]]
-    from launcher.plot import plot_record
+    from launcher.recording.plot import plot_record
 
     png = plot_record(recorded["mcap"], out=recorded["tmp"] / "from-mcap.png", dpi=30)
     assert png.stat().st_size > 10_000
@@ -302,7 +302,7 @@ def test_recording_holds_every_message_the_monitor_counted(recorded):
 @pytest.mark.slow
 def test_recording_leaves_the_trace_unchanged(recorded):
     """Lockstep is the engine's episode exactly, so a recorded run must match it."""
-    from launcher.bench import run_one
+    from launcher.benches.bench import run_one
 
     engine = run_one("rigtree", 3, 0, {"budget": BUDGET})  # one thread (conftest), as agents
     assert recorded["record"]["final_trace"] == engine["final_trace"]
@@ -384,8 +384,8 @@ def test_replay_reproduces_the_run(recorded, tmp_path):
 def test_a_stray_stop_does_not_end_a_launched_recording():
     """The recorder takes control as the team does. A stop naming another
     episode, or a second start, is counted and ignored; its own episode's stop ends it."""
-    from belief_service.scenario import Scenario
-    from launcher.recorder import Recorder
+    from belief_service.core.scenario import Scenario
+    from launcher.recording.recorder import Recorder
 
     def control(action, episode):
         return ip.encode(ip.Control(action=action, episode=episode, seed=0, agents=2,

@@ -19,9 +19,9 @@ import zstandard
 from test_security import Listener
 
 import intent_proto as ip
-from belief_service import auth, bus
-from launcher.mcap_io import RecordingError
-from launcher.replay import MAX_GAP_S, check_topic, load
+from belief_service.transport import auth, bus
+from launcher.recording.mcap_io import RecordingError
+from launcher.recording.replay import MAX_GAP_S, check_topic, load
 
 ROOT = Path(__file__).resolve().parent.parent
 MAGIC = b"\x89MCAP0\r\n"

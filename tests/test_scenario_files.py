@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from belief_service.raster import file_sha256
-from belief_service.scenario import Scenario
-from belief_service.scenario_file import ScenarioError, load, to_toml
+from belief_service.core.raster import file_sha256
+from belief_service.core.scenario import Scenario
+from belief_service.core.scenario_file import ScenarioError, load, to_toml
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
@@ -119,9 +119,9 @@ def test_examples_bench_and_records_name_their_data(tmp_path, example):
 
 
 def test_plot_draws_the_raster_truth_and_names_the_units():
-    from agent_node.episode import run_episode
+    from agent_node.core.episode import run_episode
     from agent_node.planners import make_planner
-    from launcher.plot import episode_figure
+    from launcher.recording.plot import episode_figure
 
     kw, _ = load(EXAMPLES / "hills.toml", {"budget": 600.0})
     sc = Scenario(agents=2, **kw)

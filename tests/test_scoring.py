@@ -1,5 +1,5 @@
 """The fast scoring path against the earlier one and an independent refit, and the bound
-it prunes grid points with (belief_service/scoring.py, docs/SCORING.md).
+it prunes grid points with (belief_service/core/scoring.py, docs/SCORING.md).
 
 Tolerance: every trace within 1e-9 (absolute; a trace is at most 900) of the earlier path,
 measured differences being 1e-13 relative or less, and the same best candidate wherever the
@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from belief_service.field import grid_points
-from belief_service.gp import GP, matern32, matern32_blocks
-from belief_service.metric import (
+from belief_service.core.field import grid_points
+from belief_service.core.gp import GP, matern32, matern32_blocks
+from belief_service.core.metric import (
     PRUNE_MARGIN,
     SCORING_ENV,
     VirtualBelief,
@@ -22,7 +22,7 @@ from belief_service.metric import (
     predicted_traces,
     with_virtual,
 )
-from belief_service.scoring import zero_mode_keep
+from belief_service.core.scoring import zero_mode_keep
 
 LS, NOISE, TOL = 0.25, 1e-6, 1e-9
 
@@ -233,7 +233,7 @@ def test_kernel_blocks_are_bit_identical():
 def test_peer_rows_kept_between_decisions_equal_fresh_ones():
     """The peers' rows brought up to date over new measurements (and new points added,
     old ones evicted) equal those solved afresh against the grown belief."""
-    from belief_service.scoring import PeerRows
+    from belief_service.core.scoring import PeerRows
 
     gp = belief(0, 19)
     rows = PeerRows(len(gp.grid))
@@ -255,9 +255,9 @@ def test_peer_rows_kept_between_decisions_equal_fresh_ones():
 @pytest.mark.parametrize("spec", ["greedy", "rigtree", "rigtree-pm"])
 def test_an_episode_decides_alike_on_both_paths(monkeypatch, spec):
     """A 5-agent episode (peers' plans, the kept rows, pruning): every choice the same."""
-    from agent_node.episode import run_episode
+    from agent_node.core.episode import run_episode
     from agent_node.planners import make_planner
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
 
     sc = Scenario(agents=5, budget=1.2)
 
@@ -272,9 +272,9 @@ def test_an_episode_decides_alike_on_both_paths(monkeypatch, spec):
 def test_hold_walks_on_along_the_last_plan_while_no_peer_replans_near_it():
     """aid@hold=2: a held decision samples and scores nothing and walks the previous plan's
     rest from where that plan left the agent; at most 2 in a row; hold=0 holds none."""
-    from agent_node.episode import run_episode
+    from agent_node.core.episode import run_episode
     from agent_node.planners import make_planner, parse_spec
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
 
     sc = Scenario(agents=2, budget=1.5)
     plans: dict[int, list] = {0: [], 1: []}

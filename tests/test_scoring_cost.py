@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from belief_service.scoring import unique_rows
+from belief_service.core.scoring import unique_rows
 
 
 @pytest.mark.parametrize("kind", ["distinct", "repeats", "one", "signed zeros", "same x"])

@@ -19,7 +19,7 @@ import pytest
 from test_bus import ROOT, engine_record
 
 import intent_proto as ip
-from belief_service import auth, bus
+from belief_service.transport import auth, bus
 
 pytestmark = pytest.mark.slow
 
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.slow
 # on each KEY, then ask QUERY; prints one JSON line {connected, replies} or the error.
 CLIENT = r"""
 import json, sys, time
-from belief_service import bus
+from belief_service.transport import bus
 endpoint, cred, puts, query = sys.argv[1], sys.argv[2] or None, json.loads(sys.argv[3]), sys.argv[4]
 try:
     s = bus.open_client(endpoint, cred)
@@ -87,7 +87,7 @@ class Listener:
 def test_every_attack_fails_against_the_default_configuration(tmp_path):
     from rich.console import Console
 
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
     from launcher.run import RunConfig, run
 
     team, seed, budget = f"sec{bus.free_port()}", 0, 0.6
@@ -302,8 +302,8 @@ def test_the_world_answers_off_zenohs_thread_and_refuses_a_flood():
     flood of 1,500 large requests at once is answered, the overflow at once with "busy"
     (counted as dropped.measure), the rest refused (3,500 points: beyond any walk), and a
     request after the flood is answered with values."""
-    from belief_service.field import start_point
-    from belief_service.scenario import Scenario
+    from belief_service.core.field import start_point
+    from belief_service.core.scenario import Scenario
     from belief_service.world import MEASURE_QUEUE, World
 
     port = bus.free_port()

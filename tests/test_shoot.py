@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
+from agent_node.core.planner import Observation
 from agent_node.planners import make_planner, parse_spec
-from agent_node.planners.base import Observation
 from agent_node.planners.shoot import ShootConfig, ShootPlanner, heading_walk
-from belief_service.field import new_belief
-from belief_service.scenario import Scenario
+from belief_service.core.field import new_belief
+from belief_service.core.scenario import Scenario
 
 SC = Scenario(agents=2, budget=1.0)
 

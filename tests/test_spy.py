@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import intent_proto as ip
-from launcher import spy as spy_mod
+from launcher.recording import spy as spy_mod
 
 ROOT = Path(__file__).resolve().parent.parent
 GARBAGE = {  # payload -> the reason the codec gives
@@ -121,7 +121,7 @@ def test_stats_table():
 
 
 def test_cli_errors_are_one_line():
-    from belief_service.bus import free_port
+    from belief_service.transport.bus import free_port
 
     port = free_port()  # nothing listens there
     for args, param in ((["--connect", f"tcp/127.0.0.1:{port}", "--duration", "1"],
@@ -172,8 +172,8 @@ class Lines:
 
 @pytest.mark.slow
 def test_spy_beside_a_three_agent_run(tmp_path):
-    from belief_service.bus import free_port
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
+    from belief_service.transport.bus import free_port
     from launcher.run import RunConfig, run
 
     port, team = free_port(), f"spy{free_port()}"

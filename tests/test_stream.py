@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import intent_proto as ip
-from belief_service import stream as st
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
+from belief_service.transport import stream as st
 
 EP = "e1"
 SC = Scenario(agents=3, budget=3.0)
@@ -224,7 +224,7 @@ def test_the_shared_stream_has_no_zenoh():
     import subprocess
     import sys
 
-    code = "import sys, belief_service.stream; assert 'zenoh' not in sys.modules"
+    code = "import sys, belief_service.transport.stream; assert 'zenoh' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 

@@ -29,10 +29,10 @@ def tiny(path: Path, seed: int) -> str:
 
 @pytest.mark.slow
 def test_swap_during_a_run_and_refusal_of_a_corrupt_checkpoint(tmp_path):
-    from belief_service.bus import free_port
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
+    from belief_service.transport.bus import free_port
+    from launcher.commands.swap import request_swap
     from launcher.run import RunConfig, run
-    from launcher.swap import request_swap
 
     a, b, bad = tmp_path / "a", tmp_path / "b", tmp_path / "bad"
     va, vb = tiny(a, 0), tiny(b, 1)
@@ -81,8 +81,8 @@ def test_a_checkpoint_the_planner_cannot_take_is_refused_not_a_crash(tmp_path):
     agent's `execute_waypoints=8` against a new horizon of 4): the agent answers with the
     reason and keeps the old checkpoint, instead of raising in zenoh's callback."""
     from agent_node.node import AgentNode
-    from belief_service import bus
-    from launcher.swap import request_swap
+    from belief_service.transport import bus
+    from launcher.commands.swap import request_swap
 
     a, b = tmp_path / "a", tmp_path / "b"
     va = tiny(a, 0)

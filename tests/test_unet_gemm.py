@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from agent_node.episode import run_episode
+from agent_node.core.episode import run_episode
 from agent_node.planners import make_planner
 from agent_node.planners.diffusion import _TRACED
 from agent_node.policy.checkpoint import save_checkpoint
@@ -17,7 +17,7 @@ from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
 from agent_node.policy.unet_gemm import GemmConv1d, GemmConvTranspose1d, GemmUnet
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
 
 TOL = 1e-5  # float32 rounding: the sums run in another order
 

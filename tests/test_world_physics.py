@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import intent_proto as ip
-from belief_service import auth, bus
-from belief_service.field import start_point
+from belief_service.core.field import start_point
+from belief_service.core.scenario import Scenario
 from belief_service.reach import BURST, Reach
-from belief_service.scenario import Scenario
-from belief_service.signing import Signer, Verifier
-from belief_service.stream import TeamStream
+from belief_service.transport import auth, bus
+from belief_service.transport.signing import Signer, Verifier
+from belief_service.transport.stream import TeamStream
 
 
 def started_world(session, team, agents=2, signer=None):

@@ -25,7 +25,7 @@ from agent_node.policy.ddpm import DDPM
 from agent_node.policy.encoder import EncoderInput, ObservationEncoder
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service import atomic
+from belief_service.core import atomic
 from trainer.expert_data import ExpertData
 
 PRESETS = {"cpu": PolicyConfig.cpu, "reference": PolicyConfig.reference,
@@ -104,9 +104,9 @@ def held_out(data: ExpertData, seed: int, fraction: float = 0.05,
 
 def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:
     """Mean final trace of the checkpoint's team on validation seeds (the bench engine)."""
-    from agent_node.episode import run_episode
+    from agent_node.core.episode import run_episode
     from agent_node.planners.diffusion import DiffusionPlanner
-    from belief_service.scenario import Scenario
+    from belief_service.core.scenario import Scenario
 
     policy = load_checkpoint(ckpt_dir)  # with the planning block it was saved with
     sc = Scenario(agents=agents)

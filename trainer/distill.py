@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
-from belief_service import atomic
+from belief_service.core import atomic
 from trainer.bc import Batches, ema_update, evaluate, lr_at  # lr_at reads steps, warmup, lr
 from trainer.expert_data import ExpertData
 

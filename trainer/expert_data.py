@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_node.episode import run_episode
-from agent_node.observation import build_frame, future_deltas, laplacian_encoding
-from agent_node.planners.base import cut_to_budget
-from belief_service import atomic
-from belief_service.field import make_roadmap
-from belief_service.scenario import Scenario
+from agent_node.core.episode import run_episode
+from agent_node.core.planner import cut_to_budget
+from agent_node.policy.observation import build_frame, future_deltas, laplacian_encoding
+from belief_service.core import atomic
+from belief_service.core.field import make_roadmap
+from belief_service.core.scenario import Scenario
 
 HORIZON = 8
 STEP = 0.1  # arc length between target waypoints
@@ -206,14 +206,14 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
             max_minutes: float | None = None, shard_size: int = 50, progress=None,
             family=None, agents: int | None = None, elite: int = 0) -> dict:
     """Collect expert episodes into shards, skipping seeds already collected. With a
-    `family` (belief_service/family.py), each seed's scenario is drawn from it over
+    `family` (belief_service/core/family.py), each seed's scenario is drawn from it over
     `scenario` (the team size too, unless `agents`), and stored with its episode. `elite`:
     the search's best paths cloned beside each decision's walked one (collect_episode)."""
     import time
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from belief_service.supervise import init_worker, pin_env
+    from belief_service.transport.supervise import init_worker, pin_env
 
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"expert": expert, "scenario": scenario.model_dump(), "seeds": seeds,
@@ -228,7 +228,7 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
                              initializer=init_worker) as pool:
         sc = scenario.model_dump()
         if family is not None:
-            from belief_service.family import Member
+            from belief_service.core.family import Member
 
             member = Member(family.name, family=family)
         for i in range(0, len(todo), shard_size):

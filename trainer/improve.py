@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from agent_node.policy.planning import PlanningConfig
-from belief_service import atomic
-from belief_service.scenario import DPPO_SEEDS, Scenario
+from belief_service.core import atomic
+from belief_service.core.scenario import DPPO_SEEDS, Scenario
 
 ROUNDS_FILE = "rounds.jsonl"
 BASELINE_FILE = "baseline.json"
@@ -156,7 +156,7 @@ def improve(init: Path, out: Path, scenario: Scenario, cfg: ImproveConfig,
 def validate(ckpt: Path, planning: PlanningConfig, scenario: Scenario,
              seeds: list[int]) -> dict:
     """Mean final trace of the checkpoint's team, planning with `planning`, on seeds."""
-    from agent_node.episode import run_episode
+    from agent_node.core.episode import run_episode
     from agent_node.planners.diffusion import DiffusionPlanner
     from agent_node.policy.checkpoint import load_checkpoint
 

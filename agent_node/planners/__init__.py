@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import re
 
-from agent_node.planners.base import Observation, Plan, Planner
+from agent_node.core.planner import Observation, Plan, Planner
 
 BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random", "shoot")
 LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-ddim",

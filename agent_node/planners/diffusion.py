@@ -24,16 +24,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent_node.intent import fit_intent
-from agent_node.observation import build_frame, laplacian_encoding
-from agent_node.planners.base import Observation, Plan, cut_to_budget, peer_virtual_points
+from agent_node.core.intent import fit_intent
+from agent_node.core.planner import Observation, Plan, cut_to_budget, peer_virtual_points
 from agent_node.planners.shoot import cem_refine, cold_walks
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
+from agent_node.policy.observation import build_frame, laplacian_encoding
 from agent_node.policy.unet_gemm import GemmUnet
-from belief_service.field import planner_rng
-from belief_service.metric import VirtualValue, predicted_traces, with_virtual
-from belief_service.scenario import Scenario
+from belief_service.core.field import planner_rng
+from belief_service.core.metric import VirtualValue, predicted_traces, with_virtual
+from belief_service.core.scenario import Scenario
 
 # torch warns about Intel-GPU TF32 whenever the oneDNN flag is toggled; it does not apply.
 warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
@@ -72,7 +72,7 @@ def shared_policy(path: Path, device: str = "cpu") -> LoadedPolicy:
     return _POLICIES[key]
 
 
-class DiffusionPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
+class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
     needs_roadmap = True
     learned = True
 

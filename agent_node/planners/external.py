@@ -2,7 +2,7 @@
 
 MODULE is a dotted name Python can import (on PYTHONPATH); FILE.py a path, relative to the
 working directory of the process that plans (an `aid run` hands its own to every agent).
-CLASS is built with no arguments and must have what agent_node.planners.base.Planner has."""
+CLASS is built with no arguments and must have what agent_node.core.planner.Planner has."""
 
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ def load_class(target: str) -> type:
     missing = [a for a in REQUIRED if not hasattr(cls, a)]
     if missing:
         raise ValueError(f"planner spec 'py:{target}': {name} lacks {', '.join(missing)} "
-                         "(subclass agent_node.planners.base.BasePlanner)")
+                         "(subclass agent_node.core.planner.BasePlanner)")
     return cls
 
 

@@ -11,16 +11,16 @@ import time
 
 import numpy as np
 
-from agent_node.intent import fit_intent
-from agent_node.planners.base import (
+from agent_node.core.intent import fit_intent
+from agent_node.core.planner import (
     BasePlanner,
     Observation,
     Plan,
     measurement_points,
     peer_virtual_points,
 )
-from belief_service.metric import predicted_traces, with_virtual
-from belief_service.scenario import Scenario
+from belief_service.core.metric import predicted_traces, with_virtual
+from belief_service.core.scenario import Scenario
 
 
 def directions(n: int) -> np.ndarray:

@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent_node.intent import fit_intent
-from agent_node.observation import build_frame, laplacian_encoding
-from agent_node.planners.base import Observation, Plan, measurement_points, peer_virtual_points
+from agent_node.core.intent import fit_intent
+from agent_node.core.planner import Observation, Plan, measurement_points, peer_virtual_points
+from agent_node.policy.observation import build_frame, laplacian_encoding
 from agent_node.policy.planning import PlanningError
 from agent_node.policy.pointer import RoadmapTables, init_state, walk
 from agent_node.policy.pointer_checkpoint import LoadedPointer, check_planning, load_pointer
-from belief_service.metric import predicted_traces, with_virtual
-from belief_service.scenario import Scenario
+from belief_service.core.metric import predicted_traces, with_virtual
+from belief_service.core.scenario import Scenario
 
 _POLICIES: dict[tuple, LoadedPointer] = {}
 _TABLES: list[tuple] = []  # (roadmap, tables, pos_enc) of the last few roadmaps
@@ -75,7 +75,7 @@ def score_paths(obs: Observation, scenario: Scenario, coords: list[np.ndarray],
     return predicted_traces(base, cand, scenario.mu_th, scenario.beta, virtual, mask)
 
 
-class IntentMAIPPPlanner:  # a LearnedPlanner (agent_node/planners/base.py)
+class IntentMAIPPPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
     needs_roadmap = True
     learned = True
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent_node.intent import fit_intent
-from agent_node.planners.base import BasePlanner, Observation, Plan
+from agent_node.core.intent import fit_intent
+from agent_node.core.planner import BasePlanner, Observation, Plan
 from agent_node.planners.greedy import inside
-from belief_service.field import planner_rng
-from belief_service.scenario import Scenario
+from belief_service.core.field import planner_rng
+from belief_service.core.scenario import Scenario
 
 
 class RandomPlanner(BasePlanner):

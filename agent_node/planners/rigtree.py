@@ -14,16 +14,16 @@ import time
 
 import numpy as np
 
-from agent_node.intent import fit_intent
-from agent_node.planners.base import BasePlanner, Observation, Plan, peer_virtual_points
-from belief_service.field import planner_rng
-from belief_service.metric import (
+from agent_node.core.intent import fit_intent
+from agent_node.core.planner import BasePlanner, Observation, Plan, peer_virtual_points
+from belief_service.core.field import planner_rng
+from belief_service.core.metric import (
     VirtualValue,
     predicted_trace_naive,
     predicted_traces,
     with_virtual,
 )
-from belief_service.scenario import Scenario
+from belief_service.core.scenario import Scenario
 
 TOL = 1e-9
 

@@ -26,17 +26,17 @@ from typing import Any
 
 import numpy as np
 
-from agent_node.intent import fit_intent
-from agent_node.planners.base import (
+from agent_node.core.intent import fit_intent
+from agent_node.core.planner import (
     BasePlanner,
     Observation,
     Plan,
     cut_to_budget,
     peer_virtual_points,
 )
-from belief_service.field import planner_rng
-from belief_service.metric import predicted_traces, with_virtual
-from belief_service.scenario import Scenario
+from belief_service.core.field import planner_rng
+from belief_service.core.metric import predicted_traces, with_virtual
+from belief_service.core.scenario import Scenario
 
 METHODS = ("random", "cem")
 INTENTS = ("samples", "path")

@@ -32,7 +32,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from belief_service import atomic
+from belief_service.core import atomic
 
 from .config import PolicyConfig
 from .critic import Critic

@@ -25,7 +25,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from belief_service import atomic
+from belief_service.core import atomic
 
 from .checkpoint import (
     CONFIG_FILE,

@@ -16,9 +16,9 @@ import time
 
 import numpy as np
 
-from agent_node.intent import fit_intent
-from agent_node.planners.base import BasePlanner, Observation, Plan
-from belief_service.scenario import Scenario
+from agent_node.core.intent import fit_intent
+from agent_node.core.planner import BasePlanner, Observation, Plan
+from belief_service.core.scenario import Scenario
 
 
 class MaxStdPlanner(BasePlanner):

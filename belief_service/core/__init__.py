@@ -1,0 +1,2 @@
+"""The simulation core: scenario, field, GP belief, metric, records. Pure numpy/scipy: no bus,
+no torch."""

@@ -1,0 +1,284 @@
+"""One team's traffic as one process hears it: the control gate, every peer's stream and the
+bounded inbox that keeps both off zenoh's threads. The agent node, the monitor and the
+world all use it; it imports no zenoh (feed it key strings and payload bytes: the tests do,
+without a router).
+
+Why an inbox: see belief_service/transport/inbox.py.
+
+What a stream refuses at its door, and why: belief_service/transport/door.py. Dead and hung peers:
+belief_service/transport/peers.py. Control: belief_service/transport/control.py (`ControlGate`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import intent_proto as ip
+from belief_service.core.scenario import EPS, Scenario, is_done
+from belief_service.transport.control import ControlGate
+from belief_service.transport.door import (  # noqa: F401  (the stream's public names, as before)
+    FLOOD_REFUSALS,
+    KINDS,
+    PEEK_ITEMS,
+    PRESSURE,
+    RATE_PER_S,
+    SEQ_AHEAD,
+    TYPES,
+    Door,
+)
+from belief_service.transport.inbox import MAX_QUEUES, QUEUE_LIMIT, Inbox, RateLimit  # noqa: F401
+from belief_service.transport.peers import HANG_S, Liveness, Peer  # noqa: F401
+from belief_service.transport.signing import Verifier
+
+log = logging.getLogger("stream")
+
+# Messages decoded before the start message are kept for it (a peer may start first); a
+# team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
+EARLY_LIMIT = 10_000
+
+
+def _ignore(*_args) -> None:
+    return None
+
+
+def _keep_intent(_sender: int, peer: Peer, msg: ip.Intent) -> None:
+    peer.intent = msg
+
+
+class TeamStream(Door, Liveness):
+    """Control and every peer's stream of one team, as agent `me` (None: the monitor or
+    the world, which hear every agent) hears them.
+
+    Zenoh callbacks call `offer` / `offer_control`; the worker (`start_worker`, or `pump`
+    in tests) decodes and applies, holding `cv` while it changes state, and notifies it.
+    Hooks, called with `cv` held: on_start(control, scenario), on_stop(control),
+    on_batch(sender, peer, msg, decided_at), on_intent(sender, peer, msg) (keeps
+    `peer.intent`), on_odom(sender, peer, msg); `wakes(kind, sender)`, where given, says
+    whether a message is worth notifying `cv` for (control always is).
+    """
+
+    def __init__(self, counters: ip.RejectCounter, cv: threading.Condition | None = None,
+                 me: int | None = None, episode: str | None = None,
+                 died: Callable[[int], bool] = lambda j: False,
+                 on_start=_ignore, on_stop=_ignore, on_batch=_ignore, on_intent=_keep_intent,
+                 on_odom=_ignore, peer_type: type[Peer] = Peer,
+                 wakes: Callable[[str, int], bool] | None = None):
+        self.counters = counters
+        self.cv = cv or threading.Condition()
+        self.me = me
+        self.gate = ControlGate(counters, episode)
+        self.inbox = Inbox(counters)
+        self.control: ip.Control | None = None
+        self.scenario: Scenario | None = None
+        self.stopped = False
+        self.peers: dict[int, Peer] = {}  # filled in place at the start (callers alias it)
+        self.verifier: Verifier | None = None  # the world's key, from the start message
+        self.early: list = []  # (kind, sender, arrived, msg) decoded before the start
+        self._died = died
+        self._hooks = (on_start, on_stop, on_batch, on_intent, on_odom)
+        self._wakes = wakes
+        self._peer_type = peer_type
+        self._keys: dict[str, tuple[int, str]] = {}
+        self._closed = threading.Event()
+        self._worker: threading.Thread | None = None
+        # When we last saw a flood (screened at the door, or FLOOD_REFUSALS refusals in a
+        # second): zenoh delivers in order, so meanwhile a peer's odometry waits behind the
+        # flood, or the router drops it for us. Silence then says nothing about the peer.
+        self.flooded = -math.inf
+        # [agent, distance, seconds]: peers that went silent past HANG_S and came back (a
+        # partition between machines); receiver time, so no clock is assumed shared.
+        self.silences: list[list] = []
+        self._window, self._in_window = -math.inf, 0
+        self._limit = RateLimit(RATE_PER_S, MAX_QUEUES)
+
+    # --- the worker --------------------------------------------------------------------------
+
+    def start_worker(self) -> None:
+        self._worker = threading.Thread(target=self._work, daemon=True, name="inbox")
+        self._worker.start()
+
+    def _work(self) -> None:
+        while not self._closed.is_set():
+            items = self.inbox.take(timeout=0.1)
+            if items:
+                try:
+                    self.handle(items)
+                except Exception:  # a bug here must not silence the team's stream
+                    log.exception("stream worker")
+
+    def close(self) -> None:
+        self._closed.set()
+        if self._worker is not None:
+            self._worker.join(timeout=2.0)
+
+    def pump(self) -> int:
+        """Decode and apply everything queued, on this thread (router-free tests)."""
+        n = 0
+        while items := self.inbox.take():
+            self.handle(items)
+            n += len(items)
+        return n
+
+    def handle(self, items) -> None:
+        t0 = time.thread_time_ns()
+        decoded = []
+        for (kind, sender), arrived, payload in items:  # decoding outside the lock
+            msg = self._screen(kind, sender, payload)
+            if msg is not None:
+                decoded.append((kind, sender, arrived, msg))
+        t1 = time.thread_time_ns()
+        if decoded:
+            with self.cv:
+                for item in decoded:
+                    self._apply(*item)
+                if self._wakes is None or any(kind == "control" or self._wakes(kind, sender)
+                                              for kind, sender, _, _ in decoded):
+                    self.cv.notify_all()
+                    self.counters.count("stream.notifies")
+        # Always-on cost counters (CPU of this worker thread, microseconds): what a team's
+        # size costs each process (docs/SCALE.md).
+        self.counters.count("cpu_us.decode", (t1 - t0) // 1000)
+        self.counters.count("cpu_us.apply", (time.thread_time_ns() - t1) // 1000)
+
+    def _screen(self, kind: str, sender: int, payload: Any) -> ip.Message | None:
+        try:
+            cls, body = ip.codec.open_envelope(payload, TYPES[kind])
+            if kind == "control":
+                reason = self.gate.screen(body)
+            else:
+                reason = self._screen_body(kind, sender, body)
+            if reason is not None:
+                self._refused(reason)
+                return None
+            msg = ip.codec.validate(cls, body)
+        except ip.DecodeError as error:
+            self._refused(error.reason)
+            return None
+        except Exception:  # anything else at all is still a rejection, not a dead worker
+            self._refused("invalid")
+            return None
+        self.counters.ok(cls.__name__)
+        if kind != "control" and msg.agent != sender:
+            self._refused("wrong_agent")
+            return None
+        return msg
+
+    # --- state (the worker, holding cv) ------------------------------------------------------
+
+    def _apply(self, kind: str, sender: int, arrived: float, msg) -> None:
+        if kind == "control":
+            self._take_control(msg)
+        elif self.control is None:
+            if len(self.early) >= EARLY_LIMIT:  # a flood before the start
+                self.counters.count("dropped.early")
+            else:
+                self.early.append((kind, sender, arrived, msg))
+        else:
+            self._take(kind, sender, arrived, msg)
+
+    def _take_control(self, msg: ip.Control) -> None:
+        on_start, on_stop = self._hooks[0], self._hooks[1]
+        action = self.gate.take(msg)
+        if action == "stop":
+            self.stopped = True
+            on_stop(msg)
+        elif action == "start":
+            try:
+                scenario = Scenario(**msg.scenario)
+            except ValueError as e:
+                self._refused("bad_scenario")
+                log.error("cannot start episode %s: %s", msg.episode, e)
+                return
+            self.gate.latch(msg)
+            self.control, self.scenario = msg, scenario
+            self.verifier = Verifier(msg.world_key) if msg.world_key is not None else None
+            now = time.monotonic()
+            self.peers.clear()
+            self.peers.update({j: self._peer_type(last_odom=now)
+                               for j in range(msg.agents) if j != self.me})
+            on_start(msg, scenario)
+            early, self.early = self.early, []
+            for item in early:
+                self._take(*item)
+
+    def _take(self, kind: str, sender: int, arrived: float, msg) -> None:
+        if msg.episode != self.control.episode:
+            self._refused("ignored.other_episode")
+            return
+        peer = self.peers.get(sender)
+        if peer is None:
+            self._refused("unknown_agent")
+            return
+        if kind == "odom":
+            peer.odom_distance, peer.odom_done = msg.distance, msg.done
+            peer.last_odom = max(peer.last_odom, arrived)
+            self._hooks[4](sender, peer, msg)
+        elif kind == "measurements":
+            self._take_batch(sender, peer, msg)
+        else:
+            self._take_intent(sender, peer, msg, arrived)
+
+    def _take_batch(self, sender: int, peer: Peer, msg: ip.MeasurementBatch) -> None:
+        if msg.seq < peer.batches:
+            self.counters.count("duplicates")
+            return
+        budget = self.scenario.budget
+        reason = ("seq_ahead" if msg.seq > peer.batches + SEQ_AHEAD else
+                  "after_done" if peer.done else
+                  "beyond_budget" if msg.distance > budget + EPS else
+                  "distance_backwards" if msg.distance < peer.distance - EPS else None)
+        if reason is None and self.verifier is not None and len(msg.points):
+            t0 = time.thread_time_ns()
+            if not self.verifier.valid(msg.episode, sender, msg.points, msg.values,
+                                       msg.signature):
+                reason = "bad_signature"  # values the world did not give: never fused
+            self.counters.count("cpu_us.verify", (time.thread_time_ns() - t0) // 1000)
+        if reason is not None:
+            self._refused(reason)
+            return
+        if msg.seq > peer.batches:  # lost batches: counted, never silent
+            self.counters.count("gaps", msg.seq - peer.batches)
+            log.warning("gap: agent %d batch %d, expected %d", sender, msg.seq, peer.batches)
+        peer.last_progress = time.monotonic()
+        decided_at = peer.distance  # the distance after its previous move
+        walked = msg.distance - decided_at
+        peer.done = is_done(budget, msg.distance, walked)
+        peer.distance, peer.batches = msg.distance, msg.seq + 1
+        self._hooks[2](sender, peer, msg, decided_at)
+
+    def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent,
+                     arrived: float | None = None) -> None:
+        if msg.seq <= peer.intent_seq:
+            self.counters.count("duplicates")
+            return
+        if msg.seq > self._seq_limit(peer, "intent"):
+            self._refused("seq_ahead")
+            return
+        if msg.distance > self.scenario.budget + EPS:
+            self._refused("beyond_budget")
+            return
+        if msg.seq > peer.intent_seq + 1:
+            self.counters.count("gaps", msg.seq - peer.intent_seq - 1)
+        peer.last_progress = time.monotonic()
+        peer.intent_seq, peer.intent_stamp = msg.seq, msg.stamp
+        peer.intent_arrived = time.monotonic() if arrived is None else arrived
+        self._hooks[3](sender, peer, msg)
+
+    def missing(self) -> list[tuple[int, str, int]]:
+        """(agent, kind, seq) of what this process waits for from each unfinished peer: its
+        intent of the latest batch, or else its next batch. Asked again when a wait stalls,
+        so a message lost to a flood costs a round trip, not the run."""
+        out = []
+        for j, p in self.peers.items():
+            if p.dead:
+                continue
+            if p.intent_seq < p.batches - 1:
+                out.append((j, "intent", p.batches - 1))
+            elif not p.done:
+                out.append((j, "measurements", p.batches))
+        return out

@@ -1,0 +1,1 @@
+"""The `aid` command's families: flags checked into configs."""

@@ -1,0 +1,1 @@
+"""`aid train dppo`: DPPO on the diffusion policy, its workers and state."""

@@ -1,0 +1,1 @@
+"""`aid train ppo`: PPO on IntentMAIPP's pointer policy."""
