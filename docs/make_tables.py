@@ -6,7 +6,7 @@ CSVs in docs/bench/ (one line an episode, exact traces; `aid bench` writes them)
 
 A table sits between `<!-- table:NAME -->` and `<!-- /table -->`; tests/test_tables.py
 checks that every such table is what this script makes from the CSVs. Paired differences
-use the bench's own bootstrap (launcher.bench.paired: 10,000 resamples, seed 0).
+use the bench's own bootstrap (launcher.benches.bench.paired: 10,000 resamples, seed 0).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
-from launcher.bench import paired  # noqa: E402
+from launcher.benches.bench import paired  # noqa: E402
 
 BENCH = ROOT / "docs" / "bench"
 ALL = "all_planners_episodes.csv"
@@ -30,6 +30,7 @@ SEARCH_TEST = "search_test_episodes.csv"
 ABLATION = "intent_ablation_episodes.csv"
 REFINE = "refine_validation_episodes.csv"
 REFINE_TEST = "refine_test_episodes.csv"
+SUITE = "suite_validation_episodes.csv"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
 
@@ -207,6 +208,32 @@ def table_refine(name: str = REFINE) -> str:
     return "\n".join(lines)
 
 
+def table_suite() -> str:
+    """Each member of the validation suite: `greedy`'s trace, and each other planner's
+    paired with it (the CSV's `member` column names the member)."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    with open(BENCH / SUITE, newline="") as f:
+        for row in csv.DictReader(f):
+            groups.setdefault((row["member"], row["planner"]), []).append({
+                "seed": int(row["seed"]), "final_trace": float(row["final_trace"]),
+                "wall_time_s": float(row["wall_time_s"])})
+    members = list(dict.fromkeys(m for m, _ in groups))
+    others = [p for p in dict.fromkeys(p for _, p in groups) if p != "greedy"]
+    lines = ["| member | `greedy` | " + " | ".join(f"`{p}` minus `greedy`" for p in others)
+             + " |", "|---|---|" + "---|" * len(others)]
+    for m in members:
+        base = groups[(m, "greedy")]
+        cells = []
+        for p in others:
+            d = paired(base, groups[(m, p)], 10000)
+            lo, hi = d["trace_diff_ci95"]
+            pct = 100 * d["trace_diff_mean"] / mean(traces(base))
+            cells.append(f"{d['trace_diff_mean']:+.2f} [{lo:+.2f}, {hi:+.2f}] ({pct:+.0f}%), "
+                         f"{d['wins']}/{d['seeds']}")
+        lines.append(f"| {m} | {mean(traces(base)):.2f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def table_intent_ablation() -> str:
     """`aid` with its intent changed, paired with `aid` per team size (test seeds)."""
     g = episodes(ABLATION)
@@ -227,7 +254,7 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "readme": table_readme, "search": table_search,
           "search-test": lambda: table_search(SEARCH_TEST),
           "intent-ablation": table_intent_ablation, "refine": table_refine,
-          "refine-test": lambda: table_refine(REFINE_TEST)}
+          "refine-test": lambda: table_refine(REFINE_TEST), "suite": table_suite}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
