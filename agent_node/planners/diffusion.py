@@ -281,16 +281,16 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
             walks = cold_walks(self.rng, obs.position, self.planning.random_candidates,
                                way.shape[1], sc.spacing)
             way = np.concatenate([way, walks])
-        mask = cut_to_budget(obs.position, way, obs.remaining)
         scored = self.score_with_peers and self.planning.peer_plans == "scored"
         peers = peer_virtual_points(obs.peers) if scored else np.zeros((0, 2))
         base = with_virtual(obs.belief, peers, self.virtual)
-        traces = predicted_traces(base, way, sc.mu_th, sc.beta, self.virtual, mask)
-        if self.planning.refine:
-            def score(new: np.ndarray) -> np.ndarray:
-                return predicted_traces(base, new, sc.mu_th, sc.beta, self.virtual,
-                                        cut_to_budget(obs.position, new, obs.remaining))
 
+        def score(paths: np.ndarray) -> np.ndarray:  # waypoints past the budget left out
+            return predicted_traces(base, paths, sc.mu_th, sc.beta, self.virtual,
+                                    cut_to_budget(obs.position, paths, obs.remaining))
+
+        traces = score(way)
+        if self.planning.refine:
             way, traces = cem_refine(self.rng, obs.position, way, traces, score,
                                      self.candidates, self.planning.refine,
                                      self.planning.elite, sc.spacing)
