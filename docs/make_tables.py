@@ -49,13 +49,15 @@ PAPER = {
 }
 
 
-def episodes(name: str) -> dict[tuple[str, int], list[dict]]:
+def episodes(name: str, by_member: bool = False) -> dict[tuple, list[dict]]:
     """(planner, agents) -> the episodes of one CSV, each {seed, final_trace, wall_time_s,
-    decision_ms_p50}."""
-    groups: dict[tuple[str, int], list[dict]] = {}
+    decision_ms_p50}; with by_member, (member, planner) for a suite's CSV."""
+    groups: dict[tuple, list[dict]] = {}
     with open(BENCH / name, newline="") as f:
         for row in csv.DictReader(f):
-            groups.setdefault((row["planner"], int(row["agents"])), []).append({
+            key = ((row["member"], row["planner"]) if by_member
+                   else (row["planner"], int(row["agents"])))
+            groups.setdefault(key, []).append({
                 "seed": int(row["seed"]), "final_trace": float(row["final_trace"]),
                 "wall_time_s": float(row["wall_time_s"]),
                 "decision_ms_p50": float(row["decision_ms_p50"])})
@@ -211,12 +213,7 @@ def table_refine(name: str = REFINE) -> str:
 def table_suite() -> str:
     """Each member of the validation suite: `greedy`'s trace, and each other planner's
     paired with it (the CSV's `member` column names the member)."""
-    groups: dict[tuple[str, str], list[dict]] = {}
-    with open(BENCH / SUITE, newline="") as f:
-        for row in csv.DictReader(f):
-            groups.setdefault((row["member"], row["planner"]), []).append({
-                "seed": int(row["seed"]), "final_trace": float(row["final_trace"]),
-                "wall_time_s": float(row["wall_time_s"])})
+    groups = episodes(SUITE, by_member=True)
     members = list(dict.fromkeys(m for m, _ in groups))
     others = [p for p in dict.fromkeys(p for _, p in groups) if p != "greedy"]
     lines = ["| member | `greedy` | " + " | ".join(f"`{p}` minus `greedy`" for p in others)
