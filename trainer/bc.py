@@ -52,6 +52,9 @@ class BCConfig:
     # How the checkpoint plans (its evaluations too); None: no block, the paper's setting.
     planning: PlanningConfig | None = None
     init: Path | None = None  # start from this checkpoint's encoder and denoiser
+    # Keep init's encoder as it is and train the denoiser alone: every observation is encoded
+    # once, so a step costs the U-Net's work only (the encoder is ~all of a step's cost).
+    freeze_encoder: bool = False
 
 
 def lr_at(step: int, cfg: BCConfig) -> float:
@@ -87,8 +90,12 @@ class Batches:
         inp = EncoderInput(torch.from_numpy(nodes), torch.from_numpy(pos),
                            torch.from_numpy(agent),
                            torch.from_numpy(d.neighbors[ep].astype(np.int64))).to(self.device)
-        x0 = torch.from_numpy(d.actions[idx] / self.policy.action_scale).to(self.device)
-        return inp, x0.clamp(-self.policy.clip_sample, self.policy.clip_sample)
+        return inp, self.actions(idx)[1]
+
+    def actions(self, idx: np.ndarray):
+        """(None, x0): the normalised, clamped actions of samples idx."""
+        x0 = torch.from_numpy(self.data.actions[idx] / self.policy.action_scale).to(self.device)
+        return None, x0.clamp(-self.policy.clip_sample, self.policy.clip_sample)
 
 
 def held_out(data: ExpertData, seed: int, fraction: float = 0.05,
@@ -142,7 +149,11 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
         encoder.load_state_dict(start.encoder.state_dict())
         denoiser.load_state_dict(start.denoiser.state_dict())
     ddpm = DDPM.from_config(policy_cfg, cfg.device)
-    params = list(encoder.parameters()) + list(denoiser.parameters())
+    if cfg.freeze_encoder and cfg.init is None:
+        raise ValueError("freeze_encoder needs init: the encoder to keep")
+    encoder.requires_grad_(not cfg.freeze_encoder)
+    params = ([] if cfg.freeze_encoder else list(encoder.parameters())) + list(
+        denoiser.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema_enc, ema_den = copy.deepcopy(encoder), copy.deepcopy(denoiser)
     step, best, started = 0, math.inf, time.time()
@@ -158,6 +169,8 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
         started -= float(st.get("wall_s", 0.0))  # wall time counts across resumes
         rng = np.random.default_rng(cfg.seed + step)
     batches = Batches(data, policy_cfg, mu_th, cfg.device)
+    if cfg.freeze_encoder:
+        conditions = encode_all(encoder, batches, data)
     log_path = out / "train_log.csv"
     new_log = not (resume and log_path.exists())
     log = open(log_path, "w" if new_log else "a", newline="")
@@ -175,15 +188,20 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
             encoder.train()
             denoiser.train()
             idx = rng.choice(train_idx, size=cfg.batch)
-            inp, x0 = batches(idx, rng)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg)
-            loss = ddpm.training_loss(denoiser, x0, encoder(inp), n_noise=cfg.n_noise)
+            if cfg.freeze_encoder:
+                cond, x0 = conditions(idx)
+            else:
+                inp, x0 = batches(idx, rng)
+                cond = encoder(inp)
+            loss = ddpm.training_loss(denoiser, x0, cond, n_noise=cfg.n_noise)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 1.0)
             opt.step()
-            ema_update(((encoder, ema_enc), (denoiser, ema_den)), step, cfg.ema_decay)
+            ema_update(((denoiser, ema_den),) if cfg.freeze_encoder else
+                       ((encoder, ema_enc), (denoiser, ema_den)), step, cfg.ema_decay)
             step += 1
             losses.append(loss.item())
             if progress is not None:
@@ -209,6 +227,27 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
                     "wall_time_s": time.time() - started})
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+@torch.no_grad()
+def encode_all(encoder, batches: Batches, data: ExpertData, chunk: int = 256):
+    """The frozen encoder's condition for every sample, each distinct observation encoded
+    once (an elite sample repeats its decision's observation), as a lookup: idx -> (cond, x0).
+    """
+    encoder.eval()
+    key = np.column_stack([data.episode, data.prev, data.agent, data.position,
+                           data.remaining]).astype(np.float64)
+    first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)[1:]
+    rows = []
+    for i in range(0, len(first), chunk):
+        inp, _ = batches(first[i:i + chunk])
+        rows.append(encoder(inp))
+    table, inverse = torch.cat(rows), torch.from_numpy(inverse.reshape(-1))
+
+    def lookup(idx: np.ndarray):
+        _, x0 = batches.actions(idx)
+        return table[inverse[torch.from_numpy(idx)]], x0
+    return lookup
 
 
 @torch.no_grad()

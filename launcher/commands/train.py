@@ -44,6 +44,8 @@ def train_bc_cmd(
         "(used by its evaluations too) [default: none, the paper's 5 and value 0]"),
     init: Optional[Path] = typer.Option(None, help="start from this checkpoint's weights "
                                         "(same preset)"),
+    freeze_encoder: bool = typer.Option(False, help="keep --init's encoder, train the "
+                                        "denoiser alone (each observation encoded once)"),
 ):
     """Behaviour cloning on expert demonstrations; keeps the best validation checkpoint."""
     import torch
@@ -66,10 +68,13 @@ def train_bc_cmd(
 
         if load_checkpoint(init).config != PRESETS[preset]():
             raise bad("--init", f"{init} is not a checkpoint of preset {preset!r}")
+    if freeze_encoder and init is None:
+        raise bad("--freeze-encoder", "needs --init, the checkpoint whose encoder is kept")
     torch.set_num_threads(threads)
     cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
                    warmup=warmup, eval_every=eval_every, eval_seeds=seed_list, device=device,
-                   max_minutes=max_minutes, planning=plan_cfg, init=init)
+                   max_minutes=max_minutes, planning=plan_cfg, init=init,
+                   freeze_encoder=freeze_encoder)
     cols = [TextColumn("bc"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
             TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]
     with Progress(*cols, disable=not sys.stdout.isatty()) as prog:

@@ -1,0 +1,73 @@
+"""Behaviour cloning (trainer/bc.py) with a tiny real model on real expert data: training
+the denoiser alone on a frozen encoder keeps the encoder, encodes each observation once and
+lowers the loss on the search's plans."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.policy.config import PolicyConfig
+from agent_node.policy.encoder import ObservationEncoder
+from agent_node.policy.unet import ConditionalUnet1D
+from belief_service.core.scenario import Scenario
+from trainer.bc import Batches, BCConfig, encode_all, train_bc
+from trainer.expert_data import ExpertData, collect_episode, save_shard, write_config
+
+SC = Scenario(agents=2, budget=0.6)
+EXPERT = "shoot@candidates=16,method=cem,iterations=2"
+
+
+def elite_data(path, seeds=(5000, 5001), elite=3):
+    path.mkdir(parents=True)
+    save_shard(path, [collect_episode(SC, s, EXPERT, elite=elite) for s in seeds])
+    write_config(path, {"expert": EXPERT, "scenario": SC.model_dump(), "seeds": list(seeds)})
+    return ExpertData.load(path)
+
+
+def tiny_init(path):
+    torch.manual_seed(0)
+    cfg = PolicyConfig.tiny()
+    save_checkpoint(path, encoder=ObservationEncoder(cfg),
+                    denoiser=ConditionalUnet1D.from_config(cfg), config=cfg)
+    return path
+
+
+def test_encode_all_encodes_each_observation_once_and_as_the_encoder_does(tmp_path):
+    data = elite_data(tmp_path / "data")
+    policy = load_checkpoint(tiny_init(tmp_path / "init"))
+    batches = Batches(data, policy.config, SC.mu_th, "cpu")
+    calls = []
+    policy.encoder.register_forward_hook(lambda m, i, o: calls.append(len(o)))
+    lookup = encode_all(policy.encoder, batches, data)
+    decisions = len(data) // 4  # each decision's walked path and 3 of the search's plans
+    assert sum(calls) == decisions
+    idx = np.array([0, 1, decisions, len(data) - 1, 5])
+    cond, x0 = lookup(idx)
+    inp, want_x0 = batches(idx)
+    with torch.no_grad():
+        want = policy.encoder(inp)
+    assert torch.allclose(cond, want, atol=1e-5)
+    assert torch.equal(x0, want_x0)
+    # an elite sample has its decision's condition and its own action
+    first_elite = int((data.episode == 0).sum()) // 4  # episode 0's decisions come first
+    assert torch.equal(lookup(np.array([first_elite]))[0], lookup(np.array([0]))[0])
+
+
+def test_a_frozen_encoder_stays_and_the_denoiser_learns(tmp_path):
+    elite_data(tmp_path / "data")
+    init = tiny_init(tmp_path / "init")
+    cfg = BCConfig(preset="tiny", steps=80, batch=32, n_noise=2, lr=3e-3, warmup=5,
+                   eval_every=40, eval_seeds=[], init=init, freeze_encoder=True)
+    summary = train_bc(tmp_path / "data", tmp_path / "bc", cfg)
+    assert summary["steps"] == 80
+    start, end = load_checkpoint(init), load_checkpoint(tmp_path / "bc" / "last")
+    for a, b in zip(start.encoder.state_dict().values(), end.encoder.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)  # not a bit of the encoder moved
+    assert any(not torch.equal(a, b) for a, b in zip(
+        start.denoiser.state_dict().values(), end.denoiser.state_dict().values(), strict=True))
+    log = (tmp_path / "bc" / "train_log.csv").read_text().splitlines()[1:]
+    first, last = (float(line.split(",")[4]) for line in (log[0], log[-1]))
+    assert last < first  # the held-out loss fell
