@@ -7,8 +7,9 @@ The seed and scenario arrive with the launcher's control message; a request befo
 answered with an error (the agent retries). Agent i may ask only on its own key (the
 router's policy), so the key is the identity the credential proved; a request naming
 another agent is refused. It is answered only for points on a walk the agent could have
-made, at a bounded rate (belief_service.reach), and every answer is signed
-(belief_service.transport.signing), so that peers fuse only what the world said. Refusals are
+made, at a bounded rate (belief_service.reach), and every answer is signed with the
+count of the agent's points answered before it (belief_service.transport.signing), so
+that peers fuse only what the world said and check the distance the agent claims. Refusals are
 counted (rejected.<reason>) and answered with the reason.
 """
 
@@ -138,7 +139,7 @@ class World:
             return why, None
         values = env.measure(req.points)
         reply = ip.encode(ip.MeasureReply(values=values, signature=self.signer.sign(
-            episode, agent, req.points, values)))
+            episode, agent, req.points, values, before=walk.measured)))
         reach.take(agent, req.points, reply)
         self.counters.count("measured", len(req.points))
         return None, reply

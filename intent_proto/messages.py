@@ -139,7 +139,8 @@ class MeasureRequest(Message):
 
 class MeasureReply(Message):
     values: Vector
-    signature: Signature = b""  # over (episode, agent, points, values):
+    signature: Signature = b""  # the world's receipt over (episode, agent, its count of
+                                # the agent's points before these, points, values):
                                 # belief_service.transport.signing
 
 

@@ -21,7 +21,7 @@ from procs import children_of
 from test_bus import ROOT, aid_run, engine_record, finish, record_of, when_moved
 
 from belief_service.transport import bus
-from launcher.benches.hostile import COUNTER, INSIDER, attacked_run
+from launcher.benches.hostile import COUNTER, FORGERIES, INSIDER, attacked_run
 
 pytestmark = pytest.mark.slow
 
@@ -91,18 +91,23 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
 
 
 def test_a_forged_batch_is_fused_by_no_one(tmp_path):
-    """Agent 0's credential sends, after each of agent 0's real batches, the next one first:
-    a made-up value at a point agent 0 never visited, with a real signature of other
-    values. Every peer and the monitor refuse each (rejected.bad_signature) and the record
-    is exactly the bench's (once the forgery was fused everywhere: trace 64.4 -> 48.2)."""
+    """Agent 0's credential sends, after each of agent 0's real batches, the next one
+    first, lying in turn: a made-up value at a point agent 0 never visited with a real
+    receipt of other values; no points and the budget claimed spent (it would be done
+    everywhere); the batch just sent, receipt and all, again. Every peer and the monitor
+    refuse each, for its reason, and the record is exactly the bench's (once the first
+    was fused everywhere: trace 64.4 -> 48.2)."""
     r = attacked_run(tmp_path / "run", messages=0, insider=True, forge=True, team="forge")
     assert r["exit_code"] == 0, r.get("error")
-    assert r["forged"] >= 10
+    assert r["forged"] >= 10 and set(r["forged_by"]) == set(FORGERIES)
     rec = r["record"]
-    assert rec["final_trace"] == engine_record(0, 3, 3.0)["final_trace"]
+    engine = engine_record(0, 3, 3.0)
+    assert rec["final_trace"] == engine["final_trace"]
+    assert rec["trace_curve"] == engine["trace_curve"]
     assert [0, 0.5, 0.5, 10.0] not in rec["measurements"]
     for counts in (r["stats"]["1"], r["stats"]["2"], rec["monitor_counters"]):
-        assert counts["rejected.bad_signature"] >= r["forged"] - 2, counts
+        for kind, reason in FORGERIES.items():  # the last may come after agent 0 is done
+            assert counts.get(f"rejected.{reason}", 0) >= r["forged_by"][kind] - 1, counts
 
 
 def test_killed_launcher_leaves_an_incomplete_record(tmp_path):

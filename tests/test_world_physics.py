@@ -83,7 +83,9 @@ def test_the_world_answers_only_a_walk_it_could_have_made():
         assert ask(client, team, 0, 0, path)[1].tolist() == values.tolist()  # a repeat
         assert ask(client, team, 1, 1, path[1:])[1] == "refused: unreachable"  # not its walk
         rest = walk(27, start=path[-1])  # 3 + 27 = 30 points: the 3.0 budget's 31 minus 1
-        assert ask(client, team, 0, 0, rest)[0] == "ok"
+        kind, values, sig = ask(client, team, 0, 0, rest)
+        assert kind == "ok"  # its receipt says 3 points came before these
+        assert Verifier(world.signer.public_hex).before("e1", 0, rest, values, sig) == 3
         assert ask(client, team, 0, 0, walk(2, start=rest[-1]))[1] == "refused: beyond_budget"
         counts = world.counters.snapshot()
         for reason in ("wrong_agent", "unknown_agent", "unreachable", "beyond_budget"):
@@ -167,3 +169,34 @@ def test_a_peer_fuses_only_values_the_world_signed(forge):
     s.offer(ip.keys.measurements("t", 0), ip.encode(ip.MeasurementBatch(**args, signature=sig)))
     s.pump()
     assert fused == [0]
+
+
+@pytest.mark.parametrize("lie", ["replayed", "beyond_measured", "behind_measured"])
+def test_a_peer_checks_the_claimed_walk_against_the_worlds_count(lie):
+    """The world's receipt carries its count of the agent's points before these: a signed
+    batch sent again as a new one, or a distance (so a "done") its measured points cannot
+    have walked, is refused; the honest next batch then passes."""
+    signer = Signer()
+    s = stream_with_key(signer.public_hex)
+    pts, vals = walk(4), np.array([0.3, 0.4, 0.5, 0.6])
+    first = dict(agent=0, episode="e1", points=pts[:2], values=vals[:2],
+                 signature=signer.sign("e1", 0, pts[:2], vals[:2], before=0))
+    s.offer(ip.keys.measurements("t", 0), ip.encode(ip.MeasurementBatch(
+        seq=0, distance=0.2, **first)))
+    s.pump()
+    assert s.peers[0].batches == 1 and s.measured[0] == 2
+    honest = dict(agent=0, episode="e1", points=pts[2:], values=vals[2:],
+                  signature=signer.sign("e1", 0, pts[2:], vals[2:], before=2))
+    forged = {"replayed": dict(first, distance=0.4),
+              # no points, the budget claimed spent: would mark it done everywhere
+              "beyond_measured": dict(agent=0, episode="e1", points=np.zeros((0, 2)),
+                                      values=np.zeros(0), distance=3.0),
+              "behind_measured": dict(honest, distance=0.25)}[lie]
+    s.offer(ip.keys.measurements("t", 0), ip.encode(ip.MeasurementBatch(seq=1, **forged)))
+    s.pump()
+    assert s.counters.snapshot()[f"rejected.{lie}"] == 1
+    assert s.peers[0].batches == 1 and not s.peers[0].done and s.measured[0] == 2
+    s.offer(ip.keys.measurements("t", 0), ip.encode(ip.MeasurementBatch(
+        seq=1, distance=0.4, **honest)))
+    s.pump()
+    assert s.peers[0].batches == 2 and s.measured[0] == 4 and s.peers[0].distance == 0.4

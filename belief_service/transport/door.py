@@ -14,7 +14,10 @@ worker the whole message; after that the stream's own rules: a repeat is a
 `duplicates`, a skipped seq a `gaps` (the stream goes on from the newest), a batch past the
 budget or behind the sender's distance, or after its last one, is refused
 (`beyond_budget`, `distance_backwards`, `after_done`), and so is one whose values lack the
-world's signature when the start message names the world's key (`bad_signature`).
+world's signature when the start message names the world's key (`bad_signature`), one
+whose receipt the stream has already fused (`replayed`), and one whose distance its
+measured points cannot have walked (`beyond_measured`, `behind_measured`: the world's
+count, belief_service/transport/signing.py).
 """
 
 from __future__ import annotations

@@ -40,6 +40,8 @@ log = logging.getLogger("stream")
 # Messages decoded before the start message are kept for it (a peer may start first); a
 # team's worth is a few hundred, so the cap only stops a flood (the rest: dropped.early).
 EARLY_LIMIT = 10_000
+# Float rounding of a walk's length against the world's count of its points.
+WALK_SLACK = 1e-6
 
 
 def _ignore(*_args) -> None:
@@ -78,6 +80,7 @@ class TeamStream(Door, Liveness):
         self.stopped = False
         self.peers: dict[int, Peer] = {}  # filled in place at the start (callers alias it)
         self.verifier: Verifier | None = None  # the world's key, from the start message
+        self.measured: dict[int, int] = {}  # each peer's points fused, by the world's count
         self.early: list = []  # (kind, sender, arrived, msg) decoded before the start
         self._died = died
         self._hooks = (on_start, on_stop, on_batch, on_intent, on_odom)
@@ -199,6 +202,7 @@ class TeamStream(Door, Liveness):
             self.verifier = Verifier(msg.world_key) if msg.world_key is not None else None
             now = time.monotonic()
             self.peers.clear()
+            self.measured.clear()
             self.peers.update({j: self._peer_type(last_odom=now)
                                for j in range(msg.agents) if j != self.me})
             on_start(msg, scenario)
@@ -232,15 +236,13 @@ class TeamStream(Door, Liveness):
                   "after_done" if peer.done else
                   "beyond_budget" if msg.distance > budget + EPS else
                   "distance_backwards" if msg.distance < peer.distance - EPS else None)
-        if reason is None and self.verifier is not None and len(msg.points):
-            t0 = time.thread_time_ns()
-            if not self.verifier.valid(msg.episode, sender, msg.points, msg.values,
-                                       msg.signature):
-                reason = "bad_signature"  # values the world did not give: never fused
-            self.counters.count("cpu_us.verify", (time.thread_time_ns() - t0) // 1000)
+        measured = self.measured.get(sender, 0)
+        if reason is None and self.verifier is not None:
+            reason, measured = self._check_walk(sender, msg, measured)
         if reason is not None:
             self._refused(reason)
             return
+        self.measured[sender] = measured
         if msg.seq > peer.batches:  # lost batches: counted, never silent
             self.counters.count("gaps", msg.seq - peer.batches)
             log.warning("gap: agent %d batch %d, expected %d", sender, msg.seq, peer.batches)
@@ -282,3 +284,28 @@ class TeamStream(Door, Liveness):
             elif not p.done:
                 out.append((j, "measurements", p.batches))
         return out
+
+    def _check_walk(self, sender: int, msg: ip.MeasurementBatch,
+                    measured: int) -> tuple[str | None, int]:
+        """(why the world's receipt refuses this batch, or None; the sender's points the
+        world has answered after it). The values must be the world's (`bad_signature`),
+        never fused before (`replayed`: a receipt behind what we hold), and the claimed
+        distance must fit the world's count: n points fall every spacing of a walk at
+        least n * spacing and under (n + 1) * spacing long (`beyond_measured`,
+        `behind_measured`), so no one walks further, or finishes, on its word alone."""
+        if len(msg.points):
+            t0 = time.thread_time_ns()
+            before = self.verifier.before(msg.episode, sender, msg.points, msg.values,
+                                          msg.signature)
+            self.counters.count("cpu_us.verify", (time.thread_time_ns() - t0) // 1000)
+            if before is None:
+                return "bad_signature", measured  # values the world did not give
+            if before < measured:
+                return "replayed", measured
+            measured = before + len(msg.points)
+        spacing = self.scenario.spacing
+        if msg.distance > (measured + 1) * spacing + WALK_SLACK:
+            return "beyond_measured", measured
+        if msg.distance < measured * spacing - WALK_SLACK:
+            return "behind_measured", measured
+        return None, measured

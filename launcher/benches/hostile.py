@@ -172,32 +172,51 @@ class Attacker:
         self.session.close()
 
 
+# What a Forger's batch k+1 lies about, in turn, and the reason every hearer refuses it for.
+FORGERIES = {"value": "bad_signature",  # a made-up value, the real receipt of other values
+             "distance": "beyond_measured",  # no points, the budget claimed spent (done)
+             "replay": "replayed"}  # batch k's points, values and receipt again
+
+
 class Forger:
     """Agent 0's credential in another process: after each of agent 0's real batches it
-    sends the next one first, with a made-up value at a point agent 0 never visited and no
-    valid signature (a compromised robot lying about the world)."""
+    sends the next one first, lying in turn as `kinds` say (FORGERIES): a compromised robot
+    lying about the world or its own walk."""
 
-    def __init__(self, endpoint: str, team: str, episode: str, credentials=None):
+    def __init__(self, endpoint: str, team: str, episode: str, credentials=None,
+                 kinds=tuple(FORGERIES), budget: float = 3.0):
         self.session = bus.open_client(endpoint, credentials)
-        self.team, self.episode, self.sent = team, episode, 0
+        self.team, self.episode, self.kinds, self.budget = team, episode, kinds, budget
+        self.sent, self.sent_by = 0, Counter()
         self.lock, self.closed = threading.Lock(), False
+        self._seen: set[bytes] = set()  # receipts used: our forgeries come back with them
         self.pub = self.session.declare_publisher(ip.keys.measurements(team, 0),
                                                   congestion_control=bus.BLOCK)
         self._sub = self.session.declare_subscriber(ip.keys.measurements(team, 0), self._on)
 
+    def _forgery(self, kind: str, msg: ip.MeasurementBatch) -> ip.MeasurementBatch:
+        lie = {"value": dict(points=np.full((1, 2), 0.5), values=np.full(1, 10.0),
+                             distance=min(msg.distance + 0.1, self.budget)),
+               "distance": dict(points=np.zeros((0, 2)), values=np.zeros(0),
+                                distance=self.budget, signature=b""),
+               "replay": dict(points=msg.points, values=msg.values,
+                              distance=min(msg.distance + 0.1, self.budget))}[kind]
+        return ip.MeasurementBatch(**{"agent": 0, "seq": msg.seq + 1, "episode": self.episode,
+                                      "signature": msg.signature, **lie})
+
     def _on(self, sample) -> None:
         msg = ip.safe_decode(bus.payload_bytes(sample), ip.MeasurementBatch, ip.RejectCounter())
-        if msg is None or msg.episode != self.episode or not msg.signature or \
-                np.all(msg.values == 10.0):
-            return  # our own forgeries come back too
-        forged = ip.encode(ip.MeasurementBatch(
-            agent=0, seq=msg.seq + 1, episode=self.episode, points=np.full((1, 2), 0.5),
-            values=np.full(1, 10.0), distance=min(msg.distance + 0.1, 3.0),
-            signature=msg.signature))  # a real signature, of other values
+        if msg is None or msg.episode != self.episode or not msg.signature:
+            return  # only real, signed batches are lied after
         with self.lock:
+            if msg.signature in self._seen:
+                return  # one of ours, back
+            self._seen.add(msg.signature)
+            kind = self.kinds[self.sent % len(self.kinds)]
             if not self.closed:
-                self.pub.put(forged)
+                self.pub.put(ip.encode(self._forgery(kind, msg)))
                 self.sent += 1
+                self.sent_by[kind] += 1
 
     def close(self) -> None:
         with self.lock:
@@ -234,7 +253,8 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
     """One lockstep episode with the flood from its first move; returns the summary, the
     record, every agent's counters and the attacker's (sent, expected, duration).
     `insider`: on the default secured bus with agent 0's own credential, at agent 0's keys
-    only; `seconds`: flood for that long instead of `messages`; `forge`: a Forger too."""
+    only; `seconds`: flood for that long instead of `messages`; `forge`: a Forger too
+    (True: every kind of FORGERIES in turn, or the kinds named)."""
     from belief_service.core.scenario import Scenario
     from launcher.run import RunConfig, RunError, run
 
@@ -247,7 +267,8 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
     def before_start(t):
         cred = t.credential("agent-0") if insider else None
         if forge:
-            state["forger"] = Forger(t.endpoint, t.cfg.team, t.episode, cred)
+            kinds = tuple(FORGERIES) if forge is True else tuple(forge)
+            state["forger"] = Forger(t.endpoint, t.cfg.team, t.episode, cred, kinds, budget)
         if messages <= 0 and seconds is None:
             return
         if insider:  # the insider's own process, with agent 0's credential
@@ -306,6 +327,7 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
                 state[name].close()
     if "forger" in state:
         result["forged"] = state["forger"].sent
+        result["forged_by"] = dict(state["forger"].sent_by)
     if "proc" in state:
         if state["proc"].poll() is None:
             state["proc"].kill()
