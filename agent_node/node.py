@@ -3,12 +3,11 @@
 The node is thin: its peers' streams (decoding off zenoh's threads, sequence numbers,
 control, dead and hung) are belief_service.transport.stream's, shared with the monitor; it keeps the
 agent's own belief and its peers' latest intents, and calls the same engine functions as
-the in-process simulation
-(agent_node.core.episode: AgentState, execute_plan, is_done) with any planner
-from make_planner. The truth stays in the world process: measurements are queries.
+the in-process simulation (agent_node.core.episode: AgentState, execute_plan, is_done)
+with any planner from make_planner. The truth stays in the world process: measurements are queries.
 
 Per decision the agent publishes exactly one MeasurementBatch (possibly empty; `seq` is the
-decision index, `distance` the distance travelled *after* the move) and then one Intent
+decision index, `distance` the distance travelled *after* the move) carrying its Intent
 (same `seq`; `distance` is the decision distance, as in the engine). So a peer that holds
 batches 0..k-1 of agent j knows j's state after k decisions exactly, and the decision
 distance of batch k is the `distance` of batch k-1 (0 for the first). Odometry is only a
@@ -47,7 +46,7 @@ import intent_proto as ip
 from agent_node.core.episode import AgentState, execute_plan, is_done
 from agent_node.core.fusion import FusionQueue, fuse
 from agent_node.core.intent import Intent
-from agent_node.core.planner import LearnedPlanner, Observation, Planner
+from agent_node.core.planner import LearnedPlanner, Observation
 from agent_node.planners import make_planner
 from agent_node.turn import INTENT_TTL_S, DecisionOrder  # noqa: F401  (its public names)
 from belief_service.core import atomic
@@ -59,7 +58,7 @@ from belief_service.transport.stream import TeamStream
 log = logging.getLogger("agent")
 
 MEASURE_TIMEOUT_S = 10.0  # give up on a world that does not answer
-SEND_KINDS = ("odom", "measurements", "intent")
+SEND_KINDS = ("odom", "measurements")  # a decision's intent travels in its batch
 
 
 class AgentNode(DecisionOrder):
@@ -84,10 +83,11 @@ class AgentNode(DecisionOrder):
         self.signature = b""  # the world's signature of the latest measurements
         self.sent: dict[tuple[str, int], bytes] = {}  # (kind, seq) -> payload, asked again
         self.track: dict = {}
-        # Built before the token is declared, so a slow load (torch, a checkpoint) is paid
-        # before the episode starts; a control message naming another spec rebuilds it.
+        # Built and warmed up (e.g. tracing a U-Net) before the token is declared, so a slow
+        # load is paid before the episode, where every follower would wait on it; a control
+        # message naming another spec rebuilds it.
         self.planner = make_planner(planner)
-        warm_up(self.planner)
+        self.planner.warm_up()
 
         # Every peer's stream: decoded and applied on its own worker, never on zenoh's threads.
         self.stream = TeamStream(self.counters, self.cv, me=agent_id, episode=episode,
@@ -273,7 +273,7 @@ class AgentNode(DecisionOrder):
         spec = ctl.planners.get(self.id, self.spec)
         if spec != self.spec:
             self.planner, self.spec = make_planner(spec), spec
-            warm_up(self.planner)
+            self.planner.warm_up()
         if not self._async() and self.odom_sub is not None:
             self.odom_sub.undeclare()
             self.odom_sub = None
@@ -327,15 +327,17 @@ class AgentNode(DecisionOrder):
                                           "waypoints": plan.path.tolist()})
             self.track["done"] = done
             self._write_track()
+            intent = ip.Intent(agent=self.id, episode=ctl.episode, mean=it.mean, cov=it.cov,
+                               waypoints=np.zeros((0, 2)) if done else rest,
+                               distance=it.distance, stamp=time.time(), seq=seq)
+            # One message a decision: the batch carries the intent, so each peer wakes and
+            # decodes once for it. The intent alone is kept for a peer that asks for it.
+            self.sent[("intent", seq)] = ip.encode(intent)
             self._put("measurements", ip.MeasurementBatch(
                 agent=self.id, seq=seq, episode=ctl.episode, points=meas, values=values,
-                distance=state.distance, signature=self.signature))
+                distance=state.distance, signature=self.signature, intent=intent))
             with self.cv:  # our own batch joins the queue: it is applied in order too
                 self.queue.put((obs.distance, self.id), meas, values)
-            self._put("intent", ip.Intent(
-                agent=self.id, episode=ctl.episode, mean=it.mean, cov=it.cov,
-                waypoints=np.zeros((0, 2)) if done else rest, distance=it.distance,
-                stamp=time.time(), seq=seq))
             self.odom_state = (state.position.copy(), state.distance,
                                max(sc.budget - state.distance, 0.0), done)
             self._send_odom()
@@ -393,9 +395,3 @@ def peak_rss_kb() -> int:
     except (OSError, ValueError, IndexError):
         pass
     return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-
-
-def warm_up(planner: Planner) -> None:
-    """Pay a planner's one-off costs (e.g. tracing the diffusion U-Net, seconds on a loaded
-    machine) before the episode: in the sequential order every follower would wait on it."""
-    planner.warm_up()

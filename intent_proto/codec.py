@@ -7,7 +7,8 @@ A payload is one msgpack map with exactly three keys::
     {"v": 1, "type": "<message class name>", "body": {<field>: <value>, ...}}
 
 ``type`` is the class name in ``MESSAGE_TYPES`` (``"Odom"``, ``"Intent"``, ...); ``body``
-holds the model's fields. A numpy array anywhere in the body, free-form maps included, is
+holds the model's fields (a message inside another, a batch's intent, as the map of its
+fields). A numpy array anywhere in the body, free-form maps included, is
 the map ``{"dtype": <name>, "shape": [<int>, ...], "bytes": <raw little-endian C-order>}``,
 with ``dtype`` one of float32, float64, int32, int64, uint8, bool. Map keys are strings,
 except ``Control.planners`` whose keys are agent ids. Nothing is ever pickled or evaluated;
@@ -92,6 +93,8 @@ def _pack_default(obj: Any) -> Any:
         return {"dtype": name, "shape": list(obj.shape), "bytes": raw}
     if isinstance(obj, np.generic):
         return obj.item()
+    if isinstance(obj, Message):  # a message inside another (a batch's intent): its fields
+        return {name: getattr(obj, name) for name in type(obj).model_fields}
     raise TypeError(f"cannot encode a {type(obj).__name__}")
 
 

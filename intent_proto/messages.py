@@ -83,7 +83,9 @@ class Odom(Message):
 
 
 class MeasurementBatch(Message):
-    """The measurements of one move; ``seq`` counts one agent's batches from 0."""
+    """The measurements of one move; ``seq`` counts one agent's batches from 0. An agent
+    sends its decision's intent inside (``intent``, the same agent, episode and seq): one
+    message a decision, so every peer wakes and decodes once for it, not twice."""
 
     agent: AgentId
     seq: Count
@@ -92,11 +94,16 @@ class MeasurementBatch(Message):
     values: Vector
     distance: Distance  # the agent's travelled distance when they were taken
     signature: Signature = b""  # the world's, over (episode, agent, points, values)
+    intent: Intent | None = None  # the decision's, sent with its measurements
 
     @model_validator(mode="after")
     def _one_value_a_point(self) -> MeasurementBatch:
         if len(self.points) != len(self.values):
             raise ValueError(f"{len(self.points)} points but {len(self.values)} values")
+        it = self.intent
+        if it is not None and (it.agent, it.episode, it.seq) != (self.agent, self.episode,
+                                                                 self.seq):
+            raise ValueError("the intent inside is not of this agent, episode and seq")
         return self
 
 
@@ -111,6 +118,9 @@ class Intent(Message):
     distance: Distance
     stamp: Stamp  # wall time, for latency
     seq: Count
+
+
+MeasurementBatch.model_rebuild()  # its `intent` field names Intent, defined after it
 
 
 class Stats(Message):

@@ -146,6 +146,44 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_its_turn(crowd):
     for _, points, values in sorted(sent, key=lambda b: b[0]):
         one_by_one.add(points, values)
     assert_same_belief(node.belief, one_by_one)
+    # Its decision went out as one message, the batch carrying the intent; the intent
+    # alone is kept for a peer that asks for it again.
+    sent_batch = ip.decode(node.sent[("measurements", 0)], ip.MeasurementBatch)
+    alone = ip.decode(node.sent[("intent", 0)], ip.Intent)
+    assert sent_batch.intent == alone and alone.seq == 0 and alone.agent == 21
+    assert node.counters.get("sent.measurements") == 1 and not node.counters.get("sent.intent")
+
+
+def test_a_batch_carries_its_intent_and_is_taken_or_refused_with_it():
+    from belief_service.transport.stream import TeamStream
+
+    sc, taken = Scenario(agents=3, budget=3.0), []
+    counters = ip.RejectCounter()
+    s = TeamStream(counters, me=1, on_batch=lambda j, p, m, at: taken.append(("batch", m.seq)),
+                   on_intent=lambda j, p, m: taken.append(("intent", m.seq)))
+    s.offer_control(ip.encode(ip.Control(action="start", episode="e", seed=0, agents=3,
+                                          scenario=sc.model_dump())))
+
+    def decision(seq, distance, intent_seq=None):
+        it = ip.Intent(agent=0, episode="e", mean=(0.5, 0.5), cov=np.eye(2) * 0.01,
+                       waypoints=np.full((1, 2), 0.5), distance=0.1 * seq, stamp=time.time(),
+                       seq=seq if intent_seq is None else intent_seq)
+        body = {"agent": 0, "seq": seq, "episode": "e", "points": np.full((1, 2), 0.5),
+                "values": np.zeros(1), "distance": distance, "intent": it}
+        if intent_seq is None:
+            return ip.encode(ip.MeasurementBatch(**body))
+        return ip.encode(ip.MeasurementBatch.model_construct(**body))  # forged: no checks
+
+    key = ip.keys.measurements("t", 0)
+    s.offer(key, decision(0, 0.1))
+    s.offer(key, decision(1, 0.2, intent_seq=5))  # an intent of another decision: invalid
+    s.offer(key, decision(1, 9.0))  # past the budget: refused, its intent with it
+    s.offer(key, decision(1, 0.2))
+    s.pump()
+    assert taken == [("batch", 0), ("intent", 0), ("batch", 1), ("intent", 1)]
+    assert counters.get("decoded.MeasurementBatch") == 3 and not counters.get("decoded.Intent")
+    assert counters.get("rejected.invalid") == 1 and counters.get("rejected.beyond_budget") == 1
+    assert (s.peers[0].batches, s.peers[0].intent_seq) == (2, 1)
 
 
 def test_a_team_too_large_for_the_machine_is_refused_with_the_reason():
@@ -178,3 +216,4 @@ def test_aid_run_refuses_a_team_over_the_file_limit_at_once(tmp_path):
     assert "--agents" in out.stderr and "open files" in out.stderr
     assert not (tmp_path / "r").exists()
     assert time.monotonic() - t0 < 60
+

@@ -279,11 +279,13 @@ def test_recording_holds_every_message_the_monitor_counted(recorded):
             assert key == ip.keys.agent_key(team, msg.agent, kind)
         by_type.setdefault(type(msg).__name__, []).append(msg)
     counted = record["monitor_counters"]
-    for name in ("Control", "MeasurementBatch", "Intent", "Odom"):
+    for name in ("Control", "MeasurementBatch", "Odom"):
         assert len(by_type[name]) >= counted[f"decoded.{name}"] > 0, name
     batches = {(m.agent, m.seq): m for m in by_type["MeasurementBatch"]}
     assert len(batches) == len(by_type["MeasurementBatch"]) == len(record["decisions"])
-    assert {(m.agent, m.seq) for m in by_type["Intent"]} == set(batches)
+    # one message a decision: each batch carries its decision's intent, none goes alone
+    assert "Intent" not in by_type
+    assert all(m.intent is not None and m.intent.seq == m.seq for m in batches.values())
     assert sum(len(m.values) for m in batches.values()) == len(record["measurements"])
     assert by_type["Score"][-1].trace == record["final_trace"]
     # the record `aid plot` draws, rebuilt from the messages

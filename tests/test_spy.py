@@ -227,9 +227,12 @@ def test_spy_beside_a_three_agent_run(tmp_path):
     summaries = [e for e in events if e["event"] == "summary"]
     final = summaries[-1]
     assert final["final"]
+    # an agent sends its intents inside its batches: its intent key carries only garbage
+    intent_keys = {k for k in final["keys"] if k.endswith("/intent")}
+    assert intent_keys == {bad_keys[0]}
+    assert final["keys"][bad_keys[0]]["malformed"] == final["keys"][bad_keys[0]]["count"]
     for i in range(3):
-        for kind, typ in (("intent", "Intent"), ("odom", "Odom"),
-                          ("measurements", "MeasurementBatch")):
+        for kind, typ in (("odom", "Odom"), ("measurements", "MeasurementBatch")):
             key = ip.keys.agent_key(team, i, kind)
             k = final["keys"][key]
             expected = 2 * len(GARBAGE) if key in bad_keys else 0

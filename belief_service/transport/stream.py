@@ -252,6 +252,8 @@ class TeamStream(Door, Liveness):
         peer.done = is_done(budget, msg.distance, walked)
         peer.distance, peer.batches = msg.distance, msg.seq + 1
         self._hooks[2](sender, peer, msg, decided_at)
+        if msg.intent is not None:  # the decision's intent, sent inside its batch
+            self._take_intent(sender, peer, msg.intent)
 
     def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent,
                      arrived: float | None = None) -> None:

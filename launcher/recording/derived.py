@@ -140,6 +140,8 @@ class TeamView:
             if len(msg.values):
                 self.gp.add(np.array(msg.points), np.array(msg.values))
                 self.grid_dirty = True
+            if msg.intent is not None:  # the decision's intent travels in its batch
+                self.take(msg.intent)
 
     def _start(self, msg: ip.Control) -> None:
         try:

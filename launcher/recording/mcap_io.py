@@ -182,6 +182,8 @@ def record_from_messages(messages: list[tuple[str, int, ip.Message]]) -> dict:
     for m in mine:
         if isinstance(m, ip.MeasurementBatch) and m.agent < ctl.agents:
             batches.setdefault((m.agent, m.seq), m)
+            if m.intent is not None:  # the decision's intent travels in its batch
+                intents.setdefault((m.agent, m.seq), m.intent)
         elif isinstance(m, ip.Intent):
             intents.setdefault((m.agent, m.seq), m)
         elif isinstance(m, ip.Odom) and m.agent < ctl.agents:

@@ -48,7 +48,10 @@ def describe(msg: ip.Message) -> str:
         return (f"agent {msg.agent} seq={msg.seq} mean {_xy(msg.mean)} "
                 f"{len(msg.waypoints)} waypoints d={msg.distance:.2f}")
     if isinstance(msg, ip.MeasurementBatch):
-        return f"agent {msg.agent} seq={msg.seq} {len(msg.values)} points d={msg.distance:.2f}"
+        text = f"agent {msg.agent} seq={msg.seq} {len(msg.values)} points d={msg.distance:.2f}"
+        it = msg.intent  # the decision's intent, sent in its batch
+        return text if it is None else \
+            f"{text}; intent mean {_xy(it.mean)} {len(it.waypoints)} waypoints"
     if isinstance(msg, ip.Score):
         return (f"trace {msg.trace:.2f} at team d={msg.distance:.2f} "
                 f"({msg.measurements} measurements)")
