@@ -217,3 +217,28 @@ def test_aid_run_refuses_a_team_over_the_file_limit_at_once(tmp_path):
     assert not (tmp_path / "r").exists()
     assert time.monotonic() - t0 < 60
 
+
+def test_the_agents_belief_grown_in_place_is_gp_bit_for_bit():
+    """GrowingGP (the agent's belief) against GP through blocks of every size and the
+    reallocation of its buffers: the same factor, grid rows, weights and predictions."""
+    from agent_node.core.fusion import GrowingGP
+
+    plain = new_belief(Scenario(agents=20))
+    grown = GrowingGP(plain.grid, plain.length_scale, plain.noise_var, plain.prior_var)
+    grown.RESERVE = 64  # reallocate often
+    rng = np.random.default_rng(4)
+    for _ in range(25):
+        m = int(rng.integers(1, 40))
+        points, values = rng.uniform(0, 1, (m, 2)), rng.normal(size=m)
+        plain.add(points, values)
+        grown.add(points, values)
+        for name in ("L", "Vg", "w", "X", "y", "grid_mean", "grid_var"):
+            np.testing.assert_array_equal(getattr(grown, name), getattr(plain, name))
+        query = rng.uniform(0, 1, (20, 2))
+        for a, b in zip(grown.predict(query), plain.predict(query), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert grown._cap >= grown.n > 256 and grown.L.flags.c_contiguous
+    copy = grown.copy()  # a plain GP of copies: the live buffers stay the agent's
+    assert type(copy) is type(plain) and not np.shares_memory(copy.L, grown.L)
+    copy.add(rng.uniform(0, 1, (3, 2)), np.zeros(3))
+    np.testing.assert_array_equal(grown.L, plain.L)

@@ -14,7 +14,10 @@ batches that no batch still to come can precede in the event order (FusionQueue.
 
 from __future__ import annotations
 
+import mmap
+
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from belief_service.core.gp import GP
 
@@ -73,3 +76,96 @@ def fuse(belief: GP, batches, counters=None) -> int:
         counters.count("gp.adds")
         counters.count("gp.points", len(points))
     return len(points)
+
+
+class GrowingGP(GP):
+    """The agent's own belief: GP's posterior bit for bit, with its two large arrays (the
+    factor L, n x n, and the grid rows Vg, n x G) grown in place. GP.add allocates the grown
+    copies while the old ones live, and freed blocks of many sizes stay mapped: at the 1,500
+    measurements of a 50-agent team that was 55 MB an agent over its imports. Here both live
+    in reserved buffers (anonymous memory: only the pages written become resident), L's rows
+    move to their new stride and Vg's rows append, so a block update needs the grown arrays
+    and its own temporaries only. L and Vg stay C-contiguous views holding the same numbers
+    GP.add makes, so every reader (planners, scoring, the metric) computes the same bits.
+
+    Only this class writes the buffers: a reader must not keep L or Vg across an add (GP.copy
+    gives a plain GP of copies; no planner keeps the live arrays)."""
+
+    RESERVE = 2048  # points a buffer holds before it is reallocated at twice the size
+
+    def __init__(self, grid: np.ndarray, length_scale: float, noise_var: float,
+                 prior_var: float = 1.0):
+        super().__init__(grid, length_scale, noise_var, prior_var)
+        self._cap = 0
+        self._lbuf = self._vbuf = np.zeros(0)
+
+    def copy(self) -> GP:
+        plain = GP.__new__(GP)
+        plain.__dict__.update({k: (v.copy() if isinstance(v, np.ndarray) else v)
+                               for k, v in self.__dict__.items() if not k.startswith("_")})
+        plain.grid = self.grid
+        return plain
+
+    def add(self, points: np.ndarray, values: np.ndarray) -> None:
+        Z = np.asarray(points, dtype=float).reshape(-1, 2)
+        yz = np.asarray(values, dtype=float).reshape(-1)
+        if len(Z) != len(yz):
+            raise ValueError(f"{len(Z)} points but {len(yz)} values")
+        if len(Z) == 0:
+            return
+        if not (np.isfinite(Z).all() and np.isfinite(yz).all()):
+            raise ValueError("measurement points and values must be finite")
+        # GP.add's arithmetic, step for step (the same bits); only the assembly differs.
+        Kzz = self.kernel(Z, Z) + self.noise_var * np.eye(len(Z))
+        if self.n:
+            A = solve_triangular(self.L, self.kernel(self.X, Z), lower=True,
+                                 check_finite=False)
+            S = Kzz - A.T @ A
+            r = yz - A.T @ self.w
+            Kzg = self.kernel(Z, self.grid) - A.T @ self.Vg
+        else:
+            A = np.zeros((0, len(Z)))
+            S, r, Kzg = Kzz, yz, self.kernel(Z, self.grid)
+        L22 = np.linalg.cholesky(S)
+        w2 = solve_triangular(L22, r, lower=True, check_finite=False)
+        V2 = solve_triangular(L22, Kzg, lower=True, check_finite=False)
+        n, m = self.n, len(Z)
+        self._grow(n, n + m, A.T, L22, V2)
+        self.X = np.vstack([self.X, Z])
+        self.y = np.concatenate([self.y, yz])
+        self.w = np.concatenate([self.w, w2])
+        self.grid_mean = self.grid_mean + V2.T @ w2
+        self.grid_var = self.grid_var - np.einsum("ij,ij->j", V2, V2)
+
+    def _grow(self, n: int, size: int, lower: np.ndarray, corner: np.ndarray,
+              rows: np.ndarray) -> None:
+        """L and Vg of `size` points from those of n and the new blocks."""
+        g = len(self.grid)
+        if size > self._cap:  # reallocate: once per RESERVE points, doubling
+            cap = max(self.RESERVE, 2 * self._cap, size)
+            lbuf, vbuf = _reserve(cap * cap), _reserve(cap * g)
+            lbuf[:n * n] = self._lbuf[:n * n]
+            vbuf[:n * g] = self._vbuf[:n * g]
+            self.L = self.Vg = None  # the old views go with the old buffers
+            self._lbuf, self._vbuf, self._cap = lbuf, vbuf, cap
+        flat = self._lbuf
+        # Row i moves from i*n to i*size, the last first: a row's new place starts past the
+        # old end of every row before it, so nothing is overwritten before it has moved.
+        # Numpy buffers a chunk whose own old and new places overlap.
+        step = 64
+        for hi in range(n, 0, -step):
+            lo = max(hi - step, 0)
+            flat[lo * size:hi * size].reshape(hi - lo, size)[:, :n] = \
+                flat[lo * n:hi * n].reshape(hi - lo, n)
+        grown = flat[:size * size].reshape(size, size)
+        grown[:n, n:] = 0.0
+        grown[n:, :n] = lower
+        grown[n:, n:] = corner
+        self.L = grown
+        self._vbuf[n * g:size * g] = rows.reshape(-1)
+        self.Vg = self._vbuf[:size * g].reshape(size, g)
+
+
+def _reserve(count: int) -> np.ndarray:
+    """count doubles of anonymous memory, resident only where written."""
+    return np.frombuffer(mmap.mmap(-1, max(count, 1) * 8), dtype=float, count=max(count, 1))
