@@ -38,7 +38,8 @@ from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
 from belief_service.core import atomic
-from trainer.bc import Batches, ema_update, evaluate, lr_at  # lr_at reads steps, warmup, lr
+from trainer.bc import (  # lr_at reads steps, warmup, lr
+    Batches, ema_update, encode_all, evaluate, lr_at)
 from trainer.expert_data import ExpertData
 
 
@@ -66,18 +67,6 @@ class DistillConfig:
 TARGETS = ("noise", "chain")
 
 
-@torch.no_grad()
-def encode_all(encoder, batches: Batches, idx: np.ndarray, chunk: int = 256):
-    """Conditions (N, C) and normalised target actions (N, T, A) of samples idx."""
-    encoder.eval()
-    conds, x0s = [], []
-    for i in range(0, len(idx), chunk):
-        inp, x0 = batches(idx[i:i + chunk])
-        conds.append(encoder(inp))
-        x0s.append(x0)
-    return torch.cat(conds), torch.cat(x0s)
-
-
 def conditions(cache: Path, teacher, data: ExpertData, mu_th: float, is_val: np.ndarray,
                device: str):
     """Training and held-out (cond, x0), encoded once and cached beside the run: a resume
@@ -87,9 +76,9 @@ def conditions(cache: Path, teacher, data: ExpertData, mu_th: float, is_val: np.
         st = torch.load(cache, map_location=device, weights_only=True)
         if st.get("key") == key:
             return st["cond"], st["x0"], st["val_cond"], st["val_x0"]
-    batches = Batches(data, teacher.config, mu_th, device)
-    cond, x0 = encode_all(teacher.encoder, batches, np.flatnonzero(~is_val))
-    val_cond, val_x0 = encode_all(teacher.encoder, batches, np.flatnonzero(is_val)[:1024])
+    lookup = encode_all(teacher.encoder, Batches(data, teacher.config, mu_th, device), data)
+    cond, x0 = lookup(np.flatnonzero(~is_val))
+    val_cond, val_x0 = lookup(np.flatnonzero(is_val)[:1024])
     blob = {"key": key, "cond": cond, "x0": x0, "val_cond": val_cond, "val_x0": val_x0}
     atomic.write(cache, lambda tmp: torch.save(blob, tmp))
     return cond, x0, val_cond, val_x0
