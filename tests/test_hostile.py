@@ -20,7 +20,7 @@ import pytest
 from procs import children_of
 from test_bus import ROOT, aid_run, engine_record, finish, record_of, when_moved
 
-from belief_service.transport import bus
+from belief_service.transport import bus, stream
 from launcher.benches.hostile import COUNTER, FORGERIES, INSIDER, attacked_run
 
 pytestmark = pytest.mark.slow
@@ -88,6 +88,29 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
         for reason in ("ignored.other_episode", "rejected.seq_ahead", "rejected.not_msgpack"):
             assert got.get(reason, 0) > 0, (j, reason, got)
         assert got.get("gaps", 0) == 0 and got["decisions"] == 15
+
+
+def test_an_insiders_many_sessions_get_one_sessions_allowance(tmp_path):
+    """Agent 0's credential in 16 sessions at once, 6,000 messages a second for 5 s from
+    its first move (375 a second a link: the router, which limits each link alone, lets
+    nearly all through): every hearer takes at most one link's allowance from agent 0
+    (ARRIVALS_PER_S a kind, a second's burst) and drops the rest unread. The real agent
+    0's messages lost there are asked for again: the run is still exactly the bench's."""
+    r = attacked_run(tmp_path / "run", messages=0, insider=True, seconds=5.0, rate=6000,
+                     attacks=("episode_intent", "seq_raw"), team="sessions", sessions=16)
+    assert r["exit_code"] == 0, r.get("error")
+    rec = r["record"]
+    engine = engine_record(0, 3, 3.0)
+    assert rec["final_trace"] == engine["final_trace"]
+    assert rec["trace_curve"] == engine["trace_curve"]
+    assert r["flood_s"] >= 4.5
+    for counts in (r["stats"]["1"], r["stats"]["2"], rec["monitor_counters"]):
+        limited = sum(v for k, v in counts.items() if k.startswith("limited.arrivals."))
+        looked_at = counts.get("ignored.other_episode", 0) + counts.get("rejected", 0)
+        assert limited > 0, counts  # more than one link's allowance got past the router
+        # two kinds, each at most a second's burst and the rate over the flood (its last
+        # messages may arrive a second late)
+        assert looked_at <= 2 * stream.ARRIVALS_PER_S * (r["flood_s"] + 2), counts
 
 
 def test_a_forged_batch_is_fused_by_no_one(tmp_path):

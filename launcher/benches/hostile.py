@@ -101,11 +101,13 @@ def _payloads(team: str, episode: str, agent: int) -> dict[str, tuple[str, bytes
 
 class Attacker:
     """A client of the team's router that sends the hostile mix; `sent` counts
-    (attack, target agent) pairs."""
+    (attack, target agent) pairs. With `sessions` > 1 it opens that many sessions with the
+    same credential and sends from each in turn (the router limits each link alone)."""
 
     def __init__(self, endpoint: str, team: str, episode: str, agents: int = 3,
-                 credentials=None, targets=None):
-        self.session = bus.open_client(endpoint, credentials)
+                 credentials=None, targets=None, sessions: int = 1):
+        self.sessions = [bus.open_client(endpoint, credentials) for _ in range(sessions)]
+        self.session = self.sessions[0]
         self.targets = list(range(agents)) if targets is None else list(targets)
         self.team, self.agents = team, agents
         self.table = [_payloads(team, episode, j) for j in range(agents)]
@@ -121,11 +123,12 @@ class Attacker:
         if msg is not None and msg.distance > 0:
             self.moved.set()
 
-    def _pub(self, key):
-        if key not in self.pubs:  # BLOCK: nothing is lost on our side
-            self.pubs[key] = self.session.declare_publisher(key,
-                                                            congestion_control=bus.BLOCK)
-        return self.pubs[key]
+    def _pub(self, key, i: int = 0):
+        session = self.sessions[i % len(self.sessions)]
+        if (key, session) not in self.pubs:  # BLOCK: nothing is lost on our side
+            self.pubs[(key, session)] = session.declare_publisher(
+                key, congestion_control=bus.BLOCK)
+        return self.pubs[(key, session)]
 
     def flood(self, messages: int, rate: float = 0.0, attacks=ATTACKS,
               seconds: float | None = None) -> None:
@@ -142,7 +145,7 @@ class Attacker:
                 key, payload = ip.keys.intent(self.team, agent), bytes(50 << 20)
             else:
                 key, payload = self.table[agent][attack]
-            self._pub(key).put(payload)
+            self._pub(key, i).put(payload)
             self.sent[(attack, agent)] += 1
             if rate > 0:
                 delay = self.t_first + (i + 1) / rate - time.monotonic()
@@ -169,7 +172,8 @@ class Attacker:
         self._sub.undeclare()
         for p in self.pubs.values():
             p.undeclare()
-        self.session.close()
+        for session in self.sessions:
+            session.close()
 
 
 # What a Forger's batch k+1 lies about, in turn, and the reason every hearer refuses it for.
@@ -228,16 +232,22 @@ class Forger:
 
 def insider_flood_main() -> None:
     """`python -c "from launcher.benches.hostile import insider_flood_main as m; m()" ENDPOINT TEAM
-    EPISODE CREDENTIALS SECONDS RATE`: the insider's flood (RATE a second, 0: flat out) from
-    a process of its own (as a compromised robot would be), at agent 0's keys from agent 0's
-    first move on; prints what it sent as one JSON line."""
+    EPISODE CREDENTIALS SECONDS RATE [SESSIONS [ATTACK,...]]`: the insider's flood (RATE a
+    second, 0: flat out) from a process of its own (as a compromised robot would be), at
+    agent 0's keys from agent 0's first move on, from SESSIONS sessions in turn (1), of the
+    attacks named (INSIDER); prints "ready" once its sessions are open, then what it sent as
+    one JSON line."""
     import sys
 
     endpoint, team, episode, credentials, seconds, rate = sys.argv[1:7]
-    attacker = Attacker(endpoint, team, episode, credentials=credentials, targets=[0])
+    sessions = int(sys.argv[7]) if len(sys.argv) > 7 else 1
+    attacks = tuple(sys.argv[8].split(",")) if len(sys.argv) > 8 else INSIDER
+    attacker = Attacker(endpoint, team, episode, credentials=credentials, targets=[0],
+                        sessions=sessions)
+    print("ready", flush=True)
     try:
         if attacker.moved.wait(60):
-            attacker.flood(0, float(rate), INSIDER, float(seconds))
+            attacker.flood(0, float(rate), attacks, float(seconds))
         print(json.dumps({"sent": sum(attacker.sent.values()), "by_attack": {
             a: n for (a, _), n in attacker.sent.items()},
             "flood_s": (attacker.t_last - attacker.t_first) if attacker.t_last else None}),
@@ -249,12 +259,13 @@ def insider_flood_main() -> None:
 def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float = 0.0,
                  team: str = "hostile", budget: float = 3.0, timeout: float = 300.0,
                  attacks=ATTACKS, insider: bool = False, seconds: float | None = None,
-                 forge: bool = False) -> dict:
+                 forge=False, sessions: int = 1) -> dict:
     """One lockstep episode with the flood from its first move; returns the summary, the
     record, every agent's counters and the attacker's (sent, expected, duration).
     `insider`: on the default secured bus with agent 0's own credential, at agent 0's keys
     only; `seconds`: flood for that long instead of `messages`; `forge`: a Forger too
-    (True: every kind of FORGERIES in turn, or the kinds named)."""
+    (True: every kind of FORGERIES in turn, or the kinds named); `sessions`: the insider's
+    sessions, all with agent 0's credential."""
     from belief_service.core.scenario import Scenario
     from launcher.run import RunConfig, RunError, run
 
@@ -278,8 +289,10 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
             state["proc"] = subprocess.Popen(
                 [sys.executable, "-c",
                  "from launcher.benches.hostile import insider_flood_main as m; " "m()", t.endpoint,
-                 t.cfg.team, t.episode, str(cred), str(seconds or 20.0), str(rate)],
+                 t.cfg.team, t.episode, str(cred), str(seconds or 20.0), str(rate),
+                 str(sessions), ",".join(INSIDER if attacks is ATTACKS else attacks)],
                 stdout=subprocess.PIPE, text=True)
+            state["proc"].stdout.readline()  # "ready": its sessions are open
             return
         attacker = state["attacker"] = Attacker(t.endpoint, t.cfg.team, t.episode,
                                                 credentials=cred,
