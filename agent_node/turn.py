@@ -77,13 +77,21 @@ class DecisionOrder:
             blocking = [j for j in self._blocking(distance) if j not in missed]
             if not blocking:
                 break
-            # The stream wakes us for one peer only: the wait cannot end while any peer
-            # blocks, a peer's state moves only with its own messages (its death with its
-            # token, which wakes us too), so one is enough, and the first in the order is
-            # the one that moves next. Behind 49 peers that is 2 wake-ups a round, not 98.
-            self.waiting = {min(blocking, key=lambda j: (self.peers[j].distance, j))}
-            if self.queue.points > BOUND_POINTS and self._fuse_safe_prefix(distance):
-                continue  # a long wait: what comes first was fused; the state may have moved
+            # The stream wakes us only for the last two blockers in the order: the wait
+            # cannot end while any peer blocks, a peer's state moves only with its own
+            # messages (its death with its token, which wakes us too), and the peers before
+            # them decide first. The second to last makes us next (we fuse ahead, below),
+            # the last ends the wait: behind 49 peers that is 2 wake-ups a round, not 49.
+            # What comes with time (the head's deadline, asking again) has its timeout.
+            last = sorted(blocking, key=lambda j: (self.peers[j].distance, j))[-2:]
+            self.waiting = set(last)
+            # Fuse ahead what no batch still to come can precede: past BOUND_POINTS (a long
+            # wait), or once one peer alone blocks (we are next: its decision runs on one
+            # core and our block update on another, so our turn fuses only its batch, not
+            # a round of them: 100 points at n = 1,500 is tens of ms on the critical path).
+            if ((self.queue.points > BOUND_POINTS or len(blocking) == 1 and self.queue.points)
+                    and self._fuse_safe_prefix(distance)):
+                continue  # the state may have moved meanwhile
             now = time.monotonic()
             # The team's progress, not only our blockers': behind 49 peers our head last
             # spoke a round ago, and nothing is lost while anyone decides (a lost message

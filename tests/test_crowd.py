@@ -1,8 +1,9 @@
 """A crowd of peers: an agent's work grows with what it does, not with what it hears.
 
-An agent that is not deciding only queues its peers' measurements; at its turn they enter
-its belief in one block update (agent_node/core/fusion.py), which must equal the belief fused
-message by message (to float rounding: only the triangular solves group differently).
+An agent that is not deciding only queues its peers' measurements; once it is next (one
+peer alone blocks it) and at its turn they enter its belief in a block update each
+(agent_node/core/fusion.py), which must equal the belief fused message by message (to
+float rounding: only the triangular solves group differently).
 Real zenoh sessions on loopback, a real agent node, a real planner.
 """
 
@@ -96,13 +97,22 @@ def wait_for(check, timeout=20.0):
         time.sleep(0.02)
 
 
-def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_its_turn(crowd):
+def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_it_is_next(crowd):
     team, node, client, runner = crowd
     sc = Scenario(agents=22, budget=3.0)
     time.sleep(0.5)
     client.declare_publisher(ip.keys.control(team)).put(ip.encode(ip.Control(
         action="start", episode="e", seed=3, agents=22, scenario=sc.model_dump(),
         lockstep=True)))
+    planned = []  # the belief and GP work at its first decision (it goes on deciding after)
+    real_plan = node.planner.plan
+
+    def plan(obs):
+        if not planned:
+            planned.append((node.counters.get("gp.adds"), obs.belief.copy()))
+        return real_plan(obs)
+
+    node.planner.plan = plan
     runner.start()
     pubs = {(j, k): client.declare_publisher(ip.keys.agent_key(team, j, k),
                                              congestion_control=bus.BLOCK)
@@ -131,21 +141,28 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_its_turn(crowd):
     assert node.counters.get("gp.adds") == 0 and node.counters.get("gp.points") == 0
     assert node.queue.points == 500 and len(node.queue) == 500 and 500 < BOUND_POINTS
 
-    # Agent 0 moves: now agent 21 comes first, fuses everything in one block and decides.
+    # Agent 0 moves (its batch; its intent still to come): agent 21 is next, one peer alone
+    # blocks it, so it fuses ahead in one block what nothing can precede any more (agent
+    # 0's batch and the peers' first ones, keyed before its own (0, 21)), and waits.
     zero = client.declare_publisher(ip.keys.measurements(team, 0))
     zero.put(ip.encode(ip.MeasurementBatch(agent=0, seq=0, episode="e",
                                            points=np.full((1, 2), 0.05), values=np.ones(1),
                                            distance=0.1)))
     sent.append(((0.0, 0), np.full((1, 2), 0.05), np.ones(1)))
+    wait_for(lambda: node.counters.get("gp.adds") == 1)
+    time.sleep(0.3)
+    assert node.counters.get("gp.points") == 21 and node.counters.get("decisions") == 0
+    # Its intent: agent 21 decides, fusing the rest at its turn in one more block.
     client.declare_publisher(ip.keys.intent(team, 0)).put(ip.encode(ip.Intent(
         agent=0, episode="e", mean=(0.1, 0.1), cov=np.eye(2) * 0.01,
         waypoints=np.full((1, 2), 0.1), distance=0.0, stamp=time.time(), seq=0)))
     wait_for(lambda: node.counters.get("decisions") >= 1)
-    assert node.counters.get("gp.adds") == 1 and node.counters.get("gp.points") == 501
+    adds, belief = planned[0]
+    assert adds == 2 and belief.n == 501
     one_by_one = new_belief(sc)
     for _, points, values in sorted(sent, key=lambda b: b[0]):
         one_by_one.add(points, values)
-    assert_same_belief(node.belief, one_by_one)
+    assert_same_belief(belief, one_by_one)
     # Its decision went out as one message, the batch carrying the intent; the intent
     # alone is kept for a peer that asks for it again.
     sent_batch = ip.decode(node.sent[("measurements", 0)], ip.MeasurementBatch)

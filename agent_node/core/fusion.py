@@ -9,7 +9,9 @@ when the agent plans they enter the belief in one block update, in the engine's 
 triangular solves differs (1e-16 relative, tests/test_crowd.py).
 
 A queue that passes BOUND_POINTS is fused early, in blocks, but only its safe prefix: the
-batches that no batch still to come can precede in the event order (FusionQueue.safe).
+batches that no batch still to come can precede in the event order (FusionQueue.safe). So
+is the queue of an agent that is next (one peer alone blocks it: agent_node/turn.py), which
+then fuses while that peer decides, and at its turn only that peer's batch.
 """
 
 from __future__ import annotations
