@@ -83,21 +83,25 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
     assert rec["wall_time_s"] <= 3 * undisturbed, (rec["wall_time_s"], undisturbed)
     grown = {p: peaks(r)[p] - peaks(calm)[p] for p in PEERS}
     assert all(mb <= 50 for mb in grown.values()), grown
-    for j in ("1", "2"):  # what got past the router's limits was refused at the door
+    for j in ("1", "2"):
         got = r["stats"][j]
-        for reason in ("ignored.other_episode", "rejected.seq_ahead", "rejected.not_msgpack"):
-            assert got.get(reason, 0) > 0, (j, reason, got)
+        # The raw batches got past the router's limits and were refused at the door; the
+        # rest was on agent 0's intent key, where an agent may not put (its batch carries
+        # its intent): the router dropped it all.
+        assert got.get("rejected.seq_ahead", 0) > 0, (j, got)
+        assert got.get("ignored.other_episode", 0) == got.get("rejected.not_msgpack", 0) == 0
         assert got.get("gaps", 0) == 0 and got["decisions"] == 15
 
 
 def test_an_insiders_many_sessions_get_one_sessions_allowance(tmp_path):
-    """Agent 0's credential in 16 sessions at once, 6,000 messages a second for 5 s from
-    its first move (375 a second a link: the router, which limits each link alone, lets
-    nearly all through): every hearer takes at most one link's allowance from agent 0
-    (ARRIVALS_PER_S a kind, a second's burst) and drops the rest unread. The real agent
+    """Agent 0's credential in 16 sessions at once, 6,000 batches (another episode's, and
+    raw ones of seq 2^64-1) a second for 5 s from its first move (375 a second a link: the
+    router, which limits each link alone, lets nearly all through): every hearer takes at
+    most one link's allowance from agent 0 (ARRIVALS_PER_S, a second's burst) and drops the
+    rest unread. The real agent
     0's messages lost there are asked for again: the run is still exactly the bench's."""
     r = attacked_run(tmp_path / "run", messages=0, insider=True, seconds=5.0, rate=6000,
-                     attacks=("episode_intent", "seq_raw"), team="sessions", sessions=16)
+                     attacks=("episode_batch", "seq_raw"), team="sessions", sessions=16)
     assert r["exit_code"] == 0, r.get("error")
     rec = r["record"]
     engine = engine_record(0, 3, 3.0)
@@ -108,9 +112,8 @@ def test_an_insiders_many_sessions_get_one_sessions_allowance(tmp_path):
         limited = sum(v for k, v in counts.items() if k.startswith("limited.arrivals."))
         looked_at = counts.get("ignored.other_episode", 0) + counts.get("rejected", 0)
         assert limited > 0, counts  # more than one link's allowance got past the router
-        # two kinds, each at most a second's burst and the rate over the flood (its last
-        # messages may arrive a second late)
-        assert looked_at <= 2 * stream.ARRIVALS_PER_S * (r["flood_s"] + 2), counts
+        # a second's burst and the rate over the flood (its last may arrive a second late)
+        assert looked_at <= stream.ARRIVALS_PER_S * (r["flood_s"] + 2), counts
 
 
 def test_a_forged_batch_is_fused_by_no_one(tmp_path):

@@ -128,7 +128,9 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
                     scenario=cfg.scenario.model_dump(), agents=3))),
                 (ip.keys.score(team), b"forged score"),
             ]
-            marker = (ip.keys.intent(team, 1), b"marker")
+            # Its own intent key too: an agent puts its intent inside its batch.
+            forged.append((ip.keys.intent(team, 1), b"own intent key"))
+            marker = (ip.keys.odom(team, 1), b"marker")
             seen["forger"] = client(ep, sec / "agent-1.json", [*forged, marker])
             spy.wait_for(marker[0])
             seen["heard"] = [k for k, p in spy.keys() if p in {f[1] for f in forged}]
@@ -163,7 +165,7 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
         assert seen[case]["connected"] is False, (case, seen[case])
     assert "readable by others" in seen["loose"]["error"]
     assert seen["forger"]["connected"]
-    assert seen["marker"] == [ip.keys.intent(team, 1)]  # its own key goes through
+    assert seen["marker"] == [ip.keys.odom(team, 1)]  # its own key goes through
     assert seen["heard"] == []  # none of the forgeries reached anyone
     assert seen["truth_agent"]["replies"] == ["err"]  # answered: "no episode started"
     assert seen["truth_other"]["replies"] == []
@@ -285,7 +287,7 @@ def test_an_oversize_payload_is_dropped_by_the_router_before_delivery(tmp_path):
         spy = Listener(bus.endpoint(port), sec / "spy.json", "aid/big/**")
         try:
             time.sleep(0.5)
-            key = ip.keys.intent("big", 0)
+            key = ip.keys.measurements("big", 0)
             r = client(bus.endpoint(port), sec / "agent-0.json",
                        [(key, "zeros:5000000"), (key, b"after")])
             assert r["connected"]

@@ -138,8 +138,10 @@ def team_policy(p: _Policy, team: str, agents: int) -> None:
     _ask(p, ["operator"], "swap", [f"{t}/agent/*/swap"])
     for i in range(agents):
         a, base = agent_user(i), f"{t}/agent/{i}"
-        p.allow([a], f"{a}.say", ["put"], ["ingress"],
-                [f"{base}/odom", f"{base}/measurements", f"{base}/intent"])
+        # Its batch carries its decision's intent, so it puts nothing on its intent key
+        # (an intent alone is a history answer, a reply): a put there is an insider's,
+        # dropped at the router before anyone pays for it.
+        p.allow([a], f"{a}.say", ["put"], ["ingress"], [f"{base}/odom", f"{base}/measurements"])
         p.allow([a], f"{a}.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/agent/{i}"])
         _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap", f"{base}/history"],
                [f"{t}/agent/*/stats", f"{t}/agent/*/swap", f"{t}/agent/*/history"])
