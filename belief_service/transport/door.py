@@ -13,8 +13,9 @@ may put (ARRIVALS_PER_S: an insider's many sessions) is dropped unread
 thread, before it is queued, so that junk never takes a real message's place; then a
 per-sender rate limit (RATE_PER_S, counted as `limited.<kind>`; a message asked for again
 is exempt from both limits); then on the worker the whole message; after that the
-stream's own rules: a repeat is a `duplicates`, a skipped seq a `gaps` (the stream goes on from the newest), a batch past the
-budget or behind the sender's distance, or after its last one, is refused
+stream's own rules: a repeat is a `duplicates`, a skipped seq a `gaps` (the stream goes on
+from the newest), a batch past the budget or behind the sender's distance, or after its
+last one, is refused
 (`beyond_budget`, `distance_backwards`, `after_done`), and so is one whose values lack the
 world's signature when the start message names the world's key (`bad_signature`), one
 whose receipt the stream has already fused (`replayed`), and one whose distance its
