@@ -20,7 +20,7 @@ import pytest
 from procs import children_of
 from test_bus import ROOT, aid_run, engine_record, finish, record_of, when_moved
 
-from belief_service.transport import bus, stream
+from belief_service.transport import bus
 from launcher.benches.hostile import COUNTER, FORGERIES, INSIDER, attacked_run
 
 pytestmark = pytest.mark.slow
@@ -93,27 +93,26 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
         assert got.get("gaps", 0) == 0 and got["decisions"] == 15
 
 
-def test_an_insiders_many_sessions_get_one_sessions_allowance(tmp_path):
+def test_an_insiders_many_sessions_leave_the_run_exact(tmp_path):
     """Agent 0's credential in 16 sessions at once, 6,000 batches (another episode's, and
-    raw ones of seq 2^64-1) a second for 5 s from its first move (375 a second a link: the
-    router, which limits each link alone, lets nearly all through): every hearer takes at
-    most one link's allowance from agent 0 (ARRIVALS_PER_S, a second's burst) and drops the
-    rest unread. The real agent
-    0's messages lost there are asked for again: the run is still exactly the bench's."""
+    raw ones of seq 2^64-1) a second for 5 s from its first move: the router limits each
+    link alone (375 a second a link: it may let nearly all through), so what reaches a
+    hearer is not bounded per credential there; every hearer refuses all of it at the door,
+    by reason, drops nothing unread (a real batch lost while its successor arrives would be
+    skipped for good), and the run is exactly the bench's."""
     r = attacked_run(tmp_path / "run", messages=0, insider=True, seconds=5.0, rate=6000,
                      attacks=("episode_batch", "seq_raw"), team="sessions", sessions=16)
     assert r["exit_code"] == 0, r.get("error")
     rec = r["record"]
     engine = engine_record(0, 3, 3.0)
-    assert rec["final_trace"] == engine["final_trace"]
+    assert rec["complete"] and rec["final_trace"] == engine["final_trace"]
     assert rec["trace_curve"] == engine["trace_curve"]
-    assert r["flood_s"] >= 4.5
+    assert r["flood_s"] >= 4.5 and r["sent"] > 20_000
     for counts in (r["stats"]["1"], r["stats"]["2"], rec["monitor_counters"]):
-        limited = sum(v for k, v in counts.items() if k.startswith("limited.arrivals."))
-        looked_at = counts.get("ignored.other_episode", 0) + counts.get("rejected", 0)
-        assert limited > 0, counts  # more than one link's allowance got past the router
-        # a second's burst and the rate over the flood (its last may arrive a second late)
-        assert looked_at <= stream.ARRIVALS_PER_S * (r["flood_s"] + 2), counts
+        assert counts.get("ignored.other_episode", 0) > 0, counts
+        assert counts.get("rejected.seq_ahead", 0) > 0, counts
+        assert not any(k.startswith(("dropped.", "limited.")) for k in counts), counts
+        assert counts.get("gaps", 0) == 0
 
 
 def test_a_forged_batch_is_fused_by_no_one(tmp_path):

@@ -151,8 +151,7 @@ def test_queues_are_bounded_heartbeats_keep_the_newest(monkeypatch):
     assert s.peers[2].intent_seq == 2  # the first three intents, in order
 
 
-def test_a_flood_on_one_key_does_not_starve_another(monkeypatch):
-    monkeypatch.setattr(st, "ARRIVALS_PER_S", 1e9)  # what comes past the arrival cap
+def test_a_flood_on_one_key_does_not_starve_another():
     s, c = make()
     s.offer_control(start())
     s.pump()
@@ -170,7 +169,6 @@ def test_a_flood_on_a_real_key_does_not_push_out_its_real_messages(monkeypatch):
     """Forged intents on agent 0's own key, far more than its queue holds: they are
     refused at the door, never queued, and agent 0's real intent still gets in."""
     monkeypatch.setitem(st.QUEUE_LIMIT, "intent", 64)
-    monkeypatch.setattr(st, "ARRIVALS_PER_S", 1e9)  # what comes past the arrival cap
     s, c = make()
     s.offer_control(start())
     s.pump()
@@ -182,28 +180,6 @@ def test_a_flood_on_a_real_key_does_not_push_out_its_real_messages(monkeypatch):
     s.pump()
     assert s.peers[0].intent_seq == 0
     assert c.get("rejected.seq_ahead") == 5000 and c.get("dropped.intent") == 0
-
-
-def test_a_sender_gets_one_router_links_allowance_however_many_sessions():
-    """Past ARRIVALS_PER_S a second from one sender and kind (one link's allowance at the
-    router: an insider with many sessions), the rest is dropped unread and counted; an
-    answer asked for again still gets in, and another sender is untouched."""
-    s, c = make()
-    s.offer_control(start())
-    s.pump()
-    junk, n = intent(0, 1, episode="other"), int(st.ARRIVALS_PER_S) + 2000
-    t0 = time.monotonic()
-    for _ in range(n):
-        s.offer(key(0, "intent"), junk)
-    elapsed = time.monotonic() - t0
-    looked_at = c.get("ignored.other_episode")
-    assert looked_at + c.get("limited.arrivals.intent") == n
-    assert c.get("limited.arrivals.intent") > 0
-    assert looked_at <= st.ARRIVALS_PER_S * (1 + elapsed) + 1  # a second's burst, the rate
-    s.offer(key(0, "intent"), intent(0, 0), asked=True)
-    s.offer(key(2, "intent"), intent(2, 0))
-    s.pump()
-    assert s.peers[0].intent_seq == 0 and s.peers[2].intent_seq == 0
 
 
 def test_hung_is_judged_on_arrivals_not_on_the_backlog():

@@ -7,12 +7,12 @@ the key (`bad_key`), the size (`oversize`), the sender (`unknown_agent` once the
 known), the envelope (the codec's reasons; a map or list of more than PEEK_ITEMS entries
 is refused at its header), the sender field (`wrong_agent`), the episode
 (`ignored.other_episode`), the sequence number (`seq_ahead`: more than SEQ_AHEAD past the
-sender's next). Before all of them, a sender that arrives faster than one router link
-may put (ARRIVALS_PER_S: an insider's many sessions) is dropped unread
-(`limited.arrivals.<kind>`). An agent's message passes these at the door, on zenoh's
-thread, before it is queued, so that junk never takes a real message's place; then a
-per-sender rate limit (RATE_PER_S, counted as `limited.<kind>`; a message asked for again
-is exempt from both limits); then on the worker the whole message; after that the
+sender's next). An agent's message passes these at the door, on zenoh's thread, before it
+is queued, so that junk never takes a real message's place (nothing is dropped unread: a
+batch lost while its successor arrives is skipped for good, a `gaps`); then a per-sender
+rate limit (RATE_PER_S, counted as `limited.<kind>`; a message asked for again is
+exempt), which holds per credential however many sessions it opens (the key is the
+identity the router proved); then on the worker the whole message; after that the
 stream's own rules: a repeat is a `duplicates`, a skipped seq a `gaps` (the stream goes on
 from the newest), a batch past the budget or behind the sender's distance, or after its
 last one, is refused
@@ -44,11 +44,6 @@ PEEK_ITEMS = 64  # entries of one map or list in an agent message's envelope (a 
 # An agent's messages a second per kind, past the door's checks: an honest one sends a few
 # (one batch and one intent a decision, 4 odometry), so only an insider's flood hits it.
 RATE_PER_S = 400.0
-# What may arrive from one agent a second per kind, whatever it holds: every router lets
-# each client link put this much on an agent's key (bus.AGENT_HZ), so an insider that opens
-# many sessions with one credential gets one session's allowance here, per credential
-# (the key is the identity the router proved). Counted as `limited.arrivals.<kind>`.
-ARRIVALS_PER_S = 1000.0
 
 KINDS = ("measurements", "intent", "odom")
 TYPES: dict[str, type[ip.Message]] = {"control": ip.Control, "measurements": ip.MeasurementBatch,
@@ -94,12 +89,6 @@ class Door:
         size = payload_size(payload)
         kind, sender = queue
         self.counters.count(f"recv_bytes.{kind}", size)
-        if kind != "control" and not asked and not self._arrivals.allow(queue):
-            # Over one router link's allowance for this sender (its many sessions): not
-            # even looked at. A real message lost here is asked for again.
-            self.counters.count(f"limited.arrivals.{kind}")
-            self.flooded = time.monotonic()
-            return
         if size > ip.SMALL_CAP:  # before any copy: never queued, never unpacked
             self._refused("oversize")
             return

@@ -22,7 +22,6 @@ import intent_proto as ip
 from belief_service.core.scenario import EPS, Scenario, is_done
 from belief_service.transport.control import ControlGate
 from belief_service.transport.door import (  # noqa: F401  (the stream's public names, as before)
-    ARRIVALS_PER_S,
     FLOOD_REFUSALS,
     KINDS,
     PEEK_ITEMS,
@@ -99,7 +98,6 @@ class TeamStream(Door, Liveness):
         self.silences: list[list] = []
         self._window, self._in_window = -math.inf, 0
         self._limit = RateLimit(RATE_PER_S, MAX_QUEUES)
-        self._arrivals = RateLimit(ARRIVALS_PER_S, MAX_QUEUES)
 
     # --- the worker --------------------------------------------------------------------------
 
