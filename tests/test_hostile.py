@@ -61,8 +61,8 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
     """Agent 0's real credential on the default secured bus, from a process of its own:
     20 s of another episode's intents, intents with seq ahead, ~60 KB, ~70 KB and ~100 KB
     envelopes, bytes that are not msgpack and a raw seq of 2^64-1 on agent 0's keys, 20,000
-    a second from its first move (flat out, one Python sender takes a core of this 2-core
-    machine and the router another: docs/SECURITY.md has those runs too). The episode
+    a second from its first move (about a core of this 2-core machine in all: the sender's
+    own process, the router's dropping, the peers' reading: docs/SECURITY.md). The episode
     completes, exactly the bench's, in a small multiple of the undisturbed episode's time
     (the slower of one run before and one after: on a shared machine an undisturbed
     episode's own time varies by a third), and no peer grows more than 50 MB over it."""
@@ -78,8 +78,9 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
     assert rec["final_trace"] == engine["final_trace"]
     assert rec["trace_curve"] == engine["trace_curve"]
     assert r["flood_s"] >= 19 and r["sent"] > 200_000
-    # The aim is 2x; on this shared 2-core machine 20,000 a second measured 1.5-2.4x
-    # (docs/SECURITY.md), so the bound here is 3x: before, the run hung to its timeout.
+    # The aim is 2x; on this shared 2-core machine the flood costs about a core (half of it
+    # the insider's own process) and flooded/undisturbed measured 0.7-2.7x with the
+    # machine's load (docs/SECURITY.md), so the bound here is 3x: before, the run hung.
     assert rec["wall_time_s"] <= 3 * undisturbed, (rec["wall_time_s"], undisturbed)
     grown = {p: peaks(r)[p] - peaks(calm)[p] for p in PEERS}
     assert all(mb <= 50 for mb in grown.values()), grown
