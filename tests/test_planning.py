@@ -46,7 +46,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
                                 "warm_candidates": 0, "warm_level": 10, "kernels": "conv",
                                 "intent": "samples", "peer_intents": "fused",
                                 "peer_plans": "scored", "random_candidates": 0, "hold": 0,
-                                "refine": 0, "elite": 8}
+                                "refine": 0, "elite": 8, "stride": "free"}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -66,6 +66,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
     ({"execute_waypoints": 9}, "exceeds the policy's horizon of 8"),
     ({"candidate": 5}, "unknown keys ['candidate']"),
     ({"kernels": "onnx"}, "kernels must be one of conv, gemm"),
+    ({"stride": "long"}, "stride must be one of free, spacing"),
 ])
 def test_invalid_planning_is_refused_with_the_reason(tmp_path, block, reason):
     tiny(tmp_path / "ck")
@@ -218,3 +219,36 @@ def test_intent_ablations_change_what_is_published_and_what_is_seen(tmp_path):
     assert mixed.info["candidates"] == 4 + 6
     with pytest.raises(ValueError, match="peer_intents must be one of fused, ignored"):
         parse_spec(f"diffusion:{ck}@peer_intents=maybe")
+
+
+def test_stride_spacing_walks_the_networks_headings_at_the_measurement_spacing(tmp_path):
+    """Each candidate step keeps the drawn heading at the spacing's length, reflected at
+    the map's edges; the chosen path's first step points the way the drawn one did."""
+    ck = tiny(tmp_path / "ck", PlanningConfig(candidates=16, virtual="mean"))
+    free, walked = make_planner(f"diffusion:{ck}"), make_planner(f"diffusion:{ck}@stride=spacing")
+    rec = {}
+    for name, p in (("free", free), ("walked", walked)):
+        p.reset(SC, 3, 0)
+        rec[name] = episode([p, make_planner("greedy")])
+    from belief_service.core.field import Environment, new_belief
+    from agent_node.core.planner import Observation
+
+    env = Environment.make(SC, 3)
+    for start in (np.array([0.5, 0.5]), np.array([0.02, 0.5])):  # the middle, an edge
+        obs = Observation(position=start, remaining=0.5, distance=0.0, residual=0.0,
+                          belief=new_belief(SC), roadmap=env.roadmap, peers={})
+        for p in (free, walked):
+            p.reset(SC, 3, 0)
+        way_free, _ = free.sample_paths(obs)
+        way, _ = walked.sample_paths(obs)
+        pts = np.concatenate([np.repeat(start[None, None], 16, 0), way], axis=1)
+        steps = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
+        # a chord across a reflection is shorter than the step walked to the edge and back
+        assert (steps <= SC.spacing + 1e-12).all() and (way >= 0).all() and (way <= 1).all()
+        assert np.isclose(steps, SC.spacing).mean() > 0.5
+        d_free, d = way_free[:, 0] - start, way[:, 0] - start
+        if start[0] == 0.5:  # no first step reaches an edge from the middle
+            assert np.allclose(steps[:, 0], SC.spacing)
+            assert np.allclose(np.arctan2(d[:, 1], d[:, 0]),
+                               np.arctan2(d_free[:, 1], d_free[:, 0]))
+    assert rec["free"]["final_trace"] != rec["walked"]["final_trace"]

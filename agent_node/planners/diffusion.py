@@ -26,7 +26,7 @@ import torch
 
 from agent_node.core.intent import fit_intent
 from agent_node.core.planner import Observation, Plan, cut_to_budget, peer_virtual_points
-from agent_node.planners.shoot import cem_refine, cold_walks
+from agent_node.planners.shoot import cem_refine, cold_walks, heading_walk
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
 from agent_node.policy.observation import build_frame, laplacian_encoding
@@ -243,7 +243,11 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
                 warm=warm)
         deltas = (out.x0[0] * p.config.action_scale).double().cpu().numpy()
         t3 = time.perf_counter()
-        way = np.clip(obs.position + np.cumsum(deltas, axis=1), 0.0, 1.0)
+        if self.planning.stride == "spacing":
+            headings = np.arctan2(deltas[..., 1], deltas[..., 0])
+            way = heading_walk(obs.position, headings, self.scenario.spacing)
+        else:
+            way = np.clip(obs.position + np.cumsum(deltas, axis=1), 0.0, 1.0)
         # Network evaluations: one batched U-Net call (all candidates) per denoising step.
         self.evaluations = {"encoder": 1 + (p.ft_encoder is not None), "denoiser": len(out.ks)}
         self.warmed = 0 if warm is None else len(warm[0])

@@ -23,6 +23,11 @@ Each field of PlanningConfig is documented on its line below. What needs more th
   cold draws, from the planner's own seeded stream) beside the network's; `refine` R runs R
   rounds of the cross-entropy method (`shoot`'s) after the network's draw, each drawing
   `candidates` walks around the `elite` best paths so far.
+- Stride: "free" walks the network's steps as drawn (the paper's), clipped to the map;
+  "spacing" keeps each step's heading and sets its length to the measurement spacing,
+  reflected at the map's edges as `shoot`'s walks are: the network picks where to go, and
+  no candidate wastes waypoints on short steps (10% of the drawn steps are under half the
+  spacing).
 
 A checkpoint without the block plans as the paper does (DEFAULT: 5 candidates, value 0,
 DDPM), so `diffusion` and `diffusion-ft` keep their traces. A spec overrides any field,
@@ -40,6 +45,7 @@ KERNELS = ("conv", "gemm")
 INTENTS = ("samples", "path")
 PEER_INTENTS = ("fused", "ignored")
 PEER_PLANS = ("scored", "ignored")
+STRIDES = ("free", "spacing")
 
 
 class PlanningError(ValueError):
@@ -64,6 +70,7 @@ class PlanningConfig:
     hold: int = 0  # decisions in a row that may walk on along the last plan (docs/SCORING.md)
     refine: int = 0  # cross-entropy rounds of `candidates` walks after the network's draw
     elite: int = 8  # paths a refine round is centred on
+    stride: str = "free"  # the sampled steps as drawn, or "spacing": each rescaled to it
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -87,7 +94,7 @@ class PlanningConfig:
             raise PlanningError(f"planning kernels must be one of {', '.join(KERNELS)}, "
                                 f"got {self.kernels!r}")
         for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS),
-                              ("peer_plans", PEER_PLANS)):
+                              ("peer_plans", PEER_PLANS), ("stride", STRIDES)):
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
@@ -175,7 +182,7 @@ FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sam
                "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
                "kernels": str, "intent": str, "peer_intents": str,
                "peer_plans": str, "random_candidates": int, "hold": int,
-               "refine": int, "elite": int}
+               "refine": int, "elite": int, "stride": str}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
