@@ -37,7 +37,6 @@ import resource
 import threading
 import time
 from pathlib import Path
-from typing import cast
 
 import numpy as np
 import zenoh
@@ -46,8 +45,9 @@ import intent_proto as ip
 from agent_node.core.episode import AgentState, execute_plan, is_done
 from agent_node.core.fusion import FusionQueue, GrowingGP, fuse
 from agent_node.core.intent import Intent
-from agent_node.core.planner import LearnedPlanner, Observation
+from agent_node.core.planner import Observation
 from agent_node.planners import make_planner
+from agent_node.swap import Swapping
 from agent_node.turn import INTENT_TTL_S, DecisionOrder  # noqa: F401  (its public names)
 from belief_service.core import atomic
 from belief_service.core.field import make_roadmap, new_belief, start_point
@@ -61,7 +61,7 @@ MEASURE_TIMEOUT_S = 10.0  # give up on a world that does not answer
 SEND_KINDS = ("odom", "measurements")  # a decision's intent travels in its batch
 
 
-class AgentNode(DecisionOrder):
+class AgentNode(DecisionOrder, Swapping):
     def __init__(self, session, team: str, agent_id: int, planner: str,
                  out: Path | None = None, stop: threading.Event | None = None,
                  episode: str | None = None):
@@ -157,19 +157,6 @@ class AgentNode(DecisionOrder):
         # Our own key, not the query's: a wildcard query must see one reply per agent.
         query.reply(ip.keys.stats(self.team, self.id), ip.encode(reply))
 
-    def _on_swap(self, query: zenoh.Query) -> None:
-        """Validate a checkpoint and take it for the next decision, or refuse and keep the
-        old one. Never raises: a bad request is an answer, not a crash."""
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        req = ip.safe_decode(payload, ip.SwapRequest, self.counters)
-        if req is None:
-            reply = ip.SwapReply(ok=False, version=self.version(), reason="malformed request")
-        else:
-            reply = self._swap(req.checkpoint)
-        self.counters.count("swaps.ok" if reply.ok else "swaps.refused")
-        log.info("swap to %s: %s", req.checkpoint if req else "?", reply.reason or reply.version)
-        query.reply(ip.keys.swap(self.team, self.id), ip.encode(reply))
-
     def _on_history(self, query: zenoh.Query) -> None:
         """A peer missed one of our batches or intents: the same payload again."""
         want = bus.parse_history_request(bus.payload_bytes(query))
@@ -179,31 +166,6 @@ class AgentNode(DecisionOrder):
             return
         self.counters.count(f"resent.{want[0]}")
         query.reply(query.key_expr, data)  # the asker knows which kind it asked for
-
-    def version(self) -> str:
-        return self.planner.version
-
-    def _swap(self, checkpoint: str) -> ip.SwapReply:
-        if not self.planner.learned:
-            return ip.SwapReply(ok=False, version=self.version(),
-                                reason=f"planner {self.spec!r} takes no checkpoint")
-        from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
-
-        try:
-            # a planner with its own checkpoint format loads it itself (intentmaipp)
-            policy = getattr(self.planner, "load_policy", load_checkpoint)(checkpoint)
-        except CheckpointError as e:
-            return ip.SwapReply(ok=False, version=self.version(), reason=str(e)[:1000])
-        except Exception as e:  # anything else a broken file can raise: refuse, keep going
-            return ip.SwapReply(ok=False, version=self.version(),
-                                reason=f"{type(e).__name__}: {e}"[:1000])
-        with self.cv:  # the planner reads its policy once per decision
-            try:
-                cast(LearnedPlanner, self.planner).swap(policy)
-            except Exception as e:  # a checkpoint this planner cannot take: refuse
-                return ip.SwapReply(ok=False, version=self.version(),
-                                    reason=f"planner refused it: {type(e).__name__}: {e}"[:1000])
-        return ip.SwapReply(ok=True, version=policy.version)
 
     def _heartbeat(self) -> None:
         while not self.stop.wait(bus.HEARTBEAT_S):
@@ -317,7 +279,6 @@ class AgentNode(DecisionOrder):
             c4, t4 = time.thread_time_ns(), time.perf_counter()
             done = is_done(sc, state, walked)
             it = plan.intent
-            # The track file first, so that whoever sees our batch can read it.
             self.track["decisions"].append({"agent": self.id, "distance": obs.distance,
                                             "seconds": seconds, "wait_s": waited,
                                             "order_missed": missed,
@@ -328,18 +289,23 @@ class AgentNode(DecisionOrder):
                                           "mean": it.mean.tolist(), "cov": it.cov.tolist(),
                                           "waypoints": plan.path.tolist()})
             self.track["done"] = done
-            self._write_track()
+            # The track file after the batch (the next agent need not wait for our disk),
+            # but the last one before: the monitor reads them once every agent is done.
+            if done:
+                self._write_track()
             intent = ip.Intent(agent=self.id, episode=ctl.episode, mean=it.mean, cov=it.cov,
                                waypoints=np.zeros((0, 2)) if done else rest,
                                distance=it.distance, stamp=time.time(), seq=seq)
             # One message a decision: the batch carries the intent, so each peer wakes and
             # decodes once for it. The intent alone is kept for a peer that asks for it.
-            self.sent[("intent", seq)] = ip.encode(intent)
             self._put("measurements", ip.MeasurementBatch(
                 agent=self.id, seq=seq, episode=ctl.episode, points=meas, values=values,
                 distance=state.distance, signature=self.signature, intent=intent))
+            self.sent[("intent", seq)] = ip.encode(intent)
             with self.cv:  # our own batch joins the queue: it is applied in order too
                 self.queue.put((obs.distance, self.id), meas, values)
+            if not done:
+                self._write_track()
             self.odom_state = (state.position.copy(), state.distance,
                                max(sc.budget - state.distance, 0.0), done)
             self._send_odom()
