@@ -178,6 +178,7 @@ def summarize(rows: list[dict]) -> list[dict]:
                 "deadline_missed": sum(r["deadline_missed"] for r in rs),
                 "decisions": sum(r["decisions"] for r in rs),
                 "engine_s": float(np.mean([r["engine_s"] for r in rs])),
+                "engine_cpu_s": _mean([r.get("engine_cpu_s") for r in rs]),
                 "episode_s": float(np.mean([r["episode_s"] for r in rs])),
                 "launcher_s": float(np.mean([r["launcher_s"] for r in rs])),
                 "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
@@ -289,16 +290,20 @@ def main(argv=None) -> int:
             break
         sc = Scenario(agents=n, budget=args.budget)
         if (planner, n, seed) not in engine:
+            cpu = time.process_time()
             rec = run_episode(sc, seed, [make_planner(planner) for _ in range(n)],
                               planner_name=planner).record
-            engine[(planner, n, seed)] = {"trace": rec["final_trace"], "s": rec["wall_time_s"]}
+            # Its CPU too: on a shared machine the wall time moves with the load (a 50-agent
+            # episode took 5.5 s and 11.7 s minutes apart), the CPU much less.
+            engine[(planner, n, seed)] = {"trace": rec["final_trace"], "s": rec["wall_time_s"],
+                                          "cpu_s": time.process_time() - cpu}
         e = engine[(planner, n, seed)]
         name = f"{planner.replace(':', '_').replace('/', '_')}-{n}-{order}-{seed}" + (
             "" if rep is None else f"-r{rep}")
         run_dir = args.out / "runs" / name
         b = bus_episode(sc, planner, seed, order, run_dir, args.deadline)
         row = {"planner": planner, "agents": n, "seed": seed, "order": order, "repeat": rep,
-               "engine_trace": e["trace"], "engine_s": e["s"],
+               "engine_trace": e["trace"], "engine_s": e["s"], "engine_cpu_s": e["cpu_s"],
                "identical_paths": identical_paths(b.pop("paths")), **b}
         rows.append(row)
         with open(rows_path, "a") as f:
