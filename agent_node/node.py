@@ -289,23 +289,18 @@ class AgentNode(DecisionOrder, Swapping):
                                           "mean": it.mean.tolist(), "cov": it.cov.tolist(),
                                           "waypoints": plan.path.tolist()})
             self.track["done"] = done
-            # The track file after the batch (the next agent need not wait for our disk),
-            # but the last one before: the monitor reads them once every agent is done.
-            if done:
-                self._write_track()
+            self._write_track()  # first, so that whoever sees our batch can read it
             intent = ip.Intent(agent=self.id, episode=ctl.episode, mean=it.mean, cov=it.cov,
                                waypoints=np.zeros((0, 2)) if done else rest,
                                distance=it.distance, stamp=time.time(), seq=seq)
             # One message a decision: the batch carries the intent, so each peer wakes and
             # decodes once for it. The intent alone is kept for a peer that asks for it.
+            self.sent[("intent", seq)] = ip.encode(intent)
             self._put("measurements", ip.MeasurementBatch(
                 agent=self.id, seq=seq, episode=ctl.episode, points=meas, values=values,
                 distance=state.distance, signature=self.signature, intent=intent))
-            self.sent[("intent", seq)] = ip.encode(intent)
             with self.cv:  # our own batch joins the queue: it is applied in order too
                 self.queue.put((obs.distance, self.id), meas, values)
-            if not done:
-                self._write_track()
             self.odom_state = (state.position.copy(), state.distance,
                                max(sc.budget - state.distance, 0.0), done)
             self._send_odom()
