@@ -42,7 +42,7 @@ warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 # `aid` is the project's best learned planner, a one-step student of `aid-ddim` (its 5-step
 # DDIM teacher); `aid-fast` the same student with half the candidates (docs/MODEL_CARD.md)
 BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft",
-                                   "aid", "aid-ddim", "aid-fast")}
+                                   "aid", "aid-ddim", "aid-fast", "aid-search")}
 ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
 
 
