@@ -31,6 +31,9 @@ ABLATION = "intent_ablation_episodes.csv"
 REFINE = "refine_validation_episodes.csv"
 REFINE_TEST = "refine_test_episodes.csv"
 SUITE = "suite_validation_episodes.csv"
+PROPOSALS = "proposals_validation_episodes.csv"
+PROPOSALS_TEST = "proposals_test_episodes.csv"
+CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
 
@@ -174,19 +177,22 @@ def table_readme() -> str:
     return "\n".join(lines)
 
 
-def table_search(name: str = SEARCH) -> str:
+def table_search(name: str = SEARCH, bases: tuple[str, ...] = ("greedy", "shoot")) -> str:
     """Learning-free search beside the learned planners, 3 agents: every planner in the CSV,
-    in its order, paired with `greedy` and with `shoot` (64 paths)."""
+    in its order, paired with each of `bases` (by default `greedy` and `shoot`, 64 paths)."""
     g = episodes(name)
     order = list(dict.fromkeys(p for p, _ in g))
-    lines = ["| planner | trace | time per episode | decision p50 (ms) | minus `greedy` "
-             "| minus `shoot` |", "|---|---|---|---|---|---|"]
+    short = {CEM: "`cem` 64x3"}
+    lines = ["| planner | trace | time per episode | decision p50 (ms) | " + " | ".join(
+        f"minus {short.get(b, f'`{b}`')}" for b in bases) + " |",
+        "|---|---|---|---|" + "---|" * len(bases)]
     for p in order:
         eps = g[(p, 3)]
-        vs = [diff(g[(b, 3)], eps) if b != p else "" for b in ("greedy", "shoot")]
+        vs = [diff(g[(b, 3)], eps) if b != p else "" for b in bases]
         lines.append(f"| `{p}` | {mean(traces(eps)):.2f} +- {std(traces(eps)):.2f} | "
                      f"{mean([e['wall_time_s'] for e in eps]):.2f} s | "
-                     f"{median([e['decision_ms_p50'] for e in eps]):.1f} | {vs[0]} | {vs[1]} |")
+                     f"{median([e['decision_ms_p50'] for e in eps]):.1f} | "
+                     + " | ".join(vs) + " |")
     return "\n".join(lines)
 
 
@@ -246,12 +252,31 @@ def table_intent_ablation() -> str:
     return "\n".join(lines)
 
 
+def table_proposals(name: str = PROPOSALS) -> str:
+    """The network's proposals as drawn and walked at the spacing, alone and searched on:
+    each row's trace paired with `shoot` (64 walks) and with `cem` 64x3 (192 paths scored,
+    as many as `refine=2`). Traces only: the rows come from runs on differently loaded
+    machines, so their times do not compare."""
+    g = episodes(name)
+    lines = ["| planner | paths scored | trace | minus `shoot` | minus `cem` 64x3 |",
+             "|---|---|---|---|---|"]
+    for p, n in dict.fromkeys(g):
+        eps = g[(p, n)]
+        scored = 192 if "refine=2" in p or p in (CEM, "aid-search") else 64
+        vs = [diff(g[(b, n)], eps) if b != p else "" for b in ("shoot", CEM)]
+        lines.append(f"| `{p}` | {scored} | {mean(traces(eps)):.2f} +- {std(traces(eps)):.2f} "
+                     f"| {vs[0]} | {vs[1]} |")
+    return "\n".join(lines)
+
+
 TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_planners_paired,
           "one-step": table_one_step, "one-step-paired": table_one_step_paired,
           "readme": table_readme, "search": table_search,
           "search-test": lambda: table_search(SEARCH_TEST),
           "intent-ablation": table_intent_ablation, "refine": table_refine,
-          "refine-test": lambda: table_refine(REFINE_TEST), "suite": table_suite}
+          "refine-test": lambda: table_refine(REFINE_TEST), "suite": table_suite,
+          "proposals": table_proposals,
+          "proposals-test": lambda: table_search(PROPOSALS_TEST, ("greedy", "shoot", CEM))}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
