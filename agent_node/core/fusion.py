@@ -19,7 +19,6 @@ from __future__ import annotations
 import mmap
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from belief_service.core.gp import GP
 
@@ -108,41 +107,10 @@ class GrowingGP(GP):
         plain.grid = self.grid
         return plain
 
-    def add(self, points: np.ndarray, values: np.ndarray) -> None:
-        Z = np.asarray(points, dtype=float).reshape(-1, 2)
-        yz = np.asarray(values, dtype=float).reshape(-1)
-        if len(Z) != len(yz):
-            raise ValueError(f"{len(Z)} points but {len(yz)} values")
-        if len(Z) == 0:
-            return
-        if not (np.isfinite(Z).all() and np.isfinite(yz).all()):
-            raise ValueError("measurement points and values must be finite")
-        # GP.add's arithmetic, step for step (the same bits); only the assembly differs.
-        Kzz = self.kernel(Z, Z) + self.noise_var * np.eye(len(Z))
-        if self.n:
-            A = solve_triangular(self.L, self.kernel(self.X, Z), lower=True,
-                                 check_finite=False)
-            S = Kzz - A.T @ A
-            r = yz - A.T @ self.w
-            Kzg = self.kernel(Z, self.grid) - A.T @ self.Vg
-        else:
-            A = np.zeros((0, len(Z)))
-            S, r, Kzg = Kzz, yz, self.kernel(Z, self.grid)
-        L22 = np.linalg.cholesky(S)
-        w2 = solve_triangular(L22, r, lower=True, check_finite=False)
-        V2 = solve_triangular(L22, Kzg, lower=True, check_finite=False)
-        n, m = self.n, len(Z)
-        self._grow(n, n + m, A.T, L22, V2)
-        self.X = np.vstack([self.X, Z])
-        self.y = np.concatenate([self.y, yz])
-        self.w = np.concatenate([self.w, w2])
-        self.grid_mean = self.grid_mean + V2.T @ w2
-        self.grid_var = self.grid_var - np.einsum("ij,ij->j", V2, V2)
-
-    def _grow(self, n: int, size: int, lower: np.ndarray, corner: np.ndarray,
-              rows: np.ndarray) -> None:
-        """L and Vg of `size` points from those of n and the new blocks."""
-        g = len(self.grid)
+    def _extend_factor(self, lower: np.ndarray, corner: np.ndarray, rows: np.ndarray) -> None:
+        """GP's L and Vg of n + m points, grown in the reserved buffers instead of copied."""
+        n, g = self.n, len(self.grid)
+        size = n + len(corner)
         if size > self._cap:  # reallocate: once per RESERVE points, doubling
             cap = max(self.RESERVE, 2 * self._cap, size)
             lbuf, vbuf = _reserve(cap * cap), _reserve(cap * g)

@@ -114,18 +114,23 @@ class GP:
         L22 = np.linalg.cholesky(S)
         w2 = solve_triangular(L22, r, lower=True, check_finite=False)
         V2 = solve_triangular(L22, Kzg, lower=True, check_finite=False)
-        n, m = self.n, len(Z)
-        L = np.zeros((n + m, n + m))
-        L[:n, :n] = self.L
-        L[n:, :n] = A.T
-        L[n:, n:] = L22
-        self.L = L
+        self._extend_factor(A.T, L22, V2)  # before y grows: it reads n
         self.X = np.vstack([self.X, Z])
         self.y = np.concatenate([self.y, yz])
         self.w = np.concatenate([self.w, w2])
-        self.Vg = np.vstack([self.Vg, V2])
         self.grid_mean = self.grid_mean + V2.T @ w2
         self.grid_var = self.grid_var - np.einsum("ij,ij->j", V2, V2)
+
+    def _extend_factor(self, lower: np.ndarray, corner: np.ndarray, rows: np.ndarray) -> None:
+        """L and Vg of n + m points from those of n and the new points' blocks: L's lower
+        row block and corner, Vg's rows (a subclass may grow them in place)."""
+        n, m = self.n, len(corner)
+        L = np.zeros((n + m, n + m))
+        L[:n, :n] = self.L
+        L[n:, :n] = lower
+        L[n:, n:] = corner
+        self.L = L
+        self.Vg = np.vstack([self.Vg, rows])
 
     def cross(self, points: np.ndarray) -> np.ndarray:
         """L^-1 K(X, points): the building block of every posterior at points."""
