@@ -33,6 +33,7 @@ REFINE_TEST = "refine_test_episodes.csv"
 SUITE = "suite_validation_episodes.csv"
 PROPOSALS = "proposals_validation_episodes.csv"
 PROPOSALS_TEST = "proposals_test_episodes.csv"
+EQUAL_TIME = "proposals_equal_time_episodes.csv"
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
@@ -276,7 +277,8 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "intent-ablation": table_intent_ablation, "refine": table_refine,
           "refine-test": lambda: table_refine(REFINE_TEST), "suite": table_suite,
           "proposals": table_proposals,
-          "proposals-test": lambda: table_search(PROPOSALS_TEST, ("greedy", "shoot", CEM))}
+          "proposals-test": lambda: table_search(PROPOSALS_TEST, ("greedy", "shoot", CEM)),
+          "equal-time": lambda: table_search(EQUAL_TIME, ("aid-search",))}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
