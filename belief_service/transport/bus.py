@@ -113,15 +113,14 @@ def config(mode: str, listen: list[str] | None = None, connect: list[str] | None
     return c
 
 
-def open_client(connect: str, credentials=None, max_message: int = TEAM_MAX_MESSAGE,
-                zid: str | None = None) -> zenoh.Session:
+def open_client(connect: str, credentials=None,
+                max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Session:
     """A client session of the router at `connect` (e.g. tcp/127.0.0.1:7447), as the
-    user of the credential file `credentials` (None: no identity, an --insecure bus),
-    with the session id the credential names (an agent's) or `zid`."""
+    user of the credential file `credentials` (None: no identity, an --insecure bus)."""
     c = config("client", connect=[connect], max_message=max_message)
     if credentials is not None:
         try:
-            auth.apply_client(c, auth.load_credential(credentials), zid)
+            auth.apply_client(c, auth.load_credential(credentials))
         except auth.AuthError as e:
             raise BusError(str(e)) from None
     try:
