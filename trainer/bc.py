@@ -90,12 +90,12 @@ class Batches:
         inp = EncoderInput(torch.from_numpy(nodes), torch.from_numpy(pos),
                            torch.from_numpy(agent),
                            torch.from_numpy(d.neighbors[ep].astype(np.int64))).to(self.device)
-        return inp, self.actions(idx)[1]
+        return inp, self.actions(idx)
 
-    def actions(self, idx: np.ndarray):
-        """(None, x0): the normalised, clamped actions of samples idx."""
+    def actions(self, idx: np.ndarray) -> torch.Tensor:
+        """x0: the normalised, clamped actions of samples idx."""
         x0 = torch.from_numpy(self.data.actions[idx] / self.policy.action_scale).to(self.device)
-        return None, x0.clamp(-self.policy.clip_sample, self.policy.clip_sample)
+        return x0.clamp(-self.policy.clip_sample, self.policy.clip_sample)
 
 
 def held_out(data: ExpertData, seed: int, fraction: float = 0.05,
@@ -245,8 +245,7 @@ def encode_all(encoder, batches: Batches, data: ExpertData, chunk: int = 256):
     table, inverse = torch.cat(rows), torch.from_numpy(inverse.reshape(-1))
 
     def lookup(idx: np.ndarray):
-        _, x0 = batches.actions(idx)
-        return table[inverse[torch.from_numpy(idx)]], x0
+        return table[inverse[torch.from_numpy(idx)]], batches.actions(idx)
     return lookup
 
 
