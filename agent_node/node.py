@@ -53,6 +53,7 @@ from belief_service.core import atomic
 from belief_service.core.field import make_roadmap, new_belief, start_point
 from belief_service.core.scenario import Scenario
 from belief_service.transport import bus
+from belief_service.transport.history import History
 from belief_service.transport.stream import TeamStream
 
 log = logging.getLogger("agent")
@@ -77,11 +78,13 @@ class AgentNode(DecisionOrder, Swapping):
         self.queue = FusionQueue()
         self.belief = None
         self.waiting: set[int] | None = None  # the peers _wait_turn waits for, while it does
+        self.asked_ahead: dict[int, int] = {}  # peer -> its batch asked for ahead (bus.ask_ahead)
         self.latencies: list[float] = []  # intent publish -> fused here, seconds
         self.odom_state = None  # (position, distance, remaining, done), swapped whole
         self.heartbeats = 0
         self.signature = b""  # the world's signature of the latest measurements
-        self.sent: dict[tuple[str, int], bytes] = {}  # (kind, seq) -> payload, asked again
+        self.history = History(self.counters)  # what we sent, for a peer that asks again
+        self.sent = self.history.sent  # (kind, seq) -> payload
         self.track: dict = {}
         # Built and warmed up (e.g. tracing a U-Net) before the token is declared, so a slow
         # load is paid before the episode, where every follower would wait on it; a control
@@ -95,6 +98,7 @@ class AgentNode(DecisionOrder, Swapping):
                                  on_start=self._on_start, on_stop=self._on_stop,
                                  on_batch=self._on_batch, on_intent=self._on_intent,
                                  wakes=self._wakes)
+        self.stream.ask = bus.asker(session, team, self.stream, self.counters)
         self.peers = self.stream.peers  # filled in place at the start
         self.pub = {k: bus.publisher(session, ip.keys.agent_key(team, agent_id, k), k)
                     for k in SEND_KINDS}
@@ -105,7 +109,7 @@ class AgentNode(DecisionOrder, Swapping):
             session.declare_subscriber(ip.keys.agent_wildcard(team, "intent"), self._on_sample),
             session.declare_queryable(ip.keys.stats(team, agent_id), self._on_stats),
             session.declare_queryable(ip.keys.swap(team, agent_id), self._on_swap),
-            session.declare_queryable(ip.keys.history(team, agent_id), self._on_history),
+            session.declare_queryable(ip.keys.history(team, agent_id), self.history.answer),
         ]
         # Peers' odometry matters only to the async order (and the hang test there): every
         # agent decoding every peer's heartbeat costs O(N^2), which starved 50 agents on
@@ -157,16 +161,6 @@ class AgentNode(DecisionOrder, Swapping):
         # Our own key, not the query's: a wildcard query must see one reply per agent.
         query.reply(ip.keys.stats(self.team, self.id), ip.encode(reply))
 
-    def _on_history(self, query: zenoh.Query) -> None:
-        """A peer missed one of our batches or intents: the same payload again."""
-        want = bus.parse_history_request(bus.payload_bytes(query))
-        data = self.sent.get(want) if want is not None else None
-        if data is None:
-            query.reply_err(b"not sent")
-            return
-        self.counters.count(f"resent.{want[0]}")
-        query.reply(query.key_expr, data)  # the asker knows which kind it asked for
-
     def _heartbeat(self) -> None:
         while not self.stop.wait(bus.HEARTBEAT_S):
             self._send_odom()
@@ -184,7 +178,7 @@ class AgentNode(DecisionOrder, Swapping):
     def _put(self, kind: str, msg) -> None:
         data = ip.encode(msg)
         if kind != "odom":
-            self.sent[(kind, msg.seq)] = data
+            self.history.put(kind, msg.seq, data)  # first: it answers who asked ahead
         if len(data) > bus.AGENT_WIRE_CAP:  # routers drop it; a peer may ask for it again
             self.counters.count(f"sent_over_cap.{kind}")
             log.warning("%s %d is %d bytes, over the bus's %d for agent messages", kind,
@@ -295,7 +289,7 @@ class AgentNode(DecisionOrder, Swapping):
                                distance=it.distance, stamp=time.time(), seq=seq)
             # One message a decision: the batch carries the intent, so each peer wakes and
             # decodes once for it. The intent alone is kept for a peer that asks for it.
-            self.sent[("intent", seq)] = ip.encode(intent)
+            self.history.put("intent", seq, ip.encode(intent))
             self._put("measurements", ip.MeasurementBatch(
                 agent=self.id, seq=seq, episode=ctl.episode, points=meas, values=values,
                 distance=state.distance, signature=self.signature, intent=intent))
@@ -344,6 +338,7 @@ class AgentNode(DecisionOrder, Swapping):
         self.alive.undeclare()
         for e in self.entities + ([self.odom_sub] if self.odom_sub is not None else []):
             e.undeclare()
+        self.history.close()
         for p in self.pub.values():
             p.undeclare()
 

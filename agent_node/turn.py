@@ -72,11 +72,15 @@ class DecisionOrder:
         sequential = not ctl.lockstep and ctl.order == "sequential"
         missed: list[int] = []
         head, head_since = None, t0
-        asked, ask_after = t0, bus.ASK_AGAIN_S
+        asked, ask_after = t0, bus.ask_after(self.stream)
         while not self.stop.is_set():
             blocking = [j for j in self._blocking(distance) if j not in missed]
             if not blocking:
                 break
+            # A flooded peer's next batch, before the flood costs it a stall (once a batch;
+            # the stream wakes us when a flood on a peer's key begins).
+            bus.ask_ahead(self.session, self.team, self.stream, self.counters, blocking,
+                          self.asked_ahead)
             # The stream wakes us only for the last two blockers in the order: the wait
             # cannot end while any peer blocks, a peer's state moves only with its own
             # messages (its death with its token, which wakes us too), and the peers before
@@ -97,8 +101,8 @@ class DecisionOrder:
             # spoke a round ago, and nothing is lost while anyone decides (a lost message
             # stalls the whole order soon: the peers after us wait for us).
             progress = max(p.last_progress for p in self.peers.values())
-            if progress > asked:
-                ask_after = bus.ASK_AGAIN_S
+            if progress > asked or asked == t0:  # (a flood may have begun meanwhile)
+                ask_after = bus.ask_after(self.stream)
             if now - max(progress, asked) >= ask_after:  # stalled: a message may be lost
                 # Only the peers we wait for, and less often while the stall lasts: on a
                 # loaded machine every waiting agent asking every peer each second was

@@ -74,6 +74,7 @@ class Monitor:
         self.trace_curve: list = []
         self.stuck: list[int] = []
         self._asked = time.monotonic()  # when we last asked the agents again
+        self._ahead: dict[int, int] = {}  # agent -> the batch we asked for ahead (ask_ahead)
         self.score_pub = bus.publisher(session, ip.keys.score(team), "score")
         # Every agent's stream, decoded on its own worker, never on zenoh's threads.
         self.stream = TeamStream(self.counters, self.cv, me=None, episode=episode,
@@ -81,6 +82,7 @@ class Monitor:
                                  on_start=self._on_start, on_stop=self._on_stop,
                                  on_batch=self._on_batch, on_intent=self._on_intent,
                                  on_odom=self._on_odom, peer_type=AgentView)
+        self.stream.ask = bus.asker(session, team, self.stream, self.counters)
         self.agents: dict[int, AgentView] = self.stream.peers  # filled in place at the start
         self.entities = [
             session.declare_subscriber(ip.keys.control(team),
@@ -261,10 +263,15 @@ class Monitor:
         return record
 
     def _ask_if_stalled(self) -> None:
-        """No batch or intent for ASK_AGAIN_S: ask the agents again for what we miss."""
+        """No batch or intent for a while (bus.ask_after): ask the agents again for what we
+        miss."""
+        # A flooded agent's next batch, as soon as we know its number (bus.ask_ahead): its
+        # history answers when it is sent, so one lost to its own link's limit costs no stall.
+        bus.ask_ahead(self.session, self.team, self.stream, self.counters, self.agents,
+                      self._ahead)
         now = time.monotonic()
         last = max([v.last_progress for v in self.agents.values()] + [self._asked])
-        if now - last >= bus.ASK_AGAIN_S:
+        if now - last >= bus.ask_after(self.stream):
             self._asked = now
             bus.ask_again(self.session, self.team, self.stream, self.counters)
 
@@ -291,6 +298,8 @@ class Monitor:
                 why.append(f"agent {j} unfinished {where}")
         if self.heap:
             why.append(f"{len(self.heap)} batches never entered the team belief")
+        if lost := self.counters.get("lost.measurements"):
+            why.append(f"{lost} batches never reached the monitor (asked again, never came)")
         if not self.measurements:
             why.append("the team took no measurement (its belief never changed)")
         return why

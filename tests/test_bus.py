@@ -365,8 +365,10 @@ def test_monitor_bounds_what_it_keeps_before_the_start(monkeypatch):
 
 
 def test_agent_counts_gaps_and_duplicates_in_a_peer_stream():
-    """A lost batch or intent is counted as a gap and a repeated one as a duplicate; the
-    stream goes on from the newest, so one lost message does not stall the agent."""
+    """A lost intent is counted as a gap and a repeated one as a duplicate (the stream goes
+    on from the newest); a batch ahead of a lost one is held for it and asked for again,
+    and with no history to answer (this sender has none) taken after HOLD_S, the loss
+    counted: one lost message does not stall the agent."""
     from agent_node.node import AgentNode
     from belief_service.core.scenario import Scenario
 
@@ -390,12 +392,15 @@ def test_agent_counts_gaps_and_duplicates_in_a_peer_stream():
                 waypoints=np.full((1, 2), 0.5), distance=0.2 * seq, stamp=time.time(),
                 seq=seq)))
             time.sleep(0.003)  # a router keeps one a millisecond of an agent's key a link
-        deadline = time.monotonic() + 10
-        while node.counters.snapshot().get("decoded", 0) < 7 and time.monotonic() < deadline:
+        from belief_service.transport.stream import HOLD_S
+        deadline = time.monotonic() + HOLD_S + 10
+        while node.peers[0].batches < 4 and time.monotonic() < deadline:
             time.sleep(0.05)
         c = node.counters.snapshot()
         assert c["decoded"] == 7  # the start and six peer messages
-        assert c["gaps"] == 4 and c["duplicates"] == 2  # 2 batches + 2 intents lost
+        assert c["held"] == 1 and c["held.applied"] == 1  # batch 3, waiting for 1, then 2
+        assert c["gave_up.timeout"] == 1 and c["asked.measurements"] >= 2
+        assert c["gaps"] == 3 and c["duplicates"] == 1  # batch 2, intents 1 and 2 lost
         assert node.peers[0].batches == 4 and node.peers[0].intent_seq == 3
         assert c["fused"] == 2
     finally:

@@ -2,8 +2,9 @@
 
 The attacker is another client of the launcher's router (launcher/benches/hostile.py): on an
 --insecure bus, where it may say anything anywhere (under the default access control most
-of it never reaches the team, tests/test_security.py), and as an insider with agent 0's
-real credential on the default bus. Every case is here: floods of another episode, forged
+of it never reaches the team, tests/test_security.py), and as an insider on the default
+bus: agent 0's own process and session (launcher/benches/insider.py), whose credential
+puts from no other session. Every case is here: floods of another episode, forged
 sequence numbers, oversize payloads, stray control, an insider's 20 s flood, forged
 measurements, a second launch on a live team, a killed launcher.
 """
@@ -50,7 +51,7 @@ def test_soak_20000_hostile_messages_during_a_lockstep_run(tmp_path):
     assert sum(name in rec["monitor_counters"] for name in set(COUNTER.values())) >= 3
 
 
-PEERS = ("agent-0", "agent-1", "agent-2", "monitor")
+PEERS = ("agent-1", "agent-2", "monitor")  # agent 0 is the insider
 
 
 def peaks(r) -> dict[str, float]:
@@ -58,14 +59,16 @@ def peaks(r) -> dict[str, float]:
 
 
 def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
-    """Agent 0's real credential on the default secured bus, from a process of its own:
+    """Agent 0 itself on the default secured bus, from its own process and session:
     20 s of another episode's intents, intents with seq ahead, ~60 KB, ~70 KB and ~100 KB
     envelopes, bytes that are not msgpack and a raw seq of 2^64-1 on agent 0's keys, 20,000
-    a second from its first move (about a core of this 2-core machine in all: the sender's
+    a second from its first move (about a core of this 2-core machine in all: the insider's
     own process, the router's dropping, the peers' reading: docs/SECURITY.md). The episode
     completes, exactly the bench's, in a small multiple of the undisturbed episode's time
     (the slower of one run before and one after: on a shared machine an undisturbed
-    episode's own time varies by a third), and no peer grows more than 50 MB over it."""
+    episode's own time varies by a third), and no peer grows more than 50 MB over it. The
+    flood shares agent 0's process (and its GIL) with agent 0's planner, and a lockstep
+    team waits for agent 0: an insider may always slow its own turn (docs/SECURITY.md)."""
     calm = attacked_run(tmp_path / "calm", messages=0, insider=True, team="calm")
     r = attacked_run(tmp_path / "flood", messages=0, insider=True, seconds=20.0,
                      rate=20_000, attacks=INSIDER, team="flood")
@@ -78,9 +81,12 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
     assert rec["final_trace"] == engine["final_trace"]
     assert rec["trace_curve"] == engine["trace_curve"]
     assert r["flood_s"] >= 19 and r["sent"] > 200_000
-    # The aim is 2x; on this shared 2-core machine the flood costs about a core (half of it
-    # the insider's own process) and flooded/undisturbed measured 0.7-2.7x with the
-    # machine's load (docs/SECURITY.md), so the bound here is 3x: before, the run hung.
+    # Agent 0's real batches lose to the flood at its own link's limit; each peer asks for
+    # its next one as it starts to wait, and agent 0's history answers as it is sent
+    # (bus.ask_ahead), so a loss costs no stall: 1.33x, 1.37x, 2.49x (another job came up
+    # between the third pair's two runs) and 0.84x at a lower load, where a stall of 0.2-1 s
+    # a loss made it 1.2-2.6x (docs/SECURITY.md). The aim is 2x, not held on this shared
+    # machine under load, so the bound is 3x (it was 6x); before, the run hung.
     assert rec["wall_time_s"] <= 3 * undisturbed, (rec["wall_time_s"], undisturbed)
     grown = {p: peaks(r)[p] - peaks(calm)[p] for p in PEERS}
     assert all(mb <= 50 for mb in grown.values()), grown
@@ -92,34 +98,41 @@ def test_an_insiders_20s_flood_leaves_the_run_exact_on_time_and_small(tmp_path):
         assert got.get("rejected.seq_ahead", 0) > 0, (j, got)
         assert got.get("ignored.other_episode", 0) == got.get("rejected.not_msgpack", 0) == 0
         assert got.get("gaps", 0) == 0 and got["decisions"] == 15
+    # A batch lost while its successor arrived was asked for again, not skipped (it once
+    # left this record at 86 of 90 measurements, still saying complete).
+    assert rec["monitor_counters"].get("gaps", 0) == 0 and len(rec["measurements"]) == 90
+    assert all(r["stats"][j].get("asked.ahead", 0) > 0 for j in ("1", "2")), r["stats"]
+    assert r["stats"]["0"].get("parked.measurements", 0) > 0, r["stats"]["0"]
 
 
-def test_an_insiders_many_sessions_leave_the_run_exact(tmp_path):
-    """Agent 0's credential in 16 sessions at once, 6,000 batches (another episode's, and
-    raw ones of seq 2^64-1) a second for 5 s from its first move: the router limits each
-    link alone (375 a second a link: it may let nearly all through), so what reaches a
-    hearer is not bounded per credential there; every hearer refuses all of it at the door,
-    by reason, drops nothing unread (a real batch lost while its successor arrives would be
-    skipped for good), and the run is exactly the bench's."""
+def test_an_insiders_second_sessions_put_nothing(tmp_path):
+    """Agent 0 floods 6,000 batches (another episode's, and raw ones of seq 2^64-1) a
+    second for 5 s from its first move, in turn from its own session and 15 more of its
+    credential (session ids of their own: a session with agent 0's id is refused while
+    agent 0 is connected). The router lets the credential put only from agent 0's id, so
+    what a hearer refuses is no more than agent 0's own session sent (before, it passed
+    the router 16 times one link's allowance); nothing is dropped unread and the run is
+    exactly the bench's."""
     r = attacked_run(tmp_path / "run", messages=0, insider=True, seconds=5.0, rate=6000,
                      attacks=("episode_batch", "seq_raw"), team="sessions", sessions=16)
     assert r["exit_code"] == 0, r.get("error")
+    assert r["refused"] is True
     rec = r["record"]
     engine = engine_record(0, 3, 3.0)
     assert rec["complete"] and rec["final_trace"] == engine["final_trace"]
     assert rec["trace_curve"] == engine["trace_curve"]
     assert r["flood_s"] >= 4.5 and r["sent"] > 20_000
     for counts in (r["stats"]["1"], r["stats"]["2"], rec["monitor_counters"]):
-        assert counts.get("ignored.other_episode", 0) > 0, counts
-        assert counts.get("rejected.seq_ahead", 0) > 0, counts
+        got = counts.get("ignored.other_episode", 0) + counts.get("rejected.seq_ahead", 0)
+        assert 0 < got <= r["sent_own"], (got, r["sent_own"], r["sent"], counts)
         assert not any(k.startswith(("dropped.", "limited.")) for k in counts), counts
         assert counts.get("gaps", 0) == 0
 
 
 def test_a_forged_batch_is_fused_by_no_one(tmp_path):
-    """Agent 0's credential sends, after each of agent 0's real batches, the next one
-    first, lying in turn: a made-up value at a point agent 0 never visited with a real
-    receipt of other values; no points and the budget claimed spent (it would be done
+    """Agent 0's process sends, after each of its real batches, the next one first,
+    lying in turn: a made-up value at a point agent 0 never visited with a real receipt
+    of other values; no points and the budget claimed spent (it would be done
     everywhere); the batch just sent, receipt and all, again. Every peer and the monitor
     refuse each, for its reason, and the record is exactly the bench's (once the first
     was fused everywhere: trace 64.4 -> 48.2)."""

@@ -24,13 +24,14 @@ from belief_service.transport import auth, bus
 pytestmark = pytest.mark.slow
 
 # A client in its own process: log in with a credential file (or none), put PAYLOAD (hex)
-# on each KEY, then ask QUERY; prints one JSON line {connected, replies} or the error.
+# on each KEY, then ask QUERY; prints one JSON line {connected, replies} or the error. ZID:
+# the session id (default: the credential's own).
 CLIENT = r"""
 import json, sys, time
 from belief_service.transport import bus
 endpoint, cred, puts, query = sys.argv[1], sys.argv[2] or None, json.loads(sys.argv[3]), sys.argv[4]
 try:
-    s = bus.open_client(endpoint, cred)
+    s = bus.open_client(endpoint, cred, zid=sys.argv[5] or None)
 except bus.BusError as e:
     print(json.dumps({"connected": False, "error": str(e)})); sys.exit(0)
 for key, payload in puts:  # hex, or zeros:N for a payload too large for a command line
@@ -47,10 +48,10 @@ print(json.dumps({"connected": True, "replies": replies}))
 """
 
 
-def client(endpoint: str, cred, puts=(), query: str = "") -> dict:
+def client(endpoint: str, cred, puts=(), query: str = "", zid: str = "") -> dict:
     r = subprocess.run([sys.executable, "-c", CLIENT, endpoint, str(cred or ""),
                         json.dumps([(k, p if isinstance(p, str) else p.hex())
-                                    for k, p in puts]), query], cwd=ROOT,
+                                    for k, p in puts]), query, zid], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout.strip().splitlines()[-1])
@@ -109,9 +110,12 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
         loose.write_text((sec / "agent-1.json").read_text())
         os.chmod(loose, 0o644)
         seen["loose"] = client(ep, loose)
-        # Agent 1's identity forges agent 0's intent (seq 1000: once it made every peer drop
-        # agent 0's real ones), agent 0's measurement, a stop and a score; then one put of
-        # its own as a marker. The spy hears all of aid/<team>/**.
+        # Agent 1's identity, in a second session (a session id of its own: one with agent
+        # 1's is refused while agent 1 is connected), forges agent 0's intent (seq 1000:
+        # once it made every peer drop agent 0's real ones), agent 0's measurement, a stop
+        # and a score; then one put on its own key, which a second session may not make
+        # either (the credential puts from agent 1's session only: test_a_credential_...).
+        # The spy hears all of aid/<team>/**.
         spy = Listener(ep, sec / "spy.json", f"aid/{team}/**")
         try:
             time.sleep(0.5)  # the subscription has reached the router
@@ -131,8 +135,9 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
             # Its own intent key too: an agent puts its intent inside its batch.
             forged.append((ip.keys.intent(team, 1), b"own intent key"))
             marker = (ip.keys.odom(team, 1), b"marker")
-            seen["forger"] = client(ep, sec / "agent-1.json", [*forged, marker])
-            spy.wait_for(marker[0])
+            seen["refused"] = client(ep, sec / "agent-1.json", [marker])
+            seen["forger"] = client(ep, sec / "agent-1.json", [*forged, marker], zid="b0b")
+            time.sleep(1.0)  # what got through has arrived (none: the positive case is below)
             seen["heard"] = [k for k, p in spy.keys() if p in {f[1] for f in forged}]
             seen["marker"] = [k for k, p in spy.keys() if p == b"marker"]
         finally:
@@ -140,8 +145,8 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
         # The truth: an agent is answered on its own key (an error: no episode yet), the
         # spy is not; agent 0's credential cannot ask on agent 2's key.
         measure = ip.keys.world_measure(team, 2)
-        seen["truth_other"] = client(ep, sec / "agent-0.json", query=measure)
-        seen["truth_agent"] = client(ep, sec / "agent-2.json", query=measure)
+        seen["truth_other"] = client(ep, sec / "agent-0.json", query=measure, zid="b0b")
+        seen["truth_agent"] = client(ep, sec / "agent-2.json", query=measure, zid="b0b")
         seen["truth_spy"] = client(ep, sec / "spy.json", query=measure)
         seen["truth_operator"] = client(ep, sec / "operator.json", query=measure)
         # aid swap: without the operator credential nobody answers; with it the agent does
@@ -164,10 +169,11 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
     for case in ("anonymous", "wrong", "loose"):
         assert seen[case]["connected"] is False, (case, seen[case])
     assert "readable by others" in seen["loose"]["error"]
+    assert seen["refused"]["connected"] is False  # agent 1's session id is taken
     assert seen["forger"]["connected"]
-    assert seen["marker"] == [ip.keys.odom(team, 1)]  # its own key goes through
+    assert seen["marker"] == []  # not even its own key, from a second session
     assert seen["heard"] == []  # none of the forgeries reached anyone
-    assert seen["truth_agent"]["replies"] == ["err"]  # answered: "no episode started"
+    assert seen["truth_agent"]["replies"] == []  # agent 2's key, not agent 2's session
     assert seen["truth_other"]["replies"] == []
     assert seen["truth_spy"]["replies"] == [] and seen["truth_operator"]["replies"] == []
     assert seen["swap_none"].returncode == 2 and "--credentials" in seen["swap_none"].stderr
@@ -180,11 +186,52 @@ def test_every_attack_fails_against_the_default_configuration(tmp_path):
     assert record["final_trace"] == engine["final_trace"]
     assert record["complete"] and summary["complete"]
     stats = json.loads((tmp_path / "run" / "stats.json").read_text())
-    for i in ("0", "1", "2"):  # the only thing rejected: the marker (not msgpack), by peers
+    for i in ("0", "1", "2"):  # nothing reached an agent to reject
         bad = {k: v for k, v in stats[i].items() if k.startswith("rejected.")}
-        assert bad == ({} if i == "1" else {"rejected.not_msgpack": 1}), (i, bad)
+        assert bad == {}, (i, bad)
         assert stats[i].get("gaps", 0) == 0 and stats[i].get("duplicates", 0) == 0
     assert stats["0"]["swaps.refused"] == 1  # the operator's request, and only it
+
+
+def test_a_credential_puts_from_its_own_session_only(tmp_path):
+    """Agent 1's credential names its session id (one per agent and per security
+    directory), and the router lets it put, declare and ask only from that session: its
+    own session puts on its key; a second session of the same
+    credential is refused while the first is connected, and with an id of its own it may
+    hear but its 20 puts reach no one. Its own session still cannot put on agent 0's key."""
+    sec = auth.make(tmp_path / "sec", team="z", agents=2)
+    creds = [json.loads((sec / f"agent-{i}.json").read_text()) for i in range(2)]
+    assert creds[0]["zid"] != creds[1]["zid"] and "zid" not in json.loads(
+        (sec / "spy.json").read_text())
+    say = next(x for x in json.loads((sec / "acl.json").read_text())["subjects"]
+               if x["id"] == "agent-1.say.who")
+    assert say == {"id": "agent-1.say.who", "usernames": ["agent-1"],
+                   "zids": [creds[1]["zid"]]}
+    port = bus.free_port()
+    ep = bus.endpoint(port)
+    router = bus.open_router(port, security=sec)
+    spy = Listener(ep, sec / "spy.json", "aid/z/**")
+    own = bus.open_client(ep, sec / "agent-1.json")
+    try:
+        assert str(own.info.zid()) == creds[1]["zid"]
+        time.sleep(0.5)  # the subscription has reached the router
+        odom1, odom0 = ip.keys.odom("z", 1), ip.keys.odom("z", 0)
+        second = client(ep, sec / "agent-1.json", [(odom1, b"second")])
+        other = client(ep, sec / "agent-1.json", [(odom1, b"other")] * 20 +
+                       [(odom0, b"other")], zid="b0b")
+        for _ in range(3):
+            own.put(odom0, b"own")
+            time.sleep(0.01)
+        own.put(odom1, b"own")
+        spy.wait_for(odom1)
+        time.sleep(0.5)
+    finally:
+        own.close()
+        spy.close()
+        router.close()
+    assert second["connected"] is False
+    assert other["connected"]
+    assert [(k, p) for k, p in spy.keys()] == [(odom1, b"own")]
 
 
 def test_a_worker_cannot_put_on_another_workers_rollout_key(tmp_path):

@@ -50,31 +50,74 @@ def make(me=1, episode=None, **hooks):
 
 
 def test_sequence_numbers_gaps_duplicates_and_forged_seq():
-    batches = []
+    batches, asked = [], []
     s, c = make(on_batch=lambda j, p, m, at: batches.append((j, m.seq, at)))
+    s.ask = lambda *what: asked.append(what)
     s.offer_control(start())
     s.pump()
     for seq, d in ((0, 0.2), (3, 0.8), (1, 0.4), (0, 0.2)):  # 1, 2 lost; 1 late; 0 again
         s.offer(key(0, "measurements"), batch(0, seq, d))
     s.offer(key(0, "measurements"), batch(0, 10**9, 1.0))  # forged: far ahead
-    s.offer(key(0, "measurements"), batch(0, 4 + st.SEQ_AHEAD + 1, 1.0))
+    s.offer(key(0, "measurements"), batch(0, 2 + st.SEQ_AHEAD + 1, 1.0))
     s.offer(key(0, "measurements"), batch(0, 4, 0.1))  # behind its own distance
     s.offer(key(0, "measurements"), batch(0, 4, 3.5))  # past the budget
     s.offer(key(0, "measurements"), msgpack.packb(  # 2**64 - 1: the codec's own int limit
         {"v": 1, "type": "MeasurementBatch", "body": {"agent": 0, "seq": 2**64 - 1}}))
     s.pump()
     snap = c.snapshot()
-    assert batches == [(0, 0, 0.0), (0, 3, 0.2)]
-    assert snap["gaps"] == 2 and snap["duplicates"] == 2
+    # 3 is held for 1 and 2, each asked for again at once; 1 came late and was taken.
+    assert batches == [(0, 0, 0.0), (0, 1, 0.2)] and list(s.peers[0].held) == [3]
+    assert asked == [(0, "measurements", 1), (0, "measurements", 2)]
+    assert s.missing()[:2] == [(0, "intent", 1), (0, "measurements", 2)]
+    assert snap.get("gaps", 0) == 0 and snap["duplicates"] == 1 and snap["held"] == 1
     assert snap["rejected.seq_ahead"] == 3
     assert snap["rejected.distance_backwards"] == 1 and snap["rejected.beyond_budget"] == 1
+    s.tick(time.monotonic() + st.HOLD_S / 2)  # asked again, still waiting
+    assert asked[-1] == (0, "measurements", 2) and len(asked) == 3 and len(batches) == 2
+    s.tick(time.monotonic() + st.HOLD_S + 1)  # 2 never came: given up, 3 taken, counted
+    snap = c.snapshot()
+    assert batches[-1] == (0, 3, 0.4) and snap["gaps"] == 1 and snap["gave_up.timeout"] == 1
     p = s.peers[0]
-    assert (p.batches, p.distance) == (4, 0.8)
+    assert (p.batches, p.distance, p.held) == (4, 0.8, {})
     # The real next batch still goes in: the forged ones poisoned nothing.
     s.offer(key(0, "measurements"), batch(0, 4, 1.0))
     s.pump()
     assert s.peers[0].batches == 5 and batches[-1] == (0, 4, 0.8)
     ip.encode(ip.Stats(agent=1, counters=c.snapshot()))  # always encodable
+
+
+def test_a_batch_after_its_successor_is_taken_in_order_and_the_buffer_is_bounded():
+    batches = []
+    s, c = make(on_batch=lambda j, p, m, at: batches.append((m.seq, at)))
+    s.offer_control(start())
+    for seq in (2, 1, 0):  # the reverse of the order sent
+        s.offer(key(0, "measurements"), batch(0, seq, 0.1 * (seq + 1)))
+    s.pump()
+    assert batches == [(0, 0.0), (1, 0.1), (2, 0.2)]
+    assert c.get("gaps") == 0 and c.get("held.applied") == 2 and not s._holding
+    # More ahead than HOLD_MAX while 3 is missing: given up on 3, never more held.
+    for seq in range(4, 5 + st.HOLD_MAX):
+        s.offer(key(0, "measurements"), batch(0, seq, 0.2 * (seq + 1)))
+        s.pump()
+        assert len(s.peers[0].held) <= st.HOLD_MAX
+    assert c.get("gave_up.full") == 1 and c.get("gaps") == 1
+    assert [q for q, _ in batches] == [0, 1, 2, *range(4, 5 + st.HOLD_MAX)]
+    assert batches[3] == (4, 0.30000000000000004)  # where the last batch taken ended
+
+
+def test_a_held_batch_waits_for_no_dead_peer():
+    dead = set()
+    batches = []
+    s, c = make(died=lambda j: j in dead,
+                on_batch=lambda j, p, m, at: batches.append(m.seq))
+    s.offer_control(start())
+    s.offer(key(0, "measurements"), batch(0, 1, 0.2))
+    s.pump()
+    s.tick()
+    assert batches == [] and s.peers[0].held
+    dead.add(0)  # its token went away: its history will never answer
+    s.tick()
+    assert batches == [1] and c.get("gave_up.dead") == 1 and c.get("gaps") == 1
 
 
 def test_intents_screened_before_validation():
@@ -257,3 +300,69 @@ def test_many_refusals_are_a_flood_too():
     s.offer(key(0, "measurements"), b"\xc1")
     s.pump()
     assert s.gone(2, s.flooded + st.HANG_S - 0.1) is None
+
+
+def test_junk_ahead_takes_no_place_among_the_held_batches():
+    """Ahead of the next batch, one with points is checked against the world's receipt
+    before it is held (an insider's junk never fills the buffer); one without points is
+    checked once it is in order, against the count the batches before it brought."""
+    from belief_service.transport.signing import Signer
+
+    signer, batches = Signer(), []
+    s, c = make(on_batch=lambda j, p, m, at: batches.append(m.seq))
+    s.offer_control(ip.encode(ip.Control(action="start", episode=EP, seed=0, agents=3,
+                                         scenario=SC.model_dump(),
+                                         world_key=signer.public_hex)))
+    pts, vals = np.array([[0.1, 0.1], [0.1, 0.2]]), np.array([0.3, 0.4])
+
+    def signed(seq, points, values, distance, before):
+        return ip.encode(ip.MeasurementBatch(
+            agent=0, seq=seq, episode=EP, points=points, values=values, distance=distance,
+            signature=signer.sign(EP, 0, points, values, before=before)))
+
+    def batch_at(seq, points, values, distance, signature=b""):
+        return ip.encode(ip.MeasurementBatch(agent=0, seq=seq, episode=EP, points=points,
+                                             values=values, distance=distance,
+                                             signature=signature))
+
+    s.offer(key(0, "measurements"), signed(0, pts[:1], vals[:1], 0.1, 0))
+    made_up = signer.sign(EP, 0, pts[1:], vals[1:], before=1)  # of other values
+    s.offer(key(0, "measurements"), batch_at(2, pts[1:], vals[1:] + 1, 0.25, made_up))
+    s.offer(key(0, "measurements"), batch_at(2, pts[1:], vals[1:], 0.25))  # unsigned
+    s.offer(key(0, "measurements"), signed(3, pts[:1], vals[:1], 0.3, 0))  # 0's, again
+    s.offer(key(0, "measurements"), batch_at(2, np.zeros((0, 2)), np.zeros(0), 0.25))
+    s.pump()
+    snap = c.snapshot()
+    assert snap["rejected.bad_signature"] == 2 and snap["rejected.replayed"] == 1
+    assert batches == [0] and list(s.peers[0].held) == [2]
+    s.offer(key(0, "measurements"), signed(1, pts[1:], vals[1:], 0.2, 1))
+    s.pump()  # 1 taken, then 2 in order: no points, 0.25 within a spacing of 2 measured
+    assert batches == [0, 1, 2] and s.measured[0] == 2 and not s.peers[0].held
+
+
+def test_one_refused_message_marks_its_sender_flooded_and_wakes_the_waiters():
+    """A healthy team causes no refusal: one on agent 0's key marks agent 0 flooded (its
+    real batches share its link's limit with the flood: bus.ask_ahead), and only agent 0,
+    and wakes a waiter at once so that it asks ahead; a wait stalled meanwhile asks after
+    0.2 s, not 1 s (bus.ask_after)."""
+    import threading
+
+    from belief_service.transport import bus
+
+    s, c = make()
+    s.offer_control(start())
+    s.pump()
+    assert not s.flooding(0) and bus.ask_after(s) == bus.ASK_AGAIN_S
+    woke = []
+
+    def wait():
+        with s.cv:
+            woke.append(s.cv.wait(5.0))
+    waiter = threading.Thread(target=wait)
+    waiter.start()
+    time.sleep(0.2)
+    s.offer(key(0, "measurements"), b"\xc1")
+    waiter.join()
+    assert woke == [True]
+    assert s.flooding(0) and not s.flooding(2) and s.flooded == -float("inf")
+    assert bus.ask_after(s) == bus.ASK_FLOODED_S

@@ -6,7 +6,9 @@ router holds the dictionary of every user and an access-control policy whose def
 deny, so a process can publish only on its own keys:
 
     agent i     puts on aid/<team>/agent/i/**, its token, its stats/swap queryables;
-                hears the team; asks the world for measurements
+                hears the team; asks the world for measurements (all of it only from
+                its own session id, written in its credential: a second session of the
+                credential is refused, or with another id may hear but never put)
     world       answers aid/<team>/world/measure/<i> (only agent i may ask there)
     monitor     puts aid/<team>/score;  recorder: hears, its token
     launcher    the only one that puts aid/<team>/control
@@ -34,13 +36,14 @@ TLS with the run CA) and each enforces the policy on its own clients.
 from __future__ import annotations
 
 import argparse
-import ipaddress
 import json
 import os
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
+from belief_service.transport.tls import ROUTER_CN, make_tls
+from belief_service.transport.tls import write_secret as _write_secret
 from intent_proto import keys
 
 USERS = "users.txt"
@@ -49,7 +52,6 @@ META = "security.json"
 TLS = "tls"
 TEAM_ROLES = ("launcher", "world", "monitor", "recorder", "spy", "operator", "router",
               "replay")
-ROUTER_CN = "aid-router"  # the common name of every router certificate of a run
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
 
@@ -92,10 +94,13 @@ class _Policy:
         self.policies: list[dict] = []
 
     def allow(self, users: list[str], rule_id: str, messages: list[str], flows: list[str],
-              key_exprs: list[str], cert_names: list[str] | None = None) -> None:
+              key_exprs: list[str], cert_names: list[str] | None = None,
+              zids: list[str] | None = None) -> None:
         self.rules.append({"id": rule_id, "permission": "allow", "messages": messages,
                            "flows": flows, "key_exprs": key_exprs})
         who = {"cert_common_names": cert_names} if cert_names else {"usernames": users}
+        if zids:  # and only from these session ids
+            who["zids"] = zids
         self.subjects.append({"id": f"{rule_id}.who", **who})
         self.policies.append({"id": f"{rule_id}.policy", "rules": [rule_id],
                               "subjects": [f"{rule_id}.who"]})
@@ -115,20 +120,28 @@ def _hear(p: _Policy, users: list[str], prefix: str, name: str) -> None:
 
 
 def _serve(p: _Policy, users: list[str], name: str, own: list[str],
-           asked: list[str] | None = None) -> None:
+           asked: list[str] | None = None, zids: list[str] | None = None) -> None:
     """Declare a queryable on `own` keys and answer there; be asked there, or by the
     wildcard queries `asked` that include them (a query keeps its key expression on the
     way to each queryable; who may ask at all is the askers' ingress rule)."""
-    p.allow(users, f"{name}.decl", ["declare_queryable", "reply"], ["ingress"], own)
+    p.allow(users, f"{name}.decl", ["declare_queryable", "reply"], ["ingress"], own, zids=zids)
     p.allow(users, f"{name}.asked", ["query"], ["egress"], asked or own)
 
 
-def _ask(p: _Policy, users: list[str], name: str, key_exprs: list[str]) -> None:
-    p.allow(users, f"{name}.ask", ["query"], ["ingress"], key_exprs)
+def _ask(p: _Policy, users: list[str], name: str, key_exprs: list[str],
+         zids: list[str] | None = None) -> None:
+    p.allow(users, f"{name}.ask", ["query"], ["ingress"], key_exprs, zids=zids)
     p.allow(users, f"{name}.answer", ["reply"], ["egress"], key_exprs)
 
 
-def team_policy(p: _Policy, team: str, agents: int) -> None:
+def new_zid() -> str:
+    """A random zenoh session id (hex, no leading zero)."""
+    return f"{secrets.randbits(63) | 1 << 63:x}"
+
+
+def team_policy(p: _Policy, team: str, agents: int, zids: list[str]) -> None:
+    """`zids[i]`: agent i's session id; its puts, token, queryables and measurement
+    queries are allowed from that session only (hearing and asking peers from any)."""
     t = f"{keys.ROOT}/{keys.check_team(team)}"
     members = ["launcher", "world", "monitor", "recorder"] + [agent_user(i)
                                                               for i in range(agents)]
@@ -137,19 +150,21 @@ def team_policy(p: _Policy, team: str, agents: int) -> None:
     _ask(p, ["launcher", "spy", "operator"], "stats", [f"{t}/agent/*/stats"])
     _ask(p, ["operator"], "swap", [f"{t}/agent/*/swap"])
     for i in range(agents):
-        a, base = agent_user(i), f"{t}/agent/{i}"
+        a, base, z = agent_user(i), f"{t}/agent/{i}", [zids[i]]
         # Its batch carries its decision's intent, so it puts nothing on its intent key
         # (an intent alone is a history answer, a reply): a put there is an insider's,
         # dropped at the router before anyone pays for it.
-        p.allow([a], f"{a}.say", ["put"], ["ingress"], [f"{base}/odom", f"{base}/measurements"])
-        p.allow([a], f"{a}.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/agent/{i}"])
+        p.allow([a], f"{a}.say", ["put"], ["ingress"], [f"{base}/odom", f"{base}/measurements"],
+                zids=z)
+        p.allow([a], f"{a}.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/agent/{i}"],
+                zids=z)
         _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap", f"{base}/history"],
-               [f"{t}/agent/*/stats", f"{t}/agent/*/swap", f"{t}/agent/*/history"])
+               [f"{t}/agent/*/stats", f"{t}/agent/*/swap", f"{t}/agent/*/history"], zids=z)
     # A peer or the monitor asks an agent again for a batch or intent it missed.
     _ask(p, [agent_user(i) for i in range(agents)] + ["monitor"], "history",
          [f"{t}/agent/*/history"])
     for i in range(agents):  # each agent asks on its own key: the world knows who asks
-        _ask(p, [agent_user(i)], f"measure.{i}", [f"{t}/world/measure/{i}"])
+        _ask(p, [agent_user(i)], f"measure.{i}", [f"{t}/world/measure/{i}"], [zids[i]])
     _serve(p, ["world"], "world.serve", [f"{t}/world/measure/*"])
     p.allow(["world"], "world.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/world/0"])
     p.allow(["monitor"], "monitor.say", ["put"], ["ingress"], [f"{t}/score"])
@@ -192,14 +207,6 @@ def training_policy(p: _Policy, run: str, workers: int) -> None:
 # --- files -----------------------------------------------------------------------------------
 
 
-def _write_secret(path: Path, text: str) -> None:
-    """Created 0600 from the start (no window in which another user could read it)."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(path, 0o600)  # an existing file keeps its mode through O_CREAT
-
-
 def make(directory: Path, team: str | None = None, agents: int = 0, run: str | None = None,
          workers: int = 0, hosts: list[str] | None = None) -> Path:
     """Make a security directory: a credential per process, the router's dictionary and
@@ -209,10 +216,10 @@ def make(directory: Path, team: str | None = None, agents: int = 0, run: str | N
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
-    users = []
+    users, zids = [], {agent_user(i): new_zid() for i in range(agents if team else 0)}
     p = _Policy()
     if team is not None:
-        team_policy(p, team, agents)
+        team_policy(p, team, agents, list(zids.values()))
         users += list(TEAM_ROLES) + [agent_user(i) for i in range(agents)]
     if run is not None:
         training_policy(p, run, workers)
@@ -223,7 +230,8 @@ def make(directory: Path, team: str | None = None, agents: int = 0, run: str | N
     for user in users:
         password = secrets.token_urlsafe(24)
         lines.append(f"{user}:{password}")
-        cred = {"user": user, "password": password, "team": team, "run": run}
+        cred = {"user": user, "password": password, "team": team, "run": run,
+                **({"zid": zids[user]} if user in zids else {})}
         if hosts:
             cred["ca"] = f"{TLS}/ca.pem"
         _write_secret(directory / f"{user}.json", json.dumps(cred, indent=2))
@@ -235,55 +243,6 @@ def make(directory: Path, team: str | None = None, agents: int = 0, run: str | N
     return directory
 
 
-def make_tls(directory: Path, hosts: list[str]) -> None:
-    """A run CA and one certificate for every router of the run (the hosts' addresses in
-    its names), usable as server and as client: the routers authenticate each other."""
-    import datetime
-
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    directory.mkdir(parents=True, exist_ok=True)
-    now = datetime.datetime.now(datetime.timezone.utc)
-    start, end = now - datetime.timedelta(hours=1), now + datetime.timedelta(days=30)
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "aid run CA")])
-    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
-          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-          .not_valid_before(start).not_valid_after(end)
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True,
-                                       crl_sign=True, content_commitment=False,
-                                       key_encipherment=False, data_encipherment=False,
-                                       key_agreement=False, encipher_only=False,
-                                       decipher_only=False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
-    names: list[x509.GeneralName] = [x509.DNSName("localhost")]
-    for h in hosts:
-        try:
-            names.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            names.append(x509.DNSName(h))
-    key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ROUTER_CN)]))
-            .issuer_name(ca_name).public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(start).not_valid_after(end)
-            .add_extension(x509.SubjectAlternativeName(names), critical=False)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                  ExtendedKeyUsageOID.CLIENT_AUTH]),
-                           critical=False)
-            .sign(ca_key, hashes.SHA256()))
-    pem = serialization.Encoding.PEM
-    (directory / "ca.pem").write_bytes(ca.public_bytes(pem))
-    (directory / "router.pem").write_bytes(cert.public_bytes(pem))
-    _write_secret(directory / "router.key", key.private_bytes(
-        pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()).decode())
-
-
 # --- using them ------------------------------------------------------------------------------
 
 
@@ -292,6 +251,7 @@ class Credential:
     user: str
     password: str
     ca: Path | None  # the run CA, to verify a tls/ router
+    zid: str | None = None  # the session id it is bound to (an agent's)
 
 
 def _check_private(path: Path) -> None:
@@ -306,8 +266,11 @@ def load_credential(path: str | Path) -> Credential:
         _check_private(path)
         data = json.loads(path.read_text())
         ca = data.get("ca")
+        zid = data.get("zid")
+        if zid is not None and not isinstance(zid, str):
+            raise TypeError(f"zid {zid!r}")
         return Credential(user=data["user"], password=data["password"],
-                          ca=(path.parent / ca) if ca else None)
+                          ca=(path.parent / ca) if ca else None, zid=zid)
     except FileNotFoundError:
         raise AuthError(f"no credential file {path}") from None
     except (OSError, ValueError, KeyError, TypeError) as e:
@@ -323,8 +286,11 @@ def credential_team(path: str | Path) -> str:
     return team
 
 
-def apply_client(config, cred: Credential) -> None:
-    """A client's identity (and the CA that vouches for a tls/ router)."""
+def apply_client(config, cred: Credential, zid: str | None = None) -> None:
+    """A client's identity (and the CA that vouches for a tls/ router); its session id
+    the credential's, or `zid` (a test's second session of an agent's credential)."""
+    if (zid or cred.zid) is not None:
+        config.insert_json5("id", json.dumps(zid or cred.zid))
     config.insert_json5("transport/auth/usrpwd/user", json.dumps(cred.user))
     config.insert_json5("transport/auth/usrpwd/password", json.dumps(cred.password))
     if cred.ca is not None:

@@ -113,14 +113,15 @@ def config(mode: str, listen: list[str] | None = None, connect: list[str] | None
     return c
 
 
-def open_client(connect: str, credentials=None,
-                max_message: int = TEAM_MAX_MESSAGE) -> zenoh.Session:
+def open_client(connect: str, credentials=None, max_message: int = TEAM_MAX_MESSAGE,
+                zid: str | None = None) -> zenoh.Session:
     """A client session of the router at `connect` (e.g. tcp/127.0.0.1:7447), as the
-    user of the credential file `credentials` (None: no identity, an --insecure bus)."""
+    user of the credential file `credentials` (None: no identity, an --insecure bus),
+    with the session id the credential names (an agent's) or `zid`."""
     c = config("client", connect=[connect], max_message=max_message)
     if credentials is not None:
         try:
-            auth.apply_client(c, auth.load_credential(credentials))
+            auth.apply_client(c, auth.load_credential(credentials), zid)
         except auth.AuthError as e:
             raise BusError(str(e)) from None
     try:
@@ -181,6 +182,17 @@ def publisher(session: zenoh.Session, key: str, kind: str) -> zenoh.Publisher:
 # A wait that saw no progress for this long asks the senders again for what it misses
 # (TeamStream.missing): a message lost to a flood costs a round trip, not the episode.
 ASK_AGAIN_S = 1.0
+# Sooner while a flood reaches us (the stream saw one within HANG_S): an insider flooding
+# its own link shares the router's per-key limit with its real batches, so one is lost
+# every few decisions, and each would cost the whole team a second.
+ASK_FLOODED_S = 0.2
+
+
+def ask_after(stream) -> float:
+    """How long a wait without progress lasts before it asks again."""
+    now = time.monotonic()
+    last = max([stream.flooded, *stream.refused_from.values()])
+    return ASK_FLOODED_S if now - last < HANG_S else ASK_AGAIN_S
 
 
 def ask_again(session: zenoh.Session, team: str, stream, counters, only=None) -> None:
@@ -188,16 +200,42 @@ def ask_again(session: zenoh.Session, team: str, stream, counters, only=None) ->
     peers in `only`, where given); the answers (the payloads as first sent) go through the
     stream's door like any message."""
     for agent, kind, seq in stream.missing():
-        if only is not None and agent not in only:
-            continue
-        counters.count(f"asked.{kind}")
+        if only is None or agent in only:
+            ask_for(session, team, stream, counters, agent, kind, seq)
 
-        def answer(reply, kind=kind, agent=agent) -> None:
-            if reply.ok is not None:
-                stream.offer(keys.agent_key(team, agent, kind), reply.ok.payload, asked=True)
 
-        session.get(keys.history(team, agent), answer, payload=f"{kind}:{seq}".encode(),
-                    timeout=2.0)
+def ask_for(session: zenoh.Session, team: str, stream, counters, agent: int, kind: str,
+            seq: int) -> None:
+    """Ask agent `agent`'s history queryable for its `kind` message `seq`, once; the
+    answer goes through `stream`'s door (a stream holding later batches asks this way at
+    once: TeamStream.ask)."""
+    counters.count(f"asked.{kind}")
+
+    def answer(reply) -> None:
+        if reply.ok is not None:
+            stream.offer(keys.agent_key(team, agent, kind), reply.ok.payload, asked=True)
+
+    session.get(keys.history(team, agent), answer, payload=f"{kind}:{seq}".encode(),
+                timeout=2.0)
+
+
+def ask_ahead(session: zenoh.Session, team: str, stream, counters, waited,
+              asked: dict[int, int]) -> None:
+    """Ask each flooded peer in `waited` for what we miss from it (its next batch) before
+    it is lost, once per batch (`asked`: agent -> the batch asked for). Its history
+    answers when it sends it (belief_service/transport/history.py): a flood on its own
+    link shares the router's per-key limit with its real batches, and each one lost cost
+    a stall of ask_after."""
+    fresh = {j for j in waited if stream.flooding(j) and asked.get(j) != stream.peers[j].batches}
+    if fresh:
+        counters.count("asked.ahead", len(fresh))
+        asked.update((j, stream.peers[j].batches) for j in fresh)
+        ask_again(session, team, stream, counters, only=fresh)
+
+
+def asker(session: zenoh.Session, team: str, stream, counters):
+    """`stream.ask`: ask_for on this session."""
+    return lambda agent, kind, seq: ask_for(session, team, stream, counters, agent, kind, seq)
 
 
 def parse_history_request(payload: bytes) -> tuple[str, int] | None:

@@ -8,13 +8,14 @@ known), the envelope (the codec's reasons; a map or list of more than PEEK_ITEMS
 is refused at its header), the sender field (`wrong_agent`), the episode
 (`ignored.other_episode`), the sequence number (`seq_ahead`: more than SEQ_AHEAD past the
 sender's next). An agent's message passes these at the door, on zenoh's thread, before it
-is queued, so that junk never takes a real message's place (nothing is dropped unread: a
-batch lost while its successor arrives is skipped for good, a `gaps`); then a per-sender
-rate limit (RATE_PER_S, counted as `limited.<kind>`; a message asked for again is
+is queued, so that junk never takes a real message's place (nothing is dropped unread:
+a batch lost while its successor arrives is asked for again, transport/reorder.py); then
+a per-sender rate limit (RATE_PER_S, counted as `limited.<kind>`; a message asked for again is
 exempt), which holds per credential however many sessions it opens (the key is the
 identity the router proved); then on the worker the whole message; after that the
-stream's own rules: a repeat is a `duplicates`, a skipped seq a `gaps` (the stream goes on
-from the newest), a batch past the budget or behind the sender's distance, or after its
+stream's own rules: a repeat is a `duplicates`, a skipped intent a `gaps` (the stream goes
+on from the newest; a batch ahead is held for the missing one, and only one that never
+comes is a `gaps`), a batch past the budget or behind the sender's distance, or after its
 last one, is refused
 (`beyond_budget`, `distance_backwards`, `after_done`), and so is one whose values lack the
 world's signature when the start message names the world's key (`bad_signature`), one
@@ -25,12 +26,13 @@ count, belief_service/transport/signing.py).
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
 import intent_proto as ip
 from belief_service.transport.inbox import CONTROL, MAX_QUEUES, QUEUE_LIMIT, payload_size
-from belief_service.transport.peers import Peer
+from belief_service.transport.peers import HANG_S, Peer
 
 SEQ_AHEAD = 64  # a batch or intent further ahead of its sender's next seq is forged
 # Past a quarter of its limit a queue is under a flood: each new arrival is screened at the
@@ -99,10 +101,13 @@ class Door:
             reason = self._refusal(kind, sender, payload)
             if reason is not None:
                 self._refused(reason)
+                if kind != "control":
+                    self._refused_from(sender)
                 return
             if not asked and kind != "control" and not self._limit.allow(queue):
                 self.counters.count(f"limited.{kind}")
                 self.flooded = time.monotonic()
+                self._refused_from(sender)
                 return
         self.inbox.put(queue, payload, size, time.monotonic() if arrived is None else arrived)
 
@@ -117,6 +122,22 @@ class Door:
             return "invalid"
         return self.gate.screen(body) if kind == "control" else \
             self._screen_body(kind, sender, body)
+
+    def flooding(self, sender: int) -> bool:
+        """Whether `sender`'s key is flooded now (we refused one of its messages lately; a
+        healthy team causes no refusal): its link shares the router's per-key limit with
+        the flood, so its real messages may be lost there (bus.ask_ahead)."""
+        return time.monotonic() - self.refused_from.get(sender, -math.inf) < HANG_S
+
+    def _refused_from(self, sender: int) -> None:
+        now = time.monotonic()
+        began = not self.flooding(sender)
+        if began and sender not in self.refused_from and len(self.refused_from) >= MAX_QUEUES:
+            return
+        self.refused_from[sender] = now
+        if began:  # a waiter asks at once for what it misses from it (bus.ask_ahead)
+            with self.cv:
+                self.cv.notify_all()
 
     def _refused(self, reason: str) -> None:
         """Count one refusal (rejected.<reason>, or an ignored.* as itself) and note a

@@ -31,6 +31,12 @@ class Peer:
     dead: bool = False  # sticky mark, set by TeamStream.mark_gone
     hung: bool = False  # set by mark_gone; cleared when its odometry comes back
     hung_since: float = 0.0  # monotonic arrival of its last odometry before the silence
+    # Batches that came before the one they follow (seq -> batch; transport/reorder.py),
+    # since when, and which seq we last asked again for, when.
+    held: dict = field(default_factory=dict)
+    held_since: float = 0.0
+    asked_seq: int = -1
+    asked_at: float = 0.0
 
     @property
     def finished(self) -> bool:

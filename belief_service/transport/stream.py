@@ -33,6 +33,7 @@ from belief_service.transport.door import (  # noqa: F401  (the stream's public 
 )
 from belief_service.transport.inbox import MAX_QUEUES, QUEUE_LIMIT, Inbox, RateLimit  # noqa: F401
 from belief_service.transport.peers import HANG_S, Liveness, Peer  # noqa: F401
+from belief_service.transport.reorder import HOLD_MAX, HOLD_S, Reorder  # noqa: F401
 from belief_service.transport.signing import Verifier
 
 log = logging.getLogger("stream")
@@ -52,7 +53,7 @@ def _keep_intent(_sender: int, peer: Peer, msg: ip.Intent) -> None:
     peer.intent = msg
 
 
-class TeamStream(Door, Liveness):
+class TeamStream(Door, Liveness, Reorder):
     """Control and every peer's stream of one team, as agent `me` (None: the monitor or
     the world, which hear every agent) hears them.
 
@@ -61,7 +62,9 @@ class TeamStream(Door, Liveness):
     Hooks, called with `cv` held: on_start(control, scenario), on_stop(control),
     on_batch(sender, peer, msg, decided_at), on_intent(sender, peer, msg) (keeps
     `peer.intent`), on_odom(sender, peer, msg); `wakes(kind, sender)`, where given, says
-    whether a message is worth notifying `cv` for (control always is).
+    whether a message is worth notifying `cv` for (control always is). A batch ahead of
+    the next one is held until the missing one is asked again and comes (`ask`, set by
+    the owner of a session; transport/reorder.py).
     """
 
     def __init__(self, counters: ip.RejectCounter, cv: threading.Condition | None = None,
@@ -93,11 +96,15 @@ class TeamStream(Door, Liveness):
         # second): zenoh delivers in order, so meanwhile a peer's odometry waits behind the
         # flood, or the router drops it for us. Silence then says nothing about the peer.
         self.flooded = -math.inf
+        self.refused_from: dict[int, float] = {}  # sender -> when its key's last was refused
         # [agent, distance, seconds]: peers that went silent past HANG_S and came back (a
         # partition between machines); receiver time, so no clock is assumed shared.
         self.silences: list[list] = []
         self._window, self._in_window = -math.inf, 0
         self._limit = RateLimit(RATE_PER_S, MAX_QUEUES)
+        self.ask: Callable[[int, str, int], None] | None = None  # bus.ask_for, bound
+        self._asks: list[tuple[int, str, int]] = []  # to send once the lock is released
+        self._holding: set[int] = set()  # peers with held batches
 
     # --- the worker --------------------------------------------------------------------------
 
@@ -108,11 +115,12 @@ class TeamStream(Door, Liveness):
     def _work(self) -> None:
         while not self._closed.is_set():
             items = self.inbox.take(timeout=0.1)
-            if items:
-                try:
+            try:
+                if items:
                     self.handle(items)
-                except Exception:  # a bug here must not silence the team's stream
-                    log.exception("stream worker")
+                self.tick()
+            except Exception:  # a bug here must not silence the team's stream
+                log.exception("stream worker")
 
     def close(self) -> None:
         self._closed.set()
@@ -143,6 +151,7 @@ class TeamStream(Door, Liveness):
                                               for kind, sender, _, _ in decoded):
                     self.cv.notify_all()
                     self.counters.count("stream.notifies")
+            self._send_asks()
         # Always-on cost counters (CPU of this worker thread, microseconds): what a team's
         # size costs each process (docs/SCALE.md).
         self.counters.count("cpu_us.decode", (t1 - t0) // 1000)
@@ -203,6 +212,7 @@ class TeamStream(Door, Liveness):
             now = time.monotonic()
             self.peers.clear()
             self.measured.clear()
+            self._holding.clear()
             self.peers.update({j: self._peer_type(last_odom=now)
                                for j in range(msg.agents) if j != self.me})
             on_start(msg, scenario)
@@ -227,7 +237,8 @@ class TeamStream(Door, Liveness):
         else:
             self._take_intent(sender, peer, msg, arrived)
 
-    def _take_batch(self, sender: int, peer: Peer, msg: ip.MeasurementBatch) -> None:
+    def _take_batch(self, sender: int, peer: Peer, msg: ip.MeasurementBatch,
+                    release: bool = True) -> None:
         if msg.seq < peer.batches:
             self.counters.count("duplicates")
             return
@@ -237,15 +248,19 @@ class TeamStream(Door, Liveness):
                   "beyond_budget" if msg.distance > budget + EPS else
                   "distance_backwards" if msg.distance < peer.distance - EPS else None)
         measured = self.measured.get(sender, 0)
-        if reason is None and self.verifier is not None:
+        ahead = msg.seq > peer.batches
+        # Ahead of the next one, a batch without points is checked against the world's
+        # count once it is in order (the count before it is not known yet); one with
+        # points carries its own count, so junk never takes a held batch's place.
+        if reason is None and self.verifier is not None and (not ahead or len(msg.points)):
             reason, measured = self._check_walk(sender, msg, measured)
         if reason is not None:
             self._refused(reason)
             return
+        if ahead:  # its predecessor is missing: held, and asked for again at once
+            self._hold(sender, peer, msg)
+            return
         self.measured[sender] = measured
-        if msg.seq > peer.batches:  # lost batches: counted, never silent
-            self.counters.count("gaps", msg.seq - peer.batches)
-            log.warning("gap: agent %d batch %d, expected %d", sender, msg.seq, peer.batches)
         peer.last_progress = time.monotonic()
         decided_at = peer.distance  # the distance after its previous move
         walked = msg.distance - decided_at
@@ -254,6 +269,8 @@ class TeamStream(Door, Liveness):
         self._hooks[2](sender, peer, msg, decided_at)
         if msg.intent is not None:  # the decision's intent, sent inside its batch
             self._take_intent(sender, peer, msg.intent)
+        if release and peer.held:
+            self._release(sender, peer)
 
     def _take_intent(self, sender: int, peer: Peer, msg: ip.Intent,
                      arrived: float | None = None) -> None:
@@ -275,15 +292,16 @@ class TeamStream(Door, Liveness):
 
     def missing(self) -> list[tuple[int, str, int]]:
         """(agent, kind, seq) of what this process waits for from each unfinished peer: its
-        intent of the latest batch, or else its next batch. Asked again when a wait stalls,
-        so a message lost to a flood costs a round trip, not the run."""
+        intent of the latest batch, or else its next batch (and that batch too while later
+        ones are held for it). Asked again when a wait stalls, so a message lost to a flood
+        costs a round trip, not the run."""
         out = []
         for j, p in self.peers.items():
             if p.dead:
                 continue
             if p.intent_seq < p.batches - 1:
                 out.append((j, "intent", p.batches - 1))
-            elif not p.done:
+            if p.held or (not p.done and p.intent_seq >= p.batches - 1):
                 out.append((j, "measurements", p.batches))
         return out
 

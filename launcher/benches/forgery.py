@@ -6,6 +6,7 @@ and table (launcher/benches/hostile.py `attacked_run(..., forge=...)`): after ea
 from __future__ import annotations
 
 import threading
+import time
 from collections import Counter
 
 import numpy as np
@@ -20,13 +21,15 @@ FORGERIES = {"value": "bad_signature",  # a made-up value, the real receipt of o
 
 
 class Forger:
-    """Agent 0's credential in another process: after each of agent 0's real batches it
-    sends the next one first, lying in turn as `kinds` say (FORGERIES): a compromised robot
-    lying about the world or its own walk."""
+    """Agent 0's credential (its own session, in agent 0's process): after each of agent
+    0's real batches it sends the next one first, lying in turn as `kinds` say
+    (FORGERIES): a compromised robot lying about the world or its own walk."""
 
     def __init__(self, endpoint: str, team: str, episode: str, credentials=None,
-                 kinds=tuple(FORGERIES), budget: float = 3.0):
-        self.session = bus.open_client(endpoint, credentials)
+                 kinds=tuple(FORGERIES), budget: float = 3.0, session=None):
+        # `session`: agent 0's own (launcher/benches/insider.py), else one of our own
+        self.own = session is not None
+        self.session = session if self.own else bus.open_client(endpoint, credentials)
         self.team, self.episode, self.kinds, self.budget = team, episode, kinds, budget
         self.sent, self.sent_by = 0, Counter()
         self.lock, self.closed = threading.Lock(), False
@@ -54,6 +57,8 @@ class Forger:
                 return  # one of ours, back
             self._seen.add(msg.signature)
             kind = self.kinds[self.sent % len(self.kinds)]
+            if self.own:  # the router passes one message a key a millisecond on a link:
+                time.sleep(0.01)  # right behind the real batch on its link, it may drop
             if not self.closed:
                 self.pub.put(ip.encode(self._forgery(kind, msg)))
                 self.sent += 1
@@ -64,4 +69,5 @@ class Forger:
             self.closed = True
         self._sub.undeclare()
         self.pub.undeclare()
-        self.session.close()
+        if not self.own:
+            self.session.close()

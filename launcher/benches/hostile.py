@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import threading
 import time
 from collections import Counter
@@ -103,11 +104,19 @@ def _payloads(team: str, episode: str, agent: int) -> dict[str, tuple[str, bytes
 class Attacker:
     """A client of the team's router that sends the hostile mix; `sent` counts
     (attack, target agent) pairs. With `sessions` > 1 it opens that many sessions with the
-    same credential and sends from each in turn (the router limits each link alone)."""
+    same credential and sends from each in turn; `session`: the first is that one (agent
+    0's own, launcher/benches/insider.py) and the others, of the same credential, have
+    session ids of their own (one with the credential's id is refused at the router)."""
 
     def __init__(self, endpoint: str, team: str, episode: str, agents: int = 3,
-                 credentials=None, targets=None, sessions: int = 1):
-        self.sessions = [bus.open_client(endpoint, credentials) for _ in range(sessions)]
+                 credentials=None, targets=None, sessions: int = 1, session=None):
+        from belief_service.transport.auth import new_zid
+
+        first = [session] if session is not None else []
+        self.sessions = first + [bus.open_client(endpoint, credentials,
+                                                 zid=new_zid() if first else None)
+                                 for _ in range(sessions - len(first))]
+        self.own = session is not None  # the first session is not ours to close
         self.session = self.sessions[0]
         self.targets = list(range(agents)) if targets is None else list(targets)
         self.team, self.agents = team, agents
@@ -173,34 +182,38 @@ class Attacker:
         self._sub.undeclare()
         for p in self.pubs.values():
             p.undeclare()
-        for session in self.sessions:
+        for session in self.sessions[1:] if self.own else self.sessions:
             session.close()
 
 
-def insider_flood_main() -> None:
-    """`python -c "from launcher.benches.hostile import insider_flood_main as m; m()" ENDPOINT TEAM
-    EPISODE CREDENTIALS SECONDS RATE [SESSIONS [ATTACK,...]]`: the insider's flood (RATE a
-    second, 0: flat out) from a process of its own (as a compromised robot would be), at
-    agent 0's keys from agent 0's first move on, from SESSIONS sessions in turn (1), of the
-    attacks named (INSIDER); prints "ready" once its sessions are open, then what it sent as
-    one JSON line."""
+def _read(out: Path) -> dict:
+    try:
+        return json.loads((out / "insider.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _insider(out: Path, spec: dict, state: dict) -> None:
+    """Start agent 0 as the insider once the run has spawned the others (its endpoint
+    and episode are in scenario.json), with agent 0's credential, as `aid run` would."""
+    import subprocess
     import sys
 
-    endpoint, team, episode, credentials, seconds, rate = sys.argv[1:7]
-    sessions = int(sys.argv[7]) if len(sys.argv) > 7 else 1
-    attacks = tuple(sys.argv[8].split(",")) if len(sys.argv) > 8 else INSIDER
-    attacker = Attacker(endpoint, team, episode, credentials=credentials, targets=[0],
-                        sessions=sessions)
-    print("ready", flush=True)
-    try:
-        if attacker.moved.wait(60):
-            attacker.flood(0, float(rate), attacks, float(seconds))
-        print(json.dumps({"sent": sum(attacker.sent.values()), "by_attack": {
-            a: n for (a, _), n in attacker.sent.items()},
-            "flood_s": (attacker.t_last - attacker.t_first) if attacker.t_last else None}),
-            flush=True)
-    finally:
-        attacker.close()
+    deadline = time.monotonic() + 120
+    while not (out / "scenario.json").exists():
+        if time.monotonic() > deadline:
+            return
+        time.sleep(0.05)
+    time.sleep(0.1)  # written whole before anyone reads it (a rare torn read: retry)
+    meta = json.loads((out / "scenario.json").read_text())
+    log = open(out / "logs" / "agent-0.log", "w")
+    state["proc"] = subprocess.Popen(
+        [sys.executable, "-m", "launcher.benches.insider", str(out / "insider.json"),
+         json.dumps(spec), "--id", "0", "--planner", "rigtree", "--out", str(out / "agents"),
+         "--parent", str(os.getpid()),
+         "--team", meta["team"], "--connect", meta["endpoint"], "--episode", meta["episode"],
+         "--credentials", str(out / "security" / "agent-0.json")],
+        stdout=log, stderr=subprocess.STDOUT)
 
 
 def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float = 0.0,
@@ -209,41 +222,37 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
                  forge=False, sessions: int = 1) -> dict:
     """One lockstep episode with the flood from its first move; returns the summary, the
     record, every agent's counters and the attacker's (sent, expected, duration).
-    `insider`: on the default secured bus with agent 0's own credential, at agent 0's keys
-    only; `seconds`: flood for that long instead of `messages`; `forge`: a Forger too
-    (True: every kind of FORGERIES in turn, or the kinds named); `sessions`: the insider's
-    sessions, all with agent 0's credential."""
+    `insider`: on the default secured bus, from agent 0's own process and session
+    (launcher/benches/insider.py), at agent 0's keys only; `seconds`: flood for that long
+    instead of `messages`; `forge`: a Forger too (True: every kind of FORGERIES in turn, or
+    the kinds named); `sessions`: the insider's sessions, all with agent 0's credential
+    (the others with session ids of their own)."""
     from belief_service.core.scenario import Scenario
     from launcher.run import RunConfig, RunError, run
 
     cfg = RunConfig(scenario=Scenario(agents=3, budget=budget),
                     planners={i: "rigtree" for i in range(3)}, seed=seed, lockstep=True,
                     out=out, port=0, team=team, timeout=timeout, live=False,
-                    insecure=not insider)  # open: the attacker may say anything anywhere
+                    insecure=not insider,  # open: the attacker may say anything anywhere
+                    spawn=[1, 2] if insider else None)  # agent 0: the insider's process
     state: dict = {}
+    kinds = () if not forge else tuple(FORGERIES) if forge is True else tuple(forge)
+    if insider:
+        spec = {"seconds": seconds or (20.0 if messages > 0 else 0), "rate": rate,
+                "attacks": list(INSIDER if attacks is ATTACKS else attacks),
+                "sessions": sessions, "forge": list(kinds), "budget": budget}
+        state["thread"] = threading.Thread(target=_insider, args=(out, spec, state),
+                                           daemon=True)
+        state["thread"].start()
 
     def before_start(t):
-        cred = t.credential("agent-0") if insider else None
+        if insider:
+            return
         if forge:
-            kinds = tuple(FORGERIES) if forge is True else tuple(forge)
-            state["forger"] = Forger(t.endpoint, t.cfg.team, t.episode, cred, kinds, budget)
+            state["forger"] = Forger(t.endpoint, t.cfg.team, t.episode, None, kinds, budget)
         if messages <= 0 and seconds is None:
             return
-        if insider:  # the insider's own process, with agent 0's credential
-            import subprocess
-            import sys
-
-            state["proc"] = subprocess.Popen(
-                [sys.executable, "-c",
-                 "from launcher.benches.hostile import insider_flood_main as m; " "m()", t.endpoint,
-                 t.cfg.team, t.episode, str(cred), str(seconds or 20.0), str(rate),
-                 str(sessions), ",".join(INSIDER if attacks is ATTACKS else attacks)],
-                stdout=subprocess.PIPE, text=True)
-            state["proc"].stdout.readline()  # "ready": its sessions are open
-            return
-        attacker = state["attacker"] = Attacker(t.endpoint, t.cfg.team, t.episode,
-                                                credentials=cred,
-                                                targets=[0] if insider else None)
+        attacker = state["attacker"] = Attacker(t.endpoint, t.cfg.team, t.episode)
 
         def go():
             if attacker.moved.wait(60):
@@ -252,12 +261,11 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
         state["thread"].start()
 
     def before_stop(t):
-        if "proc" in state:  # most of it never passed the router: no counts to wait for
-            try:
-                out, _ = state["proc"].communicate(timeout=(seconds or 20.0) + 90)
-                state["flood"] = json.loads(out.strip().splitlines()[-1])
-            except Exception as e:  # a flood that did not report: say so in the result
-                state["flood"] = {"error": repr(e)}
+        if insider:  # most of it never passed the router: no counts to wait for
+            deadline = time.monotonic() + (seconds or 20.0) + 90
+            while time.monotonic() < deadline and not _read(out).get("done"):
+                time.sleep(0.2)
+            state["flood"] = _read(out)
         # Every hostile message counted somewhere before the counters are read.
         if "thread" in state:
             state["thread"].join(timeout=120)
@@ -288,12 +296,16 @@ def attacked_run(out: Path, seed: int = 0, messages: int = 20_000, rate: float =
     if "forger" in state:
         result["forged"] = state["forger"].sent
         result["forged_by"] = dict(state["forger"].sent_by)
-    if "proc" in state:
-        if state["proc"].poll() is None:
-            state["proc"].kill()
-            state["proc"].wait()
-        flood = state.get("flood", {})
-        result["sent"], result["flood_s"] = flood.get("sent"), flood.get("flood_s")
+    if insider:
+        if "proc" in state:
+            try:
+                state["proc"].wait(timeout=30)  # it stops with the run
+            except Exception:
+                state["proc"].kill()
+                state["proc"].wait()
+        flood = state.get("flood") or _read(out)
+        for name in ("sent", "sent_own", "flood_s", "refused", "forged", "forged_by"):
+            result[name] = flood.get(name)
         result["sent_by_attack"] = flood.get("by_attack")
     result["summary"] = summary
     rec_path = out / "record.jsonl"
