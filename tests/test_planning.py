@@ -46,7 +46,8 @@ def test_planning_round_trips_through_config_json(tmp_path):
                                 "warm_candidates": 0, "warm_level": 10, "kernels": "conv",
                                 "intent": "samples", "peer_intents": "fused",
                                 "peer_plans": "scored", "random_candidates": 0, "hold": 0,
-                                "refine": 0, "elite": 8, "stride": "free"}
+                                "refine": 0, "elite": 8, "stride": "free",
+                                "precision": "double", "keep_plan": 0}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -230,8 +231,8 @@ def test_stride_spacing_walks_the_networks_headings_at_the_measurement_spacing(t
     for name, p in (("free", free), ("walked", walked)):
         p.reset(SC, 3, 0)
         rec[name] = episode([p, make_planner("greedy")])
-    from belief_service.core.field import Environment, new_belief
     from agent_node.core.planner import Observation
+    from belief_service.core.field import Environment, new_belief
 
     env = Environment.make(SC, 3)
     for start in (np.array([0.5, 0.5]), np.array([0.02, 0.5])):  # the middle, an edge
@@ -252,3 +253,40 @@ def test_stride_spacing_walks_the_networks_headings_at_the_measurement_spacing(t
             assert np.allclose(np.arctan2(d[:, 1], d[:, 0]),
                                np.arctan2(d_free[:, 1], d_free[:, 0]))
     assert rec["free"]["final_trace"] != rec["walked"]["final_trace"]
+
+
+def test_keep_plan_scores_the_last_plans_rest_again(tmp_path):
+    """keep_plan=K adds K walks from the last chosen path's unwalked rest (the first keeps
+    all of it) to every decision after the first; K=0 plans as before, draw for draw."""
+    ck = tiny(tmp_path / "ck", PlanningConfig(candidates=16, virtual="mean"))
+    kept = make_planner(f"diffusion:{ck}@keep_plan=3")
+    decisions = []
+    run_episode(SC, 3, [kept, make_planner("greedy")], "p",
+                on_decision=lambda i, obs, plan: decisions.append((i, obs.position, plan)))
+    mine = [(pos, plan) for i, pos, plan in decisions if i == 0]
+    assert len(mine) > 2 and mine[0][1].info["candidates"] == 16
+    ta = kept.execute_waypoints
+    for (_, plan0), (pos1, plan1) in zip(mine, mine[1:], strict=False):
+        assert np.allclose(pos1, plan0.path[ta - 1])  # it stands where the plan left it
+        assert plan1.info["candidates"] == 16 + 3
+    where, rest = kept.kept  # what the next decision would walk on from
+    assert np.array_equal(where, mine[-1][1].path[ta - 1])
+    assert np.array_equal(rest, mine[-1][1].path[ta:])
+    same = [episode([make_planner(f"diffusion:{ck}{o}"), make_planner("greedy")])["final_trace"]
+            for o in ("", "@keep_plan=0")]
+    assert same[0] == same[1]
+
+
+def test_warm_walks_keep_a_prefix_of_the_rest_and_walk_on_at_the_step():
+    from agent_node.planners.shoot import warm_walks
+
+    rest = np.array([[0.5, 0.6], [0.5, 0.7], [0.5, 0.8]])
+    way = warm_walks(np.random.default_rng(0), np.array([0.5, 0.5]), rest, 6, 8, 0.1)
+    assert way.shape == (6, 8, 2) and np.array_equal(way[0, :3], rest)
+    pts = np.concatenate([np.repeat(np.array([[[0.5, 0.5]]]), 6, 0), way], axis=1)
+    steps = np.linalg.norm(np.diff(pts, axis=1), axis=-1)
+    # a chord across a reflection at the edge is shorter than the step walked
+    assert (steps <= 0.1 + 1e-12).all() and np.isclose(steps, 0.1).mean() > 0.8
+    assert (way >= 0).all() and (way <= 1).all()
+    for w in way:  # every walk starts with a prefix of the rest
+        assert np.allclose(w[0], rest[0])

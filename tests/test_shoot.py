@@ -9,7 +9,7 @@ import pytest
 from agent_node.core.episode import run_episode
 from agent_node.core.planner import Observation
 from agent_node.planners import make_planner, parse_spec
-from agent_node.planners.shoot import ShootConfig, ShootPlanner, heading_walk
+from agent_node.planners.shoot import ShootConfig, ShootPlanner, heading_walk, warm_walks
 from belief_service.core.field import new_belief
 from belief_service.core.scenario import Scenario
 
@@ -65,6 +65,35 @@ def test_warm_candidates_start_from_the_previous_plans_rest():
     for w in warm:  # every one keeps a prefix of it
         assert np.allclose(w[0], rest[0])
     assert p._warm_paths(where + 0.01, 4) is None  # not where the plan left the agent
+
+
+def walked_alone(rng, position, rest, n, horizon, step, turn):
+    """warm_walks as it was written first: each path walked on by itself."""
+    keep = rng.integers(1, len(rest) + 1, size=n)
+    keep[0] = len(rest)
+    seg = np.diff(np.vstack([position[None], rest]), axis=0)
+    heading0 = np.arctan2(seg[:, 1], seg[:, 0])
+    turns = rng.normal(0.0, turn, size=(n, horizon))
+    way = np.empty((n, horizon, 2))
+    for j, k in enumerate(keep):
+        way[j, :k] = rest[:k]
+        if k < horizon:
+            h = heading0[k - 1] + np.cumsum(turns[j, : horizon - k])
+            way[j, k:] = heading_walk(rest[k - 1], h[None], step)[0]
+    return way
+
+
+def test_warm_walks_in_one_batch_equal_each_path_walked_alone():
+    for trial in range(300):
+        r = np.random.default_rng(trial)
+        length = int(r.integers(1, 9))
+        horizon = int(r.integers(max(length, 2), 12))
+        position = r.uniform(0, 1, 2)  # rests that leave the map now and then
+        rest = np.clip(position + np.cumsum(r.normal(0, 0.3, (length, 2)), axis=0), 0, 1)
+        n = int(r.integers(1, 40))
+        args = (position, rest, n, horizon, 0.1, ShootConfig.turn)
+        got = warm_walks(np.random.default_rng(trial), *args)
+        assert np.array_equal(got, walked_alone(np.random.default_rng(trial), *args))
 
 
 def test_cem_scores_more_paths_and_does_not_do_worse_on_its_own_score():

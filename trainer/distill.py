@@ -39,7 +39,12 @@ from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
 from belief_service.core import atomic
 from trainer.bc import (  # lr_at reads steps, warmup, lr
-    Batches, ema_update, encode_all, evaluate, lr_at)
+    Batches,
+    ema_update,
+    encode_all,
+    evaluate,
+    lr_at,
+)
 from trainer.expert_data import ExpertData
 
 

@@ -26,7 +26,7 @@ import torch
 
 from agent_node.core.intent import fit_intent
 from agent_node.core.planner import Observation, Plan, cut_to_budget, peer_virtual_points
-from agent_node.planners.shoot import cem_refine, cold_walks, heading_walk
+from agent_node.planners.shoot import cem_refine, cold_walks, heading_walk, plan_rest, walks_on
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
 from agent_node.policy.observation import build_frame, laplacian_encoding
@@ -39,10 +39,12 @@ from belief_service.core.scenario import Scenario
 warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
 # the paper's rows: AID cloned from RIG-tree (PT, PT + FT) and from IntentMAIPP (PT, PT + FT);
-# `aid` is the project's best learned planner, a one-step student of `aid-ddim` (its 5-step
-# DDIM teacher); `aid-fast` the same student with half the candidates (docs/MODEL_CARD.md)
+# `aid` is the project's best learned planner: `aid-search-fast`'s one-call proposer searched
+# on with 112 paths a decision; `aid-onestep` the one-step student of `aid-ddim` (its 5-step
+# DDIM teacher) and `aid-fast` that student with half the candidates (docs/MODEL_CARD.md)
 BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft",
-                                   "aid", "aid-ddim", "aid-fast", "aid-search")}
+                                   "aid", "aid-onestep", "aid-ddim", "aid-fast", "aid-search",
+                                   "aid-search-fast")}
 ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
 
 
@@ -197,6 +199,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         self.generator.manual_seed(1_000_003 * seed + agent_id)
         self.rng = planner_rng(seed, agent_id)  # random_candidates' draws
         self.carry = None
+        self.kept = None  # (where the agent will stand, the chosen path's rest), for keep_plan
         self.last_plan = None
 
     def _static(self, obs: Observation) -> None:
@@ -285,13 +288,18 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
             walks = cold_walks(self.rng, obs.position, self.planning.random_candidates,
                                way.shape[1], sc.spacing)
             way = np.concatenate([way, walks])
+        kept = walks_on(self.rng, obs.position, self.kept, self.planning.keep_plan,
+                        way.shape[1], sc.spacing)
+        if kept is not None:
+            way = np.concatenate([way, kept])
         scored = self.score_with_peers and self.planning.peer_plans == "scored"
         peers = peer_virtual_points(obs.peers) if scored else np.zeros((0, 2))
         base = with_virtual(obs.belief, peers, self.virtual)
 
         def score(paths: np.ndarray) -> np.ndarray:  # waypoints past the budget left out
             return predicted_traces(base, paths, sc.mu_th, sc.beta, self.virtual,
-                                    cut_to_budget(obs.position, paths, obs.remaining))
+                                    cut_to_budget(obs.position, paths, obs.remaining),
+                                    self.planning.precision)
 
         traces = score(way)
         if self.planning.refine:
@@ -304,6 +312,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         execute = float(seg[: self.execute_waypoints].sum())
         self._keep_for_warm(obs.position, path)
+        self.kept = plan_rest(path, self.execute_waypoints)
         timings["score"] = time.perf_counter() - t0
         out = Plan(path=path, execute=execute, chosen=best,
                    intent=fit_intent(way.reshape(-1, 2) if self.planning.intent == "samples"

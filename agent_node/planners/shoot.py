@@ -35,7 +35,7 @@ from agent_node.core.planner import (
     peer_virtual_points,
 )
 from belief_service.core.field import planner_rng
-from belief_service.core.metric import predicted_traces, with_virtual
+from belief_service.core.metric import PRECISIONS, predicted_traces, with_virtual
 from belief_service.core.scenario import Scenario
 
 METHODS = ("random", "cem")
@@ -59,6 +59,7 @@ class ShootConfig:
     iterations: int = 3  # cem draws a decision
     elite: int = 8  # cem: paths the next draw is centred on
     intent: str = "samples"  # the Gaussian published: of every sampled waypoint, or the path's
+    precision: str = "double"  # scoring's cross-covariances in float64, or "single" (float32)
 
     def __post_init__(self) -> None:
         for name in ("candidates", "horizon", "execute_waypoints", "iterations", "elite"):
@@ -75,7 +76,8 @@ class ShootConfig:
             raise ShootError(f"shoot elite={self.elite} exceeds candidates={self.candidates}")
         if not self.step >= 0 or not self.turn >= 0:
             raise ShootError("shoot step and turn must be numbers >= 0")
-        for name, allowed in (("method", METHODS), ("intent", INTENTS)):
+        for name, allowed in (("method", METHODS), ("intent", INTENTS),
+                              ("precision", PRECISIONS)):
             if getattr(self, name) not in allowed:
                 raise ShootError(f"shoot {name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -112,8 +114,9 @@ def reflect(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def heading_walk(start: np.ndarray, headings: np.ndarray, step: float) -> np.ndarray:
-    """(C, T) absolute headings -> (C, T, 2) waypoints, one `step` each, reflected at the
-    edges; a mirrored step mirrors the rest of its path with it."""
+    """(C, T) absolute headings -> (C, T, 2) waypoints, one `step` each, from `start` (2,)
+    or one start a path (C, 2), reflected at the edges; a mirrored step mirrors the rest of
+    its path with it."""
     C, T = headings.shape
     way = np.empty((C, T, 2))
     pos = np.broadcast_to(np.asarray(start, float), (C, 2)).copy()
@@ -134,6 +137,50 @@ def cold_walks(rng: np.random.Generator, start: np.ndarray, n: int, horizon: int
     turns = np.concatenate([np.zeros((n, 1)), rng.normal(0.0, turn, size=(n, horizon - 1))],
                            axis=1)
     return heading_walk(start, first + np.cumsum(turns, axis=1), step)
+
+
+def warm_walks(rng: np.random.Generator, position: np.ndarray, rest: np.ndarray, n: int,
+               horizon: int, step: float, turn: float = ShootConfig.turn) -> np.ndarray:
+    """n paths of `horizon` waypoints from position that keep a random prefix of `rest`
+    (the previous plan's unwalked waypoints; the first path keeps all of it) and walk on
+    from its end, heading on from its last step."""
+    keep = rng.integers(1, len(rest) + 1, size=n)
+    keep[0] = len(rest)  # one keeps all of it
+    pts = np.vstack([position[None], rest])
+    seg = np.diff(pts, axis=0)
+    heading0 = np.arctan2(seg[:, 1], seg[:, 0])
+    turns = rng.normal(0.0, turn, size=(n, horizon))
+    # Every path walks on in one batch, as far as the shortest prefix needs; a path's first
+    # steps do not depend on its later ones, so each keeps the same bits as walked alone.
+    walked = horizon - int(keep.min())
+    t = np.arange(horizon)[None, :]
+    way = np.broadcast_to(rest[np.minimum(t, len(rest) - 1)], (n, horizon, 2)).copy()
+    if walked > 0:
+        tail = heading_walk(rest[keep - 1],
+                            heading0[keep - 1][:, None] + np.cumsum(turns[:, :walked], axis=1),
+                            step)
+        on = t >= keep[:, None]
+        rows, cols = np.nonzero(on)
+        way[rows, cols] = tail[rows, cols - keep[rows]]
+    return way
+
+
+def plan_rest(path: np.ndarray, executed: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(where the agent stands after `executed` waypoints of `path`, the path's rest), or
+    None when nothing is left: what `walks_on` warm-starts from at the next decision."""
+    if executed >= len(path):
+        return None
+    return path[executed - 1].copy(), path[executed:].copy()
+
+
+def walks_on(rng: np.random.Generator, position: np.ndarray,
+             rest: tuple[np.ndarray, np.ndarray] | None, n: int, horizon: int, step: float,
+             turn: float = ShootConfig.turn) -> np.ndarray | None:
+    """`warm_walks` from a `plan_rest`, or None: none asked for, no plan, or the agent is
+    not where that plan left it."""
+    if not n or rest is None or not np.allclose(position, rest[0], atol=1e-9):
+        return None
+    return warm_walks(rng, position, rest[1], n, horizon, step, turn)
 
 
 def circular_mean_std(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -183,24 +230,8 @@ class ShootPlanner(BasePlanner):
     def _warm_paths(self, position: np.ndarray, n: int) -> np.ndarray | None:
         """n paths that keep a random prefix of the previous plan's rest and walk on from
         its end, heading on from its last step; None if there is nothing to warm from."""
-        if not n or self.carry is None or not np.allclose(position, self.carry[0], atol=1e-9):
-            return None
-        rest = self.carry[1]
-        T, turn = self.config.horizon, self.config.turn
-        keep = self.rng.integers(1, len(rest) + 1, size=n)
-        keep[0] = len(rest)  # one keeps all of it
-        pts = np.vstack([position[None], rest])
-        seg = np.diff(pts, axis=0)
-        heading0 = np.arctan2(seg[:, 1], seg[:, 0])
-        turns = self.rng.normal(0.0, turn, size=(n, T))
-        way = np.empty((n, T, 2))
-        for j in range(n):
-            k = int(keep[j])
-            way[j, :k] = rest[:k]
-            if k < T:
-                h = heading0[k - 1] + np.cumsum(turns[j, : T - k])
-                way[j, k:] = heading_walk(rest[k - 1], h[None], self.step)[0]
-        return way
+        return walks_on(self.rng, position, self.carry, n, self.config.horizon, self.step,
+                        self.config.turn)
 
     def _draw(self, position: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -212,7 +243,8 @@ class ShootPlanner(BasePlanner):
     def _score(self, obs: Observation, base, way: np.ndarray) -> np.ndarray:
         sc = self.scenario
         mask = cut_to_budget(obs.position, way, obs.remaining)
-        return predicted_traces(base, way, sc.mu_th, sc.beta, "mean", mask)
+        return predicted_traces(base, way, sc.mu_th, sc.beta, "mean", mask,
+                                self.config.precision)
 
     def _refine(self, obs: Observation, base, way: np.ndarray, traces: np.ndarray):
         cfg = self.config
@@ -234,7 +266,7 @@ class ShootPlanner(BasePlanner):
         seg = np.linalg.norm(np.diff(np.vstack([obs.position[None], path]), axis=0), axis=1)
         execute = float(seg[: cfg.execute_waypoints].sum())
         ta = cfg.execute_waypoints
-        self.carry = (path[ta - 1].copy(), path[ta:].copy()) if ta < len(path) else None
+        self.carry = plan_rest(path, ta)
         sampled = way.reshape(-1, 2) if cfg.intent == "samples" else path
         t2 = time.perf_counter()
         return Plan(path=path, execute=execute, chosen=best,

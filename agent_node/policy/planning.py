@@ -46,6 +46,7 @@ INTENTS = ("samples", "path")
 PEER_INTENTS = ("fused", "ignored")
 PEER_PLANS = ("scored", "ignored")
 STRIDES = ("free", "spacing")
+PRECISIONS = ("double", "single")  # belief_service.core.metric.PRECISIONS
 
 
 class PlanningError(ValueError):
@@ -71,6 +72,8 @@ class PlanningConfig:
     refine: int = 0  # cross-entropy rounds of `candidates` walks after the network's draw
     elite: int = 8  # paths a refine round is centred on
     stride: str = "free"  # the sampled steps as drawn, or "spacing": each rescaled to it
+    precision: str = "double"  # scoring's cross-covariances in float64, or "single" (float32)
+    keep_plan: int = 0  # walks keeping the last plan's rest (the first all of it), as shoot's warm
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -94,12 +97,14 @@ class PlanningConfig:
             raise PlanningError(f"planning kernels must be one of {', '.join(KERNELS)}, "
                                 f"got {self.kernels!r}")
         for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS),
-                              ("peer_plans", PEER_PLANS), ("stride", STRIDES)):
+                              ("peer_plans", PEER_PLANS), ("stride", STRIDES),
+                              ("precision", PRECISIONS)):
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
         positive_int("elite", self.elite)
-        for name in ("warm_candidates", "warm_level", "random_candidates", "hold", "refine"):
+        for name in ("warm_candidates", "warm_level", "random_candidates", "hold", "refine",
+                     "keep_plan"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise PlanningError(f"planning {name} must be an integer >= 0, got {v!r}")
@@ -115,6 +120,9 @@ class PlanningConfig:
         if self.sampler == "direct" and self.steps not in (None, 1):
             raise PlanningError(f"planning steps={self.steps}: sampler 'direct' makes one "
                                 "network call")
+        if self.precision == "single" and self.virtual != "mean":
+            raise PlanningError("planning precision=single needs virtual=mean (with values "
+                                "0 the float32 error flips the interest test)")
         if self.execute_waypoints > horizon:
             raise PlanningError(f"planning execute_waypoints={self.execute_waypoints} exceeds "
                                 f"the policy's horizon of {horizon} waypoints")
@@ -182,7 +190,8 @@ FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sam
                "steps": int, "eta": float, "warm_candidates": int, "warm_level": int,
                "kernels": str, "intent": str, "peer_intents": str,
                "peer_plans": str, "random_candidates": int, "hold": int,
-               "refine": int, "elite": int, "stride": str}
+               "refine": int, "elite": int, "stride": str, "precision": str,
+               "keep_plan": int}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:

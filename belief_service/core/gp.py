@@ -15,19 +15,22 @@ from scipy.spatial.distance import cdist
 SQRT3 = np.sqrt(3.0)
 
 
-def matern32(a: np.ndarray, b: np.ndarray, length_scale: float, prior_var: float = 1.0):
-    """Matern 3/2 covariance between point sets a (n,2) and b (m,2)."""
+def matern32(a: np.ndarray, b: np.ndarray, length_scale: float, prior_var: float = 1.0,
+             dtype=np.float64):
+    """Matern 3/2 covariance between point sets a (n,2) and b (m,2); the distances are
+    float64, the kernel's passes run in `dtype`."""
     # scipy's cdist sums (a - b)^2 per coordinate in C, and the in-place steps below repeat
     # prior_var * (1 + r) * exp(-r) operation for operation: bit-identical to the (n, m, 2)
     # broadcast form (tests/test_core.py), with no temporaries: 2.5x faster at 256 x 900,
     # the planners' scoring size. Rows go in blocks of about _BLOCK entries, which stay in
     # cache through the five passes (every entry is computed alone: the same bits).
     a = np.asarray(a, dtype=float)
-    out = np.empty((len(a), len(b)))
+    out = np.empty((len(a), len(b)), dtype=dtype)
     step = max(1, _BLOCK // max(1, len(b)))
     for i in range(0, len(a), step):
-        _matern_from_distance(cdist(a[i:i + step], b), length_scale, prior_var,
-                              out[i:i + step])
+        r = cdist(a[i:i + step], b)
+        _matern_from_distance(r if dtype == np.float64 else r.astype(dtype), length_scale,
+                              prior_var, out[i:i + step])
     return out
 
 

@@ -22,6 +22,7 @@ VIRTUAL_MODES = ("zero", "mean")
 _PAD_NOISE = 1e12  # padded candidate points get this noise: they carry no information
 SCORING_ENV = "AID_SCORING"  # "reference": the earlier scoring path, for comparisons
 PRUNE_MARGIN = 1e-9  # how far below mu_th the zero-mode bound must put a grid point
+PRECISIONS = ("double", "single")  # the candidates' cross-covariance work in float64 or float32
 
 
 def reference_scoring() -> bool:
@@ -82,12 +83,15 @@ def with_virtual(gp: GP, points: np.ndarray, mode: VirtualValue) -> GP | Virtual
 
 def predicted_traces(gp: GP | VirtualBelief, candidates: np.ndarray, mu_th: float,
                      beta: float, mode: VirtualValue,
-                     mask: np.ndarray | None = None) -> np.ndarray:
+                     mask: np.ndarray | None = None,
+                     precision: str = "double") -> np.ndarray:
     """Predicted covariance trace after measuring along each candidate, vectorised.
 
     candidates: (C, m, 2) virtual measurement points; mask (C, m) marks real ones (padding
     lets candidates of different lengths share one batch). The high-interest area is
-    re-predicted from the virtual values, as the reference does.
+    re-predicted from the virtual values, as the reference does. precision "single" runs
+    the candidates' cross-covariance with the grid in float32: faster, an approximation
+    (docs/SCORING.md, "Single precision"); the reference path is always double.
     """
     cand = np.asarray(candidates, dtype=float)
     C, m, _ = cand.shape
@@ -95,12 +99,18 @@ def predicted_traces(gp: GP | VirtualBelief, candidates: np.ndarray, mu_th: floa
         mask = np.ones((C, m), dtype=bool)
     if mode not in VIRTUAL_MODES:
         raise ValueError(f"unknown virtual value mode {mode!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown scoring precision {precision!r} (use 'double' or 'single')")
+    if precision == "single" and mode != "mean":
+        # Values 0 move the mean, and the interest test flips on float32's error: traces
+        # moved by up to 3.5% on random beliefs, against 7e-6 in `mean` mode.
+        raise ValueError("scoring precision 'single' needs virtual values 'mean'")
     if reference_scoring():
         base = gp.gp() if isinstance(gp, VirtualBelief) else gp
         return _reference_traces(base, cand, mask, mu_th, beta, mode)
     from belief_service.core.scoring import fast_traces
 
-    return fast_traces(gp, cand, mask, mu_th, beta, mode)
+    return fast_traces(gp, cand, mask, mu_th, beta, mode, single=precision == "single")
 
 
 def _reference_traces(gp: GP, cand: np.ndarray, mask: np.ndarray, mu_th: float, beta: float,

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_triangular
 
-from belief_service.core.gp import GP, matern32_blocks
+from belief_service.core.gp import GP, matern32, matern32_blocks
 from belief_service.core.metric import _PAD_NOISE, PRUNE_MARGIN, VirtualBelief, high_interest
 
 
@@ -137,8 +137,10 @@ def peer_block(vb: VirtualBelief, cols: np.ndarray) -> PeerBlock:
 
 
 def fast_traces(base: GP | VirtualBelief, cand: np.ndarray, mask: np.ndarray, mu_th: float,
-                beta: float, mode: str) -> np.ndarray:
-    """predicted_traces (same arguments, same function), computed as the module says."""
+                beta: float, mode: str, single: bool = False) -> np.ndarray:
+    """predicted_traces (same arguments, same function), computed as the module says.
+    single: the cross-covariance with the grid and each candidate's finish in float32
+    (the solves against the belief, the m x m factors and the sums stay float64)."""
     if isinstance(base, VirtualBelief):
         gp, vb = base.belief, base
         if gp.n != vb.size:
@@ -191,9 +193,13 @@ def fast_traces(base: GP | VirtualBelief, cand: np.ndarray, mask: np.ndarray, mu
         keep = zero_mode_keep(mean_g, var_g, z, mu_th, beta)
         cols, mean_g, var_g = cols[keep], mean_g[keep], var_g[keep]
         blocks = [(vu, w, vg, c[keep]) for vu, w, vg, c in blocks]
-    kug = gp.kernel(uniq, gp.grid[cols])  # posterior cross-covariance (U, G')
-    for vu, _, vg, c in blocks:
-        kug -= vu.T @ vg[:, c]
+    dtype = np.float32 if single else np.float64
+    kug = matern32(uniq, gp.grid[cols], gp.length_scale, gp.prior_var, dtype)  # (U, G')
+    for vu, _, vg, c in blocks:  # minus what the belief and the peers explain already
+        kug -= vu.T.astype(dtype, copy=False) @ vg[:, c].astype(dtype, copy=False)
+    if single:
+        linv, z = linv.astype(dtype), None if mode != "zero" else z.astype(dtype)
+        var_g, mean_g = var_g.astype(dtype), mean_g.astype(dtype)
     # Candidates a few at a time, so the (c, m, G') products stay in cache between the
     # steps (each candidate's score is computed alone: the same numbers as all at once).
     full = np.zeros((C, G))  # summed over a full grid row, zeros elsewhere: the earlier order
