@@ -31,9 +31,15 @@ ABLATION = "intent_ablation_episodes.csv"
 REFINE = "refine_validation_episodes.csv"
 REFINE_TEST = "refine_test_episodes.csv"
 SUITE = "suite_validation_episodes.csv"
+SUITE_AID = "suite_aid_episodes.csv"  # aid's run of the whole suite, agents=20 included
 PROPOSALS = "proposals_validation_episodes.csv"
 PROPOSALS_TEST = "proposals_test_episodes.csv"
 EQUAL_TIME = "proposals_equal_time_episodes.csv"
+TARGETS = "targets_test_episodes.csv"  # every planner of the targets' run, 3 and 5 agents
+ONE_CALL = "one_call_test_episodes.csv"  # aid-search-fast's run, 3 and 5 agents
+TEAMS = "targets_teams_episodes.csv"  # 10 and 20 agents
+SHOOT_MORE = "targets_shoot_episodes.csv"  # shoot with as many paths as aid-search-fast, and 4x
+AID_TARGETS = "aid_targets_episodes.csv"  # aid's targets run: 3, 5, 10 agents (0-99), 20 (0-19)
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
@@ -135,7 +141,7 @@ def table_all_planners_paired() -> str:
 def table_one_step() -> str:
     """The one-step students against their teacher and the baselines, one run."""
     g = episodes(ONE_STEP)
-    order = ["aid", "aid-fast", "aid-ddim", "aid-ddim@candidates=32,warm_candidates=16",
+    order = ["aid-onestep", "aid-fast", "aid-ddim", "aid-ddim@candidates=32,warm_candidates=16",
              "greedy", "rigtree", "rigtree-naive"]
     lines = ["| planner | 3 agents | 5 agents | 10 agents | decision p50 (ms), 3 / 5 / 10 |",
              "|---|---|---|---|---|"]
@@ -149,9 +155,9 @@ def table_one_step() -> str:
 
 def table_one_step_paired() -> str:
     g, teacher = episodes(ONE_STEP), episodes(ALL)
-    rows = [("aid", "greedy", g), ("aid-fast", "greedy", g),
+    rows = [("aid-onestep", "greedy", g), ("aid-fast", "greedy", g),
             ("aid-fast", "aid-ddim@candidates=32,warm_candidates=16", g),
-            ("aid", "aid-ddim", teacher), ("aid-fast", "aid-ddim", teacher)]
+            ("aid-onestep", "aid-ddim", teacher), ("aid-fast", "aid-ddim", teacher)]
     lines = ["| A minus B | 3 agents | 5 agents | 10 agents |", "|---|---|---|---|"]
     for a, b, src in rows:
         where = " (B from all_planners_episodes.csv)" if src is teacher else ""
@@ -165,7 +171,7 @@ def table_readme() -> str:
     g, one = episodes(ALL), episodes(ONE_STEP)
     rows = [(p, g) for p in ("rigtree", "rigtree-pm", "diffusion", "diffusion-ft",
                              "intentmaipp", "diffusion-im", "diffusion-im-ft", "greedy",
-                             "aid-ddim")] + [(p, one) for p in ("aid", "aid-fast")]
+                             "aid-ddim")] + [(p, one) for p in ("aid-onestep", "aid-fast")]
     lines = ["| planner | 3 agents | 5 agents | 10 agents | time per episode | the paper's row |",
              "|---|---|---|---|---|---|"]
     for p, src in rows:
@@ -199,17 +205,18 @@ def table_search(name: str = SEARCH, bases: tuple[str, ...] = ("greedy", "shoot"
 
 def table_refine(name: str = REFINE) -> str:
     """The network's proposals searched on (`refine`) against the search alone with as many
-    paths scored a decision (cem draws of 64): each row paired with `aid` and with its twin."""
+    paths scored a decision (cem draws of 64): each row paired with `aid-onestep` and with
+    its twin."""
     g = episodes(name)
-    twin = {"aid@refine=1": "shoot@candidates=64,method=cem,iterations=2",
-            "aid@refine=2": "shoot@candidates=64,method=cem,iterations=3"}
+    twin = {"aid-onestep@refine=1": "shoot@candidates=64,method=cem,iterations=2",
+            "aid-onestep@refine=2": "shoot@candidates=64,method=cem,iterations=3"}
     lines = ["| planner | paths scored | trace | time per episode | decision p50 (ms) "
-             "| minus `aid` | minus the search alone |", "|---|---|---|---|---|---|---|"]
+             "| minus `aid-onestep` | minus the search alone |", "|---|---|---|---|---|---|---|"]
     for p in dict.fromkeys(p for p, _ in g):
         eps = g[(p, 3)]
         scored = (64 * (1 + int(p.rpartition("=")[2]) - ("shoot" in p)) if "=" in p
-                  else 64 if p == "aid" else "")
-        vs_aid = diff(g[("aid", 3)], eps) if p != "aid" else ""
+                  else 64 if p == "aid-onestep" else "")
+        vs_aid = diff(g[("aid-onestep", 3)], eps) if p != "aid-onestep" else ""
         vs_twin = diff(g[(twin[p], 3)], eps) if p in twin else ""
         lines.append(f"| `{p}` | {scored} | {mean(traces(eps)):.2f} +- {std(traces(eps)):.2f} | "
                      f"{mean([e['wall_time_s'] for e in eps]):.2f} s | "
@@ -217,10 +224,10 @@ def table_refine(name: str = REFINE) -> str:
     return "\n".join(lines)
 
 
-def table_suite() -> str:
+def table_suite(name: str = SUITE) -> str:
     """Each member of the validation suite: `greedy`'s trace, and each other planner's
     paired with it (the CSV's `member` column names the member)."""
-    groups = episodes(SUITE, by_member=True)
+    groups = episodes(name, by_member=True)
     members = list(dict.fromkeys(m for m, _ in groups))
     others = [p for p in dict.fromkeys(p for _, p in groups) if p != "greedy"]
     lines = ["| member | `greedy` | " + " | ".join(f"`{p}` minus `greedy`" for p in others)
@@ -232,24 +239,27 @@ def table_suite() -> str:
             d = paired(base, groups[(m, p)], 10000)
             lo, hi = d["trace_diff_ci95"]
             pct = 100 * d["trace_diff_mean"] / mean(traces(base))
-            cells.append(f"{d['trace_diff_mean']:+.2f} [{lo:+.2f}, {hi:+.2f}] ({pct:+.0f}%), "
-                         f"{d['wins']}/{d['seeds']}")
-        lines.append(f"| {m} | {mean(traces(base)):.2f} | " + " | ".join(cells) + " |")
+            k = 2 if mean(traces(base)) >= 1 else 3  # a 20-agent member's traces are small
+            cells.append(f"{d['trace_diff_mean']:+.{k}f} [{lo:+.{k}f}, {hi:+.{k}f}] "
+                         f"({pct:+.0f}%), {d['wins']}/{d['seeds']}")
+        lines.append(f"| {m} | {num(mean(traces(base)))} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def table_intent_ablation() -> str:
-    """`aid` with its intent changed, paired with `aid` per team size (test seeds)."""
+    """`aid-onestep` with its intent changed, paired with `aid-onestep` per team size (test
+    seeds)."""
     g = episodes(ABLATION)
     sizes = sorted({n for _, n in g})
-    order = list(dict.fromkeys(p for p, _ in g if p != "aid"))
+    order = list(dict.fromkeys(p for p, _ in g if p != "aid-onestep"))
     lines = ["| planner | " + " | ".join(f"{n} agents" for n in sizes) + " |",
              "|---|" + "---|" * len(sizes)]
-    lines.append("| `aid` | " + " | ".join(
-        f"{mean(traces(g[('aid', n)])):.2f}{seeds_note(g[('aid', n)])}" for n in sizes) + " |")
+    base = "aid-onestep"
+    lines.append(f"| `{base}` | " + " | ".join(
+        f"{mean(traces(g[(base, n)])):.2f}{seeds_note(g[(base, n)])}" for n in sizes) + " |")
     for p in order:
-        lines.append(f"| `{p}` minus `aid` | " + " | ".join(
-            diff(g[("aid", n)], g[(p, n)]) if (p, n) in g else "" for n in sizes) + " |")
+        lines.append(f"| `{p}` minus `aid-onestep` | " + " | ".join(
+            diff(g[("aid-onestep", n)], g[(p, n)]) if (p, n) in g else "" for n in sizes) + " |")
     return "\n".join(lines)
 
 
@@ -270,6 +280,57 @@ def table_proposals(name: str = PROPOSALS) -> str:
     return "\n".join(lines)
 
 
+def num(x: float) -> str:
+    return f"{x:.2f}" if abs(x) >= 1 else f"{x:.3f}"
+
+
+def pct_diff(base: list[dict], other: list[dict]) -> str:
+    """other minus base per seed: mean [95% CI] (percent of base's mean), wins/seeds."""
+    p = paired(base, other, 10000)
+    lo, hi = p["trace_diff_ci95"]
+    m = mean(traces(base))
+    d = 2 if m >= 1 else 3
+    return (f"{p['trace_diff_mean']:+.{d}f} [{lo:+.{d}f}, {hi:+.{d}f}] "
+            f"({100 * p['trace_diff_mean'] / m:+.0f}%), {p['wins']}/{p['seeds']}")
+
+
+def table_teams(name: str, bases: tuple[str, ...]) -> str:
+    """A row per planner and team size of one run: trace, time per episode and decision
+    p50, paired with each of `bases` on the same seeds."""
+    g = episodes(name)
+    lines = ["| planner | agents | seeds | trace | time per episode | decision p50 (ms) | "
+             + " | ".join(f"minus `{b}`" for b in bases) + " |",
+             "|---|---|---|---|---|---|" + "---|" * len(bases)]
+    for n in sorted({n for _, n in g}):
+        for p in dict.fromkeys(p for p, m in g if m == n):
+            eps = g[(p, n)]
+            s = sorted(e["seed"] for e in eps)
+            vs = [pct_diff(g[(b, n)], eps) if b != p and (b, n) in g else "" for b in bases]
+            lines.append(f"| `{p}` | {n} | {s[0]}-{s[-1]} | {num(mean(traces(eps)))} | "
+                         f"{mean([e['wall_time_s'] for e in eps]):.2f} s | "
+                         f"{median([e['decision_ms_p50'] for e in eps]):.1f} | "
+                         + " | ".join(vs) + " |")
+    return "\n".join(lines)
+
+
+def table_readme_aid() -> str:
+    """README's second table: `aid` and what it is set beside, mean trace at each team size
+    of its targets run and time per episode, with `aid` minus `greedy` in percent."""
+    g = episodes(AID_TARGETS)
+    sizes = sorted({n for _, n in g})
+    order = [p for p in ("greedy", "shoot", "shoot@candidates=256", CEM + ",precision=single",
+                         "aid-onestep", "aid") if all((p, n) in g for n in sizes)]
+    lines = ["| planner | " + " | ".join(f"{n} agents" for n in sizes) + " | time per episode |",
+             "|---|" + "---|" * len(sizes) + "---|"]
+    label = {CEM + ",precision=single": "`cem` 64x3"}
+    for p in order:
+        lines.append(f"| {label.get(p, f'`{p}`')} | "
+                     + " | ".join(num(mean(traces(g[(p, n)]))) for n in sizes)
+                     + " | " + " / ".join(f"{mean([e['wall_time_s'] for e in g[(p, n)]]):.2f}"
+                                          for n in sizes) + " s |")
+    return "\n".join(lines)
+
+
 TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_planners_paired,
           "one-step": table_one_step, "one-step-paired": table_one_step_paired,
           "readme": table_readme, "search": table_search,
@@ -278,7 +339,14 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "refine-test": lambda: table_refine(REFINE_TEST), "suite": table_suite,
           "proposals": table_proposals,
           "proposals-test": lambda: table_search(PROPOSALS_TEST, ("greedy", "shoot", CEM)),
-          "equal-time": lambda: table_search(EQUAL_TIME, ("aid-search",))}
+          "equal-time": lambda: table_search(EQUAL_TIME, ("aid-search",)),
+          "targets": lambda: table_teams(TARGETS, ("greedy", "aid-search")),
+          "one-call": lambda: table_teams(ONE_CALL, ("greedy", "aid-search-fast")),
+          "targets-teams": lambda: table_teams(TEAMS, ("greedy", "aid-search-fast")),
+          "targets-shoot": lambda: table_teams(SHOOT_MORE, ("greedy", "aid-search-fast")),
+          "aid-targets": lambda: table_teams(AID_TARGETS, ("greedy", "aid")),
+          "readme-aid": table_readme_aid,
+          "suite-aid": lambda: table_suite(SUITE_AID)}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
