@@ -47,7 +47,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
                                 "intent": "samples", "peer_intents": "fused",
                                 "peer_plans": "scored", "random_candidates": 0, "hold": 0,
                                 "refine": 0, "elite": 8, "stride": "free",
-                                "precision": "double", "keep_plan": 0}
+                                "precision": "double", "keep_plan": 0, "blind": "none"}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -68,6 +68,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
     ({"candidate": 5}, "unknown keys ['candidate']"),
     ({"kernels": "onnx"}, "kernels must be one of conv, gemm"),
     ({"stride": "long"}, "stride must be one of free, spacing"),
+    ({"blind": "truth"}, "blind must be one of none, mean, std"),
 ])
 def test_invalid_planning_is_refused_with_the_reason(tmp_path, block, reason):
     tiny(tmp_path / "ck")
@@ -220,6 +221,40 @@ def test_intent_ablations_change_what_is_published_and_what_is_seen(tmp_path):
     assert mixed.info["candidates"] == 4 + 6
     with pytest.raises(ValueError, match="peer_intents must be one of fused, ignored"):
         parse_spec(f"diffusion:{ck}@peer_intents=maybe")
+
+
+def test_blind_hides_one_input_and_leaves_the_others():
+    from agent_node.policy.observation import Frame, blind_frame
+
+    rng = np.random.default_rng(0)
+    frame = Frame(rng.random((7, 5)).astype(np.float32),
+                  np.array([0.2, 0.9, 1.7, 0.4], dtype=np.float32))
+    for what, col in (("mean", 2), ("std", 3)):
+        out = blind_frame(frame, what, budget=3.0)
+        assert np.allclose(out.node_feats[:, col], frame.node_feats[:, col].mean())
+        others = [c for c in range(5) if c != col]
+        assert np.array_equal(out.node_feats[:, others], frame.node_feats[:, others])
+        assert np.array_equal(out.agent_feats, frame.agent_feats)
+    budget, centre = blind_frame(frame, "budget", 3.0), blind_frame(frame, "position", 3.0)
+    assert list(budget.agent_feats) == pytest.approx([0.2, 0.9, 1.5, 0.4])
+    assert list(centre.agent_feats) == pytest.approx([0.5, 0.5, 1.7, 0.4])
+    assert np.array_equal(blind_frame(frame, "previous", 3.0).node_feats, frame.node_feats)
+
+
+def test_blind_previous_encodes_one_frame_twice(tmp_path):
+    """With blind=previous the network sees frame t where frame t-1 goes: the condition's
+    halves are equal at every decision, not only the first."""
+    ck = tiny(tmp_path / "ck", PlanningConfig(candidates=4, virtual="mean"))
+    planners = [make_planner(f"diffusion:{ck}@blind=previous") for _ in range(2)]
+    conds = []
+    for p in planners:
+        cond = p._condition
+        p._condition = lambda *a, cond=cond: conds.append(cond(*a)) or conds[-1]
+    episode(planners)
+    assert len(conds) > 4
+    assert all(torch.equal(*c.chunk(2, dim=-1)) for c in conds)
+    assert episode([make_planner(f"diffusion:{ck}") for _ in range(2)])["final_trace"] != \
+        episode([make_planner(f"diffusion:{ck}@blind=previous") for _ in range(2)])["final_trace"]
 
 
 def test_stride_spacing_walks_the_networks_headings_at_the_measurement_spacing(tmp_path):

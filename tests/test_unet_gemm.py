@@ -10,7 +10,7 @@ from torch import nn
 
 from agent_node.core.episode import run_episode
 from agent_node.planners import make_planner
-from agent_node.planners.diffusion import _TRACED
+from agent_node.planners.traced import _TRACED
 from agent_node.policy.checkpoint import save_checkpoint
 from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder

@@ -13,11 +13,9 @@ DDPM), overridable per spec.
 
 from __future__ import annotations
 
-import logging
 import os
 import time
 import warnings
-import weakref
 from dataclasses import replace
 from pathlib import Path
 
@@ -27,10 +25,10 @@ import torch
 from agent_node.core.intent import fit_intent
 from agent_node.core.planner import Observation, Plan, cut_to_budget, peer_virtual_points
 from agent_node.planners.shoot import cem_refine, cold_walks, heading_walk, plan_rest, walks_on
+from agent_node.planners.traced import attention_bias, traced_graph, traced_unet
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
-from agent_node.policy.observation import build_frame, laplacian_encoding
-from agent_node.policy.unet_gemm import GemmUnet
+from agent_node.policy.observation import blind_frame, build_frame, laplacian_encoding
 from belief_service.core.field import planner_rng
 from belief_service.core.metric import VirtualValue, predicted_traces, with_virtual
 from belief_service.core.scenario import Scenario
@@ -58,8 +56,6 @@ def resolve_checkpoint(name: str, ckpt: str | None) -> Path:
     return Path(ckpt) if ckpt else checkpoint_root() / BUNDLED[name]
 
 
-log = logging.getLogger(__name__)
-_TRACED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # unet -> {(batch, kernels): fast}
 _POLICIES: dict[tuple, LoadedPolicy] = {}
 
 
@@ -140,40 +136,11 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         self.roadmap = None  # the attention mask depends on the new config: rebuild
 
     def _fast(self, unet):
-        """The U-Net traced and frozen for this batch size: at 5 candidates x 8 steps a
-        denoising call is all call overhead, and tracing (with oneDNN off for convolutions
-        this small) measured 2-2.5x faster here. With planning kernels "gemm", the GEMM
-        re-layout of the same weights (agent_node/policy/unet_gemm.py), its body traced.
-        Traced once per module, batch and kernels per process (each trace keeps compiled
-        graphs alive: tracing per episode grew a bench worker to 11 GB). Falls back to the
-        module if tracing fails."""
+        """The U-Net traced for this batch size and kernels (planners/traced.py)."""
         if self.device.type != "cpu":
             return unet
-        kernels = self.planning.kernels
-        cache = _TRACED.setdefault(unet, {})
-        key = (self.candidates, kernels)
-        if key not in cache:
-            B, cond_dim = self.candidates, self.policy.config.cond_dim
-            x = torch.zeros(B, unet.horizon, unet.action_dim)
-            k = torch.zeros(B, dtype=torch.long)
-            c = torch.zeros(B, cond_dim)
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    if kernels == "gemm":
-                        gemm = GemmUnet(unet.eval()).eval()  # freezing needs eval mode
-                        with torch.backends.mkldnn.flags(enabled=False):
-                            body = torch.jit.freeze(torch.jit.trace(
-                                gemm.body, (x, *gemm.film_terms(k[:1], c[:1]))))
-                        gemm.body = body
-                        cache[key] = gemm
-                    else:
-                        cache[key] = torch.jit.freeze(torch.jit.trace(unet.eval(), (x, k, c)))
-            except Exception as e:  # an exotic module tracing cannot follow: run it as it is
-                log.warning("diffusion planner: tracing the U-Net failed (%s); running it "
-                            "untraced, which is slower", e)
-                cache[key] = GemmUnet(unet).eval() if kernels == "gemm" else unet
-        return cache[key]
+        return traced_unet(unet, self.candidates, self.planning.kernels,
+                           self.policy.config.cond_dim)
 
     def _onednn(self) -> bool:
         """oneDNN convolutions on CPU only from ONEDNN_MIN_BATCH candidates: below it they
@@ -186,10 +153,17 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         return self.device.type != "cpu" or self.candidates >= ONEDNN_MIN_BATCH
 
     def warm_up(self) -> None:
-        """Trace the denoisers for this candidate count now, not at the first decision."""
-        self._fast(self.policy.denoiser)
-        if self.policy.ft_denoiser is not None:
-            self._fast(self.policy.ft_denoiser)
+        """Trace the denoisers for this candidate count, and the encoders for the default
+        roadmap's size, now, not at the first decision."""
+        p = self.policy
+        self._fast(p.denoiser)
+        if p.ft_denoiser is not None:
+            self._fast(p.ft_denoiser)
+        if self.device.type == "cpu" and p.config.attention != "full":
+            n = self.scenario.roadmap_nodes + 1  # the PRM's nodes and the start point
+            bias = attention_bias(torch.ones(n, n, dtype=torch.bool))
+            for encoder in (e for e in (p.encoder, p.ft_encoder) if e is not None):
+                traced_graph(encoder.graph, n, bias)
 
     def reset(self, scenario: Scenario, seed: int, agent_id: int) -> None:
         self.scenario = scenario
@@ -208,14 +182,17 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         self.pos_enc = torch.from_numpy(laplacian_encoding(obs.roadmap)).to(self.device)
         nb = torch.from_numpy(obs.roadmap.neighbors).to(self.device)
         self.allowed = (None if self.policy.config.attention == "full"
-                        else neighbor_mask(nb, len(obs.roadmap.nodes)))
+                        else attention_bias(neighbor_mask(nb, len(obs.roadmap.nodes))))
 
     def _condition(self, encoder, key: str, node: torch.Tensor, agent: torch.Tensor):
         """Condition (1, 2d) from frames t-1 and t. A frame's embedding depends on that frame
         alone, so frame t's is kept and reused as frame t-1 next time: one encoder pass a
         decision, not two."""
-        z = encoder.graph(node, self.pos_enc, agent, self.allowed)
-        before = self.previous.get(key, z)
+        graph = encoder.graph
+        if self.device.type == "cpu":
+            graph = traced_graph(graph, len(self.roadmap.nodes), self.allowed)
+        z = graph(node, self.pos_enc, agent, self.allowed)
+        before = z if self.planning.blind == "previous" else self.previous.get(key, z)
         self.previous[key] = z
         return torch.cat([before, z], dim=-1)
 
@@ -227,6 +204,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
             self._static(obs)
         seen = obs if self.planning.peer_intents == "fused" else replace(obs, peers={})
         frame = build_frame(seen, obs.roadmap, self.scenario.mu_th)
+        if self.planning.blind != "none":
+            frame = blind_frame(frame, self.planning.blind, self.scenario.budget)
         node = torch.from_numpy(frame.node_feats)[None].to(self.device)
         agent = torch.from_numpy(frame.agent_feats)[None].to(self.device)
         t1 = time.perf_counter()

@@ -54,6 +54,23 @@ def build_frame(obs: Observation, roadmap: Roadmap, mu_th: float) -> Frame:
     return Frame(node.astype(np.float32), agent.astype(np.float32))
 
 
+def blind_frame(frame: Frame, what: str, budget: float) -> Frame:
+    """The frame with one input hidden (planning `blind`, an ablation): "mean" and "std"
+    keep the feature's average over the nodes and lose where it varies; "budget" reads half
+    the scenario's budget; "position" puts the agent at the map's centre."""
+    node, agent = frame.node_feats.copy(), frame.agent_feats.copy()
+    if what in ("mean", "std"):
+        col = 2 if what == "mean" else 3
+        node[:, col] = node[:, col].mean()
+    elif what == "budget":
+        agent[2] = budget / 2
+    elif what == "position":
+        agent[:2] = 0.5
+    elif what not in ("none", "previous"):  # "previous" is the encoder's frame t-1
+        raise ValueError(f"unknown input to hide {what!r}")
+    return Frame(node, agent)
+
+
 class ObservationBuilder:
     """Keeps frame t-1 for one agent; the first frame is duplicated at the start."""
 

@@ -18,7 +18,11 @@ Each field of PlanningConfig is documented on its line below. What needs more th
   statistically, not bit for bit); a GPU runs the convolutions either way.
 - Ablations: `intent` "path" publishes the chosen path's Gaussian instead of all sampled
   waypoints'; `peer_intents` "ignored" gives the network zeros where the peers' fused intent
-  goes; `peer_plans` "ignored" scores without the peers' planned waypoints.
+  goes; `peer_plans` "ignored" scores without the peers' planned waypoints; `blind` hides
+  one more input from the network: "mean" or "std" sets the nodes' GP mean or standard
+  deviation to its average over the nodes, "budget" the remaining budget to half the
+  scenario's, "position" the agent's position to the map's centre (the nodes' positions
+  relative to it stay), "previous" gives frame t where frame t-1 goes.
 - Search beside the network: `random_candidates` R scores R heading random walks (`shoot`'s
   cold draws, from the planner's own seeded stream) beside the network's; `refine` R runs R
   rounds of the cross-entropy method (`shoot`'s) after the network's draw, each drawing
@@ -47,6 +51,7 @@ PEER_INTENTS = ("fused", "ignored")
 PEER_PLANS = ("scored", "ignored")
 STRIDES = ("free", "spacing")
 PRECISIONS = ("double", "single")  # belief_service.core.metric.PRECISIONS
+BLIND = ("none", "mean", "std", "budget", "position", "previous")
 
 
 class PlanningError(ValueError):
@@ -74,6 +79,7 @@ class PlanningConfig:
     stride: str = "free"  # the sampled steps as drawn, or "spacing": each rescaled to it
     precision: str = "double"  # scoring's cross-covariances in float64, or "single" (float32)
     keep_plan: int = 0  # walks keeping the last plan's rest (the first all of it), as shoot's warm
+    blind: str = "none"  # an input hidden from the network (an ablation; see above)
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -98,7 +104,7 @@ class PlanningConfig:
                                 f"got {self.kernels!r}")
         for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS),
                               ("peer_plans", PEER_PLANS), ("stride", STRIDES),
-                              ("precision", PRECISIONS)):
+                              ("precision", PRECISIONS), ("blind", BLIND)):
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
@@ -191,7 +197,7 @@ FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sam
                "kernels": str, "intent": str, "peer_intents": str,
                "peer_plans": str, "random_candidates": int, "hold": int,
                "refine": int, "elite": int, "stride": str, "precision": str,
-               "keep_plan": int}
+               "keep_plan": int, "blind": str}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
