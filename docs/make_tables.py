@@ -40,6 +40,7 @@ ONE_CALL = "one_call_test_episodes.csv"  # aid-search-fast's run, 3 and 5 agents
 TEAMS = "targets_teams_episodes.csv"  # 10 and 20 agents
 SHOOT_MORE = "targets_shoot_episodes.csv"  # shoot with as many paths as aid-search-fast, and 4x
 AID_TARGETS = "aid_targets_episodes.csv"  # aid's targets run: 3, 5, 10 agents (0-99), 20 (0-19)
+INPUTS = "input_ablation_episodes.csv"  # aid with one input hidden (planning blind)
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
@@ -102,10 +103,10 @@ def seeds_note(eps: list[dict]) -> str:
     return "" if s == list(range(100)) else f" (seeds {s[0]}-{s[-1]})"
 
 
-def diff(base: list[dict], other: list[dict]) -> str:
+def diff(base: list[dict], other: list[dict], places: int = 2) -> str:
     p = paired(base, other, 10000)
     lo, hi = p["trace_diff_ci95"]
-    return (f"{p['trace_diff_mean']:+.2f} [{lo:+.2f}, {hi:+.2f}], "
+    return (f"{p['trace_diff_mean']:+.{places}f} [{lo:+.{places}f}, {hi:+.{places}f}], "
             f"{p['wins']}/{p['seeds']}")
 
 
@@ -263,6 +264,30 @@ def table_intent_ablation() -> str:
     return "\n".join(lines)
 
 
+def table_inputs() -> str:
+    """`aid` with one input hidden from the network, in its block and with its proposals
+    alone (refine=0, keep_plan=0), each paired with the same block seeing everything."""
+    g = episodes(INPUTS)
+    sizes = sorted({n for _, n in g})
+    blocks = (("aid@", "`aid`"), ("aid@refine=0,keep_plan=0,", "proposals alone"))
+    cols = [(pre, label, n) for pre, label in blocks for n in sizes]
+    lines = ["| hidden | " + " | ".join(f"{label}, {n} agents" for _, label, n in cols) + " |",
+             "|---|" + "---|" * len(cols),
+             "| nothing (trace) | " + " | ".join(
+                 num(mean(traces(g[(pre + "blind=none", n)]))) for pre, _, n in cols) + " |"]
+    hidden = (("blind=mean", "GP mean"), ("blind=std", "GP standard deviation"),
+              ("blind=budget", "remaining budget"), ("blind=position", "position"),
+              ("blind=previous", "frame t-1"), ("peer_intents=ignored", "peers' intents"))
+    for option, label in hidden:
+        lines.append(f"| {label} | " + " | ".join(
+            diff(g[(pre + "blind=none", n)], g[(pre + option, n)], 2 if n < 10 else 3)
+            for pre, _, n in cols) + " |")
+    lines.append("| everything: `shoot`, 32 walks | " + " | ".join(
+        diff(g[("aid@refine=0,keep_plan=0,blind=none", n)], g[("shoot@candidates=32", n)],
+             2 if n < 10 else 3) if pre != "aid@" else "" for pre, _, n in cols) + " |")
+    return "\n".join(lines)
+
+
 def table_proposals(name: str = PROPOSALS) -> str:
     """The network's proposals as drawn and walked at the spacing, alone and searched on:
     each row's trace paired with `shoot` (64 walks) and with `cem` 64x3 (192 paths scored,
@@ -346,7 +371,7 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "targets-shoot": lambda: table_teams(SHOOT_MORE, ("greedy", "aid-search-fast")),
           "aid-targets": lambda: table_teams(AID_TARGETS, ("greedy", "aid")),
           "readme-aid": table_readme_aid,
-          "suite-aid": lambda: table_suite(SUITE_AID)}
+          "suite-aid": lambda: table_suite(SUITE_AID), "inputs": table_inputs}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
