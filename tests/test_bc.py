@@ -71,3 +71,43 @@ def test_a_frozen_encoder_stays_and_the_denoiser_learns(tmp_path):
     log = (tmp_path / "bc" / "train_log.csv").read_text().splitlines()[1:]
     first, last = (float(line.split(",")[4]) for line in (log[0], log[-1]))
     assert last < first  # the held-out loss fell
+
+
+def test_a_policy_of_six_node_features_sees_the_interest_margin(tmp_path):
+    """Batches gives a 6-feature policy each node's mean + beta * std - mu_th as the planner
+    computes it (observation.build_frame), and a 5-feature policy the 5 features as before."""
+    import dataclasses
+
+    from agent_node.core.episode import run_episode
+    from agent_node.core.planner import Observation
+    from agent_node.planners import make_planner
+    from agent_node.policy.observation import build_frame
+    from belief_service.core.field import Environment, new_belief
+
+    data = elite_data(tmp_path / "data", seeds=(5000,), elite=1)
+    five = PolicyConfig.tiny()
+    six = dataclasses.replace(five, node_features=6)
+    idx = np.arange(0, len(data), 3)
+    plain, _ = Batches(data, five, SC.mu_th, "cpu")(idx)
+    seeing, _ = Batches(data, six, SC.mu_th, "cpu")(idx)
+    nodes = seeing.node_feats.numpy()
+    assert plain.node_feats.shape[-1] == 5 and nodes.shape[-1] == 6
+    assert np.array_equal(nodes[..., :5], plain.node_feats.numpy())
+    np.testing.assert_allclose(nodes[..., 5], nodes[..., 2] + SC.beta * nodes[..., 3] - SC.mu_th,
+                               atol=1e-6)
+    env = Environment.make(SC, 5000)
+    belief = new_belief(SC)
+    belief.add(env.start[None], env.truth(env.start[None]))
+    obs = Observation(position=env.start.copy(), remaining=0.6, distance=0.0, residual=0.0,
+                      belief=belief, roadmap=env.roadmap, peers={})
+    frame = build_frame(obs, env.roadmap, SC.mu_th, SC.beta).node_feats
+    assert frame.shape[1] == 6
+    np.testing.assert_allclose(frame[:, 5], frame[:, 2] + SC.beta * frame[:, 3] - SC.mu_th,
+                               atol=1e-6)
+    assert np.array_equal(frame[:, :5], build_frame(obs, env.roadmap, SC.mu_th).node_feats)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "six", encoder=ObservationEncoder(six),
+                    denoiser=ConditionalUnet1D.from_config(six), config=six)
+    record = run_episode(SC, 3, [make_planner(f"diffusion:{tmp_path / 'six'}")
+                                 for _ in range(SC.agents)], "p").record
+    assert np.isfinite(record["final_trace"])

@@ -16,7 +16,12 @@ import numpy as np
 
 from agent_node.core.episode import run_episode
 from agent_node.core.planner import cut_to_budget
-from agent_node.policy.observation import build_frame, future_deltas, laplacian_encoding
+from agent_node.policy.observation import (
+    build_frame,
+    future_deltas,
+    interest_margin,
+    laplacian_encoding,
+)
 from belief_service.core import atomic
 from belief_service.core.field import make_roadmap
 from belief_service.core.scenario import Scenario
@@ -177,16 +182,23 @@ class ExpertData:
                    cat["agent"], cat["position"], cat["remaining"], cat["belief"], cat["prev"],
                    cat["actions"], cat["real"], config, mu_th)
 
-    def frames(self, idx: np.ndarray, mu_th: float) -> tuple[np.ndarray, np.ndarray]:
+    def frames(self, idx: np.ndarray, mu_th: float,
+               beta: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Model inputs for samples idx: node feats (B, 2, N, 5), agent feats (B, 2, 4),
-        frames oldest first (t-1, t). A family's data uses each episode's own mu_th."""
+        frames oldest first (t-1, t). A family's data uses each episode's own mu_th. With
+        `beta`, the nodes' interest margin as a sixth feature (observation.build_frame)."""
         out_nodes, out_agent = [], []
         for j in (self.prev[idx], idx):
             ep = self.episode[j]
             rel = self.nodes[ep] - self.position[j][:, None, :]
-            node = np.concatenate([rel, self.belief[j].astype(np.float32)], axis=-1)
+            belief = self.belief[j].astype(np.float32)
             mu = (self.episode_mu_th[ep] if self.episode_mu_th is not None
                   else np.full(len(j), mu_th, dtype=np.float32))
+            cols = [rel, belief]
+            if beta is not None:  # mean, std are the belief's first two columns
+                margin = interest_margin(belief[..., 0], belief[..., 1], mu[:, None], beta)
+                cols.append(margin[..., None])
+            node = np.concatenate(cols, axis=-1)
             agent = np.column_stack([self.position[j], self.remaining[j], mu])
             out_nodes.append(node)
             out_agent.append(agent)

@@ -2,8 +2,10 @@
 encoding, agent features, over two frames (t-1 and t, oldest first as the encoder expects).
 
 Node features (5): position relative to the agent (2), GP mean, GP standard deviation,
-fused intent of the other agents. Agent features (4): position (2), remaining budget,
-mu_th. The positional encoding is computed once per roadmap.
+fused intent of the other agents; a policy of 6 node features also sees each node's
+interest margin, mean + beta * std - mu_th (positive: of interest, the score's test).
+Agent features (4): position (2), remaining budget, mu_th. The positional encoding is
+computed once per roadmap.
 """
 
 from __future__ import annotations
@@ -17,6 +19,13 @@ from agent_node.core.planner import Observation
 from belief_service.core.field import Roadmap
 
 NODE_FEATURES, AGENT_FEATURES, POS_ENC_DIM = 5, 4, 32
+WITH_INTEREST = NODE_FEATURES + 1  # node features of a policy that sees the interest margin
+
+
+def interest_margin(mean: np.ndarray, std: np.ndarray, mu_th: float | np.ndarray,
+                    beta: float) -> np.ndarray:
+    """mean + beta * std - mu_th: where the interest test passes (> 0) and by how much."""
+    return mean + beta * std - mu_th
 
 
 def laplacian_encoding(roadmap: Roadmap, dim: int = POS_ENC_DIM) -> np.ndarray:
@@ -46,10 +55,16 @@ class Frame:
     agent_feats: np.ndarray  # (4,) float32
 
 
-def build_frame(obs: Observation, roadmap: Roadmap, mu_th: float) -> Frame:
+def build_frame(obs: Observation, roadmap: Roadmap, mu_th: float,
+                beta: float | None = None) -> Frame:
+    """The frame; with `beta`, the interest margin as a sixth node feature."""
     mean, var = obs.belief.predict(roadmap.nodes)
     fused = fuse_intents(roadmap.nodes, obs.peers.values())
-    node = np.column_stack([roadmap.nodes - obs.position, mean, np.sqrt(var), fused])
+    std = np.sqrt(var)
+    cols = [roadmap.nodes - obs.position, mean, std, fused]
+    if beta is not None:
+        cols.append(interest_margin(mean, std, mu_th, beta))
+    node = np.column_stack(cols)
     agent = np.array([obs.position[0], obs.position[1], obs.remaining, mu_th])
     return Frame(node.astype(np.float32), agent.astype(np.float32))
 
@@ -60,8 +75,8 @@ def blind_frame(frame: Frame, what: str, budget: float) -> Frame:
     the scenario's budget; "position" puts the agent at the map's centre."""
     node, agent = frame.node_feats.copy(), frame.agent_feats.copy()
     if what in ("mean", "std"):
-        col = 2 if what == "mean" else 3
-        node[:, col] = node[:, col].mean()
+        for col in (2 if what == "mean" else 3, *range(NODE_FEATURES, node.shape[1])):
+            node[:, col] = node[:, col].mean()  # and the interest margin made of it
     elif what == "budget":
         agent[2] = budget / 2
     elif what == "position":
@@ -74,15 +89,15 @@ def blind_frame(frame: Frame, what: str, budget: float) -> Frame:
 class ObservationBuilder:
     """Keeps frame t-1 for one agent; the first frame is duplicated at the start."""
 
-    def __init__(self, roadmap: Roadmap, mu_th: float):
+    def __init__(self, roadmap: Roadmap, mu_th: float, beta: float | None = None):
         self.roadmap = roadmap
-        self.mu_th = mu_th
+        self.mu_th, self.beta = mu_th, beta  # beta: the interest margin too (build_frame)
         self.pos_enc = laplacian_encoding(roadmap)
         self.previous: Frame | None = None
 
     def __call__(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
-        """(node_feats (2, N, 5), agent_feats (2, 4)), oldest first: t-1, then t."""
-        now = build_frame(obs, self.roadmap, self.mu_th)
+        """(node_feats (2, N, 5 or 6), agent_feats (2, 4)), oldest first: t-1, then t."""
+        now = build_frame(obs, self.roadmap, self.mu_th, self.beta)
         before = self.previous or now
         self.previous = now
         return (np.stack([before.node_feats, now.node_feats]),
