@@ -111,3 +111,31 @@ def test_a_policy_of_six_node_features_sees_the_interest_margin(tmp_path):
     record = run_episode(SC, 3, [make_planner(f"diffusion:{tmp_path / 'six'}")
                                  for _ in range(SC.agents)], "p").record
     assert np.isfinite(record["final_trace"])
+
+
+def test_an_init_of_five_node_features_is_widened_to_the_same_function(tmp_path):
+    import dataclasses
+
+    import pytest
+
+    from trainer.bc import init_encoder_state
+
+    start = load_checkpoint(tiny_init(tmp_path / "init"))
+    cfg = BCConfig(preset="tiny", init=tmp_path / "init", interest=True)
+    wide = ObservationEncoder(dataclasses.replace(start.config, node_features=6))
+    wide.load_state_dict(init_encoder_state(start, cfg))
+    g = torch.Generator().manual_seed(1)
+    n = 12
+    nodes = torch.randn(2, start.config.frames, n, 6, generator=g)
+    pos = torch.randn(n, start.config.pos_enc_dim, generator=g)
+    agent = torch.randn(2, start.config.frames, 4, generator=g)
+    nb = torch.randint(0, n, (n, 3), generator=g)
+    with torch.no_grad():
+        got = wide({"node_feats": nodes, "pos_enc": pos, "agent_feats": agent, "neighbors": nb})
+        want = start.encoder({"node_feats": nodes[..., :5], "pos_enc": pos,
+                              "agent_feats": agent, "neighbors": nb})
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="drop --freeze-encoder"):
+        init_encoder_state(start, dataclasses.replace(cfg, freeze_encoder=True))
+    with pytest.raises(ValueError, match="is not of preset 'cpu'"):
+        init_encoder_state(start, dataclasses.replace(cfg, preset="cpu"))

@@ -13,7 +13,7 @@ import csv
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +56,32 @@ class BCConfig:
     # Keep init's encoder as it is and train the denoiser alone: every observation is encoded
     # once, so a step costs the U-Net's work only (the encoder is ~all of a step's cost).
     freeze_encoder: bool = False
+    # The policy sees each node's interest margin (6 node features); an init of 5 starts
+    # with a zero weight on it: the same function, from which training learns to use it.
+    interest: bool = False
+
+
+def preset_config(preset: str, interest: bool = False) -> PolicyConfig:
+    cfg = PRESETS[preset]()
+    return replace(cfg, node_features=WITH_INTEREST) if interest else cfg
+
+
+def init_encoder_state(start, cfg: BCConfig) -> dict:
+    """The encoder weights to start from: init's, or with `interest`, init's of 5 node
+    features with a zero column for the interest margin (the function unchanged)."""
+    want = preset_config(cfg.preset, cfg.interest)
+    state = start.encoder.state_dict()
+    if start.config == want:
+        return state
+    if cfg.interest and replace(start.config, node_features=WITH_INTEREST) == want:
+        if cfg.freeze_encoder:
+            raise ValueError("--interest on an init of 5 node features trains the encoder: "
+                             "drop --freeze-encoder")
+        w = state["graph.node_embed.weight"]
+        state["graph.node_embed.weight"] = torch.cat([w, w.new_zeros(len(w), 1)], dim=1)
+        return state
+    raise ValueError(f"--init {cfg.init} is not of preset {cfg.preset!r}"
+                     + (" (with the interest margin or without)" if cfg.interest else ""))
 
 
 def lr_at(step: int, cfg: BCConfig) -> float:
@@ -138,7 +164,7 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
     rng = np.random.default_rng(cfg.seed)
     data = ExpertData.load(data_dir)
     mu_th = float(data.config.get("scenario", {}).get("mu_th", 0.4))
-    policy_cfg = PRESETS[cfg.preset]()
+    policy_cfg = preset_config(cfg.preset, cfg.interest)
     out.mkdir(parents=True, exist_ok=True)
 
     n_ep = len(data.seeds)
@@ -148,9 +174,8 @@ def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
     denoiser = ConditionalUnet1D.from_config(policy_cfg).to(cfg.device)
     if cfg.init is not None:  # a warm start: the features of another expert's clone
         start = load_checkpoint(cfg.init)
-        if start.config != policy_cfg:
-            raise ValueError(f"--init {cfg.init} is not of preset {cfg.preset!r}")
-        encoder.load_state_dict(start.encoder.state_dict())
+        state = init_encoder_state(start, cfg)
+        encoder.load_state_dict(state)
         denoiser.load_state_dict(start.denoiser.state_dict())
     ddpm = DDPM.from_config(policy_cfg, cfg.device)
     if cfg.freeze_encoder and cfg.init is None:

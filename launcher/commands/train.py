@@ -46,12 +46,15 @@ def train_bc_cmd(
                                         "(same preset)"),
     freeze_encoder: bool = typer.Option(False, help="keep --init's encoder, train the "
                                         "denoiser alone (each observation encoded once)"),
+    interest: bool = typer.Option(False, help="the policy also sees each node's interest "
+                                  "margin (6 node features); an --init of 5 starts with "
+                                  "a zero weight on it"),
 ):
     """Behaviour cloning on expert demonstrations; keeps the best validation checkpoint."""
     import torch
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from trainer.bc import PRESETS, BCConfig, train_bc
+    from trainer.bc import PRESETS, BCConfig, init_encoder_state, train_bc
 
     if preset not in PRESETS:
         raise bad("--preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
@@ -64,17 +67,20 @@ def train_bc_cmd(
     plan_cfg = planning_option(planning, "--planning")
     if init is not None:
         planner_list(f"diffusion:{init}", "--init")  # loadable, or say why not
-        from agent_node.policy.checkpoint import load_checkpoint
-
-        if load_checkpoint(init).config != PRESETS[preset]():
-            raise bad("--init", f"{init} is not a checkpoint of preset {preset!r}")
     if freeze_encoder and init is None:
         raise bad("--freeze-encoder", "needs --init, the checkpoint whose encoder is kept")
     torch.set_num_threads(threads)
     cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
                    warmup=warmup, eval_every=eval_every, eval_seeds=seed_list, device=device,
                    max_minutes=max_minutes, planning=plan_cfg, init=init,
-                   freeze_encoder=freeze_encoder)
+                   freeze_encoder=freeze_encoder, interest=interest)
+    if init is not None:
+        from agent_node.policy.checkpoint import load_checkpoint
+
+        try:
+            init_encoder_state(load_checkpoint(init), cfg)
+        except ValueError as e:
+            raise bad("--init", str(e).removeprefix("--init ")) from None
     cols = [TextColumn("bc"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
             TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn()]
     with Progress(*cols, disable=not sys.stdout.isatty()) as prog:
