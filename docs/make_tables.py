@@ -41,6 +41,7 @@ TEAMS = "targets_teams_episodes.csv"  # 10 and 20 agents
 SHOOT_MORE = "targets_shoot_episodes.csv"  # shoot with as many paths as aid-search-fast, and 4x
 AID_TARGETS = "aid_targets_episodes.csv"  # aid's targets run: 3, 5, 10 agents (0-99), 20 (0-19)
 INPUTS = "input_ablation_episodes.csv"  # aid with one input hidden (planning blind)
+SENSITIVITY = "input_sensitivity.csv"  # launcher.benches.sensitivity, a line an episode
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
@@ -288,6 +289,27 @@ def table_inputs() -> str:
     return "\n".join(lines)
 
 
+def table_sensitivity() -> str:
+    """How far the U-Net's output moves when one input is hidden, over each column's seeds
+    (least-most), beside its variance across the noise."""
+    with open(BENCH / SENSITIVITY, newline="") as f:
+        rows = list(csv.DictReader(f))
+    cols = list(dict.fromkeys((r["planner"], int(r["agents"])) for r in rows))
+
+    def cell(key: str, col: tuple) -> str:
+        xs = sorted(float(r[key]) for r in rows if (r["planner"], int(r["agents"])) == col)
+        fmt = [f"{x:.3f}" if x >= 0.01 else f"{x:.4f}" for x in (xs[0], xs[-1])]
+        return fmt[0] if fmt[0] == fmt[1] else f"{fmt[0]}-{fmt[1]}"
+
+    lines = ["| hidden | " + " | ".join(f"`{p}`, {n} agents" for p, n in cols) + " |",
+             "|---|" + "---|" * len(cols)]
+    for key, label in (("mean", "GP mean"), ("std", "GP standard deviation"),
+                       ("budget", "remaining budget"), ("position", "position"),
+                       ("intent", "peers' intents"), ("noise", "(variance across the noise)")):
+        lines.append(f"| {label} | " + " | ".join(cell(key, c) for c in cols) + " |")
+    return "\n".join(lines)
+
+
 def table_proposals(name: str = PROPOSALS) -> str:
     """The network's proposals as drawn and walked at the spacing, alone and searched on:
     each row's trace paired with `shoot` (64 walks) and with `cem` 64x3 (192 paths scored,
@@ -371,7 +393,8 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "targets-shoot": lambda: table_teams(SHOOT_MORE, ("greedy", "aid-search-fast")),
           "aid-targets": lambda: table_teams(AID_TARGETS, ("greedy", "aid")),
           "readme-aid": table_readme_aid,
-          "suite-aid": lambda: table_suite(SUITE_AID), "inputs": table_inputs}
+          "suite-aid": lambda: table_suite(SUITE_AID), "inputs": table_inputs,
+          "sensitivity": table_sensitivity}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
