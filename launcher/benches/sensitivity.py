@@ -3,7 +3,8 @@ the mean squared change of the denoiser's first call when one input of frame t i
 (as planning `blind` and `peer_intents=ignored` hide it), beside the output's variance
 across the noise it starts from. An input whose change is far below that variance barely
 moves the proposals; the planning ablation (docs/BENCHMARKS.md section 7) says whether the
-score needs it.
+score needs it. One-call (x0-predicting) checkpoints only: a noise-predicting denoiser's
+first call at the top noise level returns mostly the noise it was given, whatever it sees.
 
     python -m launcher.benches.sensitivity --planner aid --agents 3 --seed 100
 """
@@ -49,6 +50,9 @@ def sensitivity(spec: str, scenario: Scenario, seed: int, draws: int = 32) -> di
     if not all(isinstance(p, DiffusionPlanner) for p in planners):
         raise SystemExit(f"--planner {spec!r} is not a diffusion planner")
     policy = planners[0].policy
+    if policy.config.prediction != "x0":
+        raise SystemExit(f"--planner {spec!r} predicts the noise: this bench measures one-call "
+                         "(x0-predicting) checkpoints, such as aid's")
     unet = policy.denoiser.eval()
     noise = torch.randn(draws, unet.horizon, unet.action_dim,
                         generator=torch.Generator().manual_seed(seed))
