@@ -95,7 +95,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         self.warmed = 0  # candidates of the last decision started from the previous plan
         self._take(policy)
         # The episode's (reset) and its roadmap's tensors (_static, built at first use).
-        self.scenario, self.roadmap, self.pos_enc, self.allowed = Scenario(), None, None, None
+        self.scenario, self.roadmap, self.pos_enc, self.mask_bias = Scenario(), None, None, None
         self.previous: dict[str, torch.Tensor] = {}  # frame t-1's embedding per encoder
         self.generator = torch.Generator(device=self.device)
         self.carry: tuple[np.ndarray, np.ndarray] | None = None  # (where, deltas) to warm from
@@ -186,8 +186,9 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         self.roadmap = obs.roadmap
         self.pos_enc = torch.from_numpy(laplacian_encoding(obs.roadmap)).to(self.device)
         nb = torch.from_numpy(obs.roadmap.neighbors).to(self.device)
-        self.allowed = (None if self.policy.config.attention == "full"
-                        else attention_bias(neighbor_mask(nb, len(obs.roadmap.nodes))))
+        # the attention mask as the additive bias the traced encoder takes (None: full)
+        self.mask_bias = (None if self.policy.config.attention == "full"
+                          else attention_bias(neighbor_mask(nb, len(obs.roadmap.nodes))))
 
     def _condition(self, encoder, key: str, node: torch.Tensor, agent: torch.Tensor):
         """Condition (1, 2d) from frames t-1 and t. A frame's embedding depends on that frame
@@ -195,8 +196,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         decision, not two."""
         graph = encoder.graph
         if self.device.type == "cpu":
-            graph = traced_graph(graph, len(self.roadmap.nodes), self.allowed)
-        z = graph(node, self.pos_enc, agent, self.allowed)
+            graph = traced_graph(graph, len(self.roadmap.nodes), self.mask_bias)
+        z = graph(node, self.pos_enc, agent, self.mask_bias)
         before = z if self.planning.blind == "previous" else self.previous.get(key, z)
         self.previous[key] = z
         return torch.cat([before, z], dim=-1)

@@ -66,7 +66,7 @@ def sensitivity(spec: str, scenario: Scenario, seed: int, draws: int = 32) -> di
             before = planner.previous.get(key)  # frame t-1's embedding, as the planner has it
             with torch.inference_mode():
                 def output(n, a):
-                    z = encoder.graph(n, planner.pos_enc, a, planner.allowed)
+                    z = encoder.graph(n, planner.pos_enc, a, planner.mask_bias)
                     cond = torch.cat([z if before is None else before, z], dim=-1)
                     return unet(noise, level, cond.expand(draws, -1))
 
