@@ -23,7 +23,7 @@ from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.policy.config import PolicyConfig
 from agent_node.policy.ddpm import DDPM
 from agent_node.policy.encoder import EncoderInput, ObservationEncoder
-from agent_node.policy.observation import WITH_INTEREST
+from agent_node.policy.observation import WITH_INTEREST, margin_beta
 from agent_node.policy.planning import PlanningConfig
 from agent_node.policy.unet import ConditionalUnet1D
 from belief_service.core import atomic
@@ -106,8 +106,8 @@ class Batches:
     def __init__(self, data: ExpertData, policy: PolicyConfig, mu_th: float, device: str):
         self.data, self.policy, self.mu_th, self.device = data, policy, mu_th, device
         # A policy of 6 node features sees the interest margin, at the data's beta.
-        self.beta = (float(data.config.get("scenario", {}).get("beta", 1.0))
-                     if policy.node_features == WITH_INTEREST else None)
+        self.beta = margin_beta(policy.node_features,
+                                float(data.config.get("scenario", {}).get("beta", 1.0)))
 
     def __call__(self, idx: np.ndarray, rng: np.random.Generator | None = None):
         d = self.data

@@ -29,10 +29,10 @@ from agent_node.planners.traced import attention_bias, traced_graph, traced_unet
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
 from agent_node.policy.observation import (
-    WITH_INTEREST,
     blind_frame,
     build_frame,
     laplacian_encoding,
+    margin_beta,
 )
 from belief_service.core.field import planner_rng
 from belief_service.core.metric import VirtualValue, predicted_traces, with_virtual
@@ -209,9 +209,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         if self.roadmap is not obs.roadmap:
             self._static(obs)
         seen = obs if self.planning.peer_intents == "fused" else replace(obs, peers={})
-        sees_interest = self.policy.config.node_features == WITH_INTEREST
         frame = build_frame(seen, obs.roadmap, self.scenario.mu_th,
-                            self.scenario.beta if sees_interest else None)
+                            margin_beta(self.policy.config.node_features, self.scenario.beta))
         if self.planning.blind != "none":
             frame = blind_frame(frame, self.planning.blind, self.scenario.budget)
         node = torch.from_numpy(frame.node_feats)[None].to(self.device)

@@ -22,6 +22,12 @@ NODE_FEATURES, AGENT_FEATURES, POS_ENC_DIM = 5, 4, 32
 WITH_INTEREST = NODE_FEATURES + 1  # node features of a policy that sees the interest margin
 
 
+def margin_beta(node_features: int, beta: float) -> float | None:
+    """What build_frame takes as `beta` for a policy of `node_features`: the scenario's
+    beta if it sees the interest margin, else None (5 features)."""
+    return beta if node_features == WITH_INTEREST else None
+
+
 def interest_margin(mean: np.ndarray, std: np.ndarray, mu_th: float | np.ndarray,
                     beta: float) -> np.ndarray:
     """mean + beta * std - mu_th: where the interest test passes (> 0) and by how much."""

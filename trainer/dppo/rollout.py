@@ -22,7 +22,7 @@ from agent_node.core.planner import Observation, Plan
 from agent_node.planners.diffusion import DiffusionPlanner
 from agent_node.policy.checkpoint import LoadedPolicy
 from agent_node.policy.encoder import EncoderInput
-from agent_node.policy.observation import WITH_INTEREST, ObservationBuilder
+from agent_node.policy.observation import ObservationBuilder, margin_beta
 from agent_node.policy.planning import PlanningError
 from belief_service.core.scenario import Scenario
 from trainer.dppo.core import Batch, DPPOConfig, FineTunedChain, element_log_prob
@@ -64,9 +64,8 @@ class RolloutPlanner(DiffusionPlanner):
         is built here from the public builder, exactly as the trainer will encode it."""
         t0 = time.perf_counter()
         if self.builder is None or self.builder.roadmap is not obs.roadmap:
-            sees_interest = self.policy.config.node_features == WITH_INTEREST
-            self.builder = ObservationBuilder(obs.roadmap, self.scenario.mu_th,
-                                              self.scenario.beta if sees_interest else None)
+            beta = margin_beta(self.policy.config.node_features, self.scenario.beta)
+            self.builder = ObservationBuilder(obs.roadmap, self.scenario.mu_th, beta)
             self.pos_enc_t = torch.from_numpy(self.builder.pos_enc).to(self.device)
             self.neighbors_t = torch.from_numpy(obs.roadmap.neighbors).to(self.device)
         nodes, agent = self.builder(obs)
