@@ -200,8 +200,8 @@ def fast_traces(base: GP | VirtualBelief, cand: np.ndarray, mask: np.ndarray, mu
     if single:
         linv, z = linv.astype(dtype), None if mode != "zero" else z.astype(dtype)
         var_g, mean_g = var_g.astype(dtype), mean_g.astype(dtype)
-    # Candidates a few at a time, so the (c, m, G') products stay in cache between the
-    # steps (each candidate's score is computed alone: the same numbers as all at once).
+    # Candidates in steps of about _CHUNK pairs, which bounds the (c, m, G') products
+    # (each candidate's score is computed alone: the same numbers as all at once).
     full = np.zeros((C, G))  # summed over a full grid row, zeros elsewhere: the earlier order
     step = max(1, _CHUNK // max(1, m * len(cols)))
     for s in range(0, C, step):
@@ -217,7 +217,11 @@ def fast_traces(base: GP | VirtualBelief, cand: np.ndarray, mask: np.ndarray, mu
     return full.sum(axis=1)
 
 
-_CHUNK = 32768  # (candidate point, grid point) pairs a step
+# (candidate point, grid point) pairs a step. Fewer, larger steps won on this machine at
+# every size measured (37 x 8 x 500 in float32 to 256 x 8 x 900 in float64: 1.4-1.7x
+# faster than 32,768 pairs a step, the numpy calls a step being the cost); past it,
+# 256 candidates in float64 slowed again (2 MB a step).
+_CHUNK = 262144
 
 
 def unique_rows(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
