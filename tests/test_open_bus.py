@@ -168,3 +168,53 @@ def test_a_lost_intent_is_asked_for_again_and_recovered():
         q.undeclare()
         for session in (hearer, sender, router):
             session.close()
+
+
+def test_a_query_flood_is_limited_at_the_router(monkeypatch):
+    """The router passes a link's queries on agent i's world measurement key and its
+    history key at most once per 1 / bus.QUERY_HZ, so a flood of them cannot take the
+    world's or a peer's CPU; queries paced as an honest asker paces them all arrive, and
+    other keys are not limited. At 20 a second here: a Python client sends only some 500
+    queries a second, under the 1,000 of the default."""
+    monkeypatch.setattr(bus, "QUERY_HZ", 20.0)
+    port = bus.free_port()
+    router = bus.open_router(port)
+    answerer = bus.open_client(bus.endpoint(port))
+    asker = bus.open_client(bus.endpoint(port))
+    keys = [ip.keys.world_measure("q", 1), ip.keys.history("q", 2), ip.keys.stats("q", 3)]
+    reached = {k: 0 for k in keys}
+    lock = threading.Lock()
+
+    def on_query(query):
+        with lock:
+            reached[str(query.key_expr)] += 1
+        query.reply(query.key_expr, b"ok")
+
+    queryables = [answerer.declare_queryable(k, on_query) for k in keys]
+    try:
+        time.sleep(0.5)  # the queryables are known at the router
+        sent, t0 = 0, time.monotonic()
+        while time.monotonic() - t0 < 1.0:  # flat out on every key
+            for k in keys:
+                asker.get(k, lambda reply: None, timeout=1.0)
+            sent += 1
+        flood_s = time.monotonic() - t0
+        time.sleep(1.0)
+        limit = flood_s * bus.QUERY_HZ + 5
+        assert sent > 3 * limit  # the flood outran the limit
+        with lock:
+            flooded = dict(reached)
+        assert flooded[keys[0]] <= limit and flooded[keys[1]] <= limit, (flooded, limit)
+        assert flooded[keys[2]] == sent  # a key with no rule: every query
+        for k in keys:
+            reached[k] = 0
+        for _ in range(10):  # an honest asker: one query, its answer, the next
+            for k in keys[:2]:
+                list(asker.get(k, timeout=2.0))
+            time.sleep(1.5 / bus.QUERY_HZ)
+        assert reached[keys[0]] == reached[keys[1]] == 10
+    finally:
+        for q in queryables:
+            q.undeclare()
+        for session in (asker, answerer, router):
+            session.close()

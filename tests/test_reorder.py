@@ -163,8 +163,9 @@ def test_a_batch_asked_for_before_it_is_sent_comes_when_it_is():
     history = History(ip.RejectCounter())
     team = Team("ahead", history)
     try:
-        for s in team.streams():
-            bus.ask_for(team.sessions[1], "ahead", s, s.counters, 0, "measurements", 0)
+        for s, session in zip(team.streams(), team.sessions[1:], strict=True):  # its own
+            bus.ask_for(session, "ahead", s, s.counters, 0, "measurements", 0)
+        time.sleep(0.01)  # the router passes a link one query a millisecond on a key
         refused = list(team.sessions[1].get(ip.keys.history("ahead", 0),
                                             payload=b"measurements:1", timeout=2.0))
         time.sleep(0.3)

@@ -198,7 +198,8 @@ def test_a_credential_puts_from_its_own_session_only(tmp_path):
     directory), and the router lets it put, declare and ask only from that session: its
     own session puts on its key; a second session of the same
     credential is refused while the first is connected, and with an id of its own it may
-    hear but its 20 puts reach no one. Its own session still cannot put on agent 0's key."""
+    hear but its 20 puts reach no one, and its asks of agent 0's history get no answer.
+    Its own session still cannot put on agent 0's key."""
     sec = auth.make(tmp_path / "sec", team="z", agents=2)
     creds = [json.loads((sec / f"agent-{i}.json").read_text()) for i in range(2)]
     assert creds[0]["zid"] != creds[1]["zid"] and "zid" not in json.loads(
@@ -212,13 +213,17 @@ def test_a_credential_puts_from_its_own_session_only(tmp_path):
     router = bus.open_router(port, security=sec)
     spy = Listener(ep, sec / "spy.json", "aid/z/**")
     own = bus.open_client(ep, sec / "agent-1.json")
+    agent0 = bus.open_client(ep, sec / "agent-0.json")
+    history0 = ip.keys.history("z", 0)
+    queryable = agent0.declare_queryable(history0, lambda q: q.reply(q.key_expr, b"h"))
     try:
         assert str(own.info.zid()) == creds[1]["zid"]
         time.sleep(0.5)  # the subscription has reached the router
         odom1, odom0 = ip.keys.odom("z", 1), ip.keys.odom("z", 0)
         second = client(ep, sec / "agent-1.json", [(odom1, b"second")])
         other = client(ep, sec / "agent-1.json", [(odom1, b"other")] * 20 +
-                       [(odom0, b"other")], zid="b0b")
+                       [(odom0, b"other")], query=history0, zid="b0b")
+        asked = [r.ok is not None for r in own.get(history0, timeout=2.0)]
         for _ in range(3):
             own.put(odom0, b"own")
             time.sleep(0.01)
@@ -226,11 +231,14 @@ def test_a_credential_puts_from_its_own_session_only(tmp_path):
         spy.wait_for(odom1)
         time.sleep(0.5)
     finally:
+        queryable.undeclare()
+        agent0.close()
         own.close()
         spy.close()
         router.close()
     assert second["connected"] is False
-    assert other["connected"]
+    assert other["connected"] and other["replies"] == []
+    assert asked == [True]
     assert [(k, p) for k, p in spy.keys()] == [(odom1, b"own")]
 
 
@@ -346,15 +354,18 @@ def test_an_oversize_payload_is_dropped_by_the_router_before_delivery(tmp_path):
         router.close()
 
 
-def test_the_world_answers_off_zenohs_thread_and_refuses_a_flood():
+def test_the_world_answers_off_zenohs_thread_and_refuses_a_flood(monkeypatch):
     """The world's queryable only queues; its worker decodes and measures. A
     flood of 1,500 large requests at once is answered, the overflow at once with "busy"
     (counted as dropped.measure), the rest refused (3,500 points: beyond any walk), and a
-    request after the flood is answered with values."""
+    request after the flood is answered with values. The router's query limit is lifted
+    here (it passes one a millisecond a link: tests/test_open_bus.py), as on a tls/ link
+    from another machine's router, which it does not limit."""
     from belief_service.core.field import start_point
     from belief_service.core.scenario import Scenario
     from belief_service.world import MEASURE_QUEUE, World
 
+    monkeypatch.setattr(bus, "QUERY_HZ", 1e9)
     port = bus.free_port()
     router = bus.open_router(port)  # an open bus: the world's own defences alone
     client = bus.open_client(bus.endpoint(port))

@@ -65,8 +65,9 @@ def test_reach_follows_each_walk():
     assert r.check(1, ok) is None  # agent 1 is still at the start
 
 
-def test_the_world_answers_only_a_walk_it_could_have_made():
+def test_the_world_answers_only_a_walk_it_could_have_made(monkeypatch):
     team = "phys"
+    monkeypatch.setattr(bus, "QUERY_HZ", 1e9)  # the router's query limit lifted
     port = bus.free_port()
     router = bus.open_router(port)  # open: the world's own checks alone
     client = bus.open_client(bus.endpoint(port))

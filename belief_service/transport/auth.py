@@ -140,8 +140,8 @@ def new_zid() -> str:
 
 
 def team_policy(p: _Policy, team: str, agents: int, zids: list[str]) -> None:
-    """`zids[i]`: agent i's session id; its puts, token, queryables and measurement
-    queries are allowed from that session only (hearing and asking peers from any)."""
+    """`zids[i]`: agent i's session id; its puts, token, queryables, measurement queries
+    and history asks are allowed from that session only (hearing from any)."""
     t = f"{keys.ROOT}/{keys.check_team(team)}"
     members = ["launcher", "world", "monitor", "recorder"] + [agent_user(i)
                                                               for i in range(agents)]
@@ -160,9 +160,12 @@ def team_policy(p: _Policy, team: str, agents: int, zids: list[str]) -> None:
                 zids=z)
         _serve(p, [a], f"{a}.serve", [f"{base}/stats", f"{base}/swap", f"{base}/history"],
                [f"{t}/agent/*/stats", f"{t}/agent/*/swap", f"{t}/agent/*/history"], zids=z)
-    # A peer or the monitor asks an agent again for a batch or intent it missed.
-    _ask(p, [agent_user(i) for i in range(agents)] + ["monitor"], "history",
-         [f"{t}/agent/*/history"])
+    # A peer or the monitor asks an agent again for a batch or intent it missed; a peer
+    # from its own session only, so the router's per-link query limit (bus.QUERY_HZ) is
+    # one credential's too.
+    _ask(p, ["monitor"], "history", [f"{t}/agent/*/history"])
+    for i in range(agents):
+        _ask(p, [agent_user(i)], f"history.{i}", [f"{t}/agent/*/history"], [zids[i]])
     for i in range(agents):  # each agent asks on its own key: the world knows who asks
         _ask(p, [agent_user(i)], f"measure.{i}", [f"{t}/world/measure/{i}"], [zids[i]])
     _serve(p, ["world"], "world.serve", [f"{t}/world/measure/*"])

@@ -52,12 +52,20 @@ AGENT_PUT_KINDS = ("odom", "measurements", "intent")
 # real credential, reaches no one past one message a millisecond there, while an honest
 # agent puts one batch, one intent and one odometry message a decision (a world query
 # apart) and 4 heartbeats a second. A rule an agent id (the first LIMITED_AGENTS), so that
-# a link carrying many agents (aid replay) is limited per agent. Queries (measurements, a
-# message asked for again) are not limited. Only tcp/ links: another machine's router (tls/)
-# carries many agents' traffic and enforces this on its own clients.
+# a link carrying many agents (aid replay) is limited per agent. Only tcp/ links: another
+# machine's router (tls/) carries many agents' traffic and enforces this on its own clients.
 AGENT_HZ = 1000.0
 CONTROL_HZ = 50.0
 LIMITED_AGENTS = 128
+# Queries too, on the keys an insider could flood to take a process's CPU: agent i's
+# measurement queryable at the world (every agent's moves wait on the world) and its
+# history queryable (each peer answers there). Downsampling passes a query only if the
+# last one of its link and key passed QUERY_HZ ago or more: an agent waits for the world's
+# answer before it asks again, and a peer asks one agent's history once a batch or once
+# a second (transport/reorder.py), so an honest asker meets the limit only when it asks
+# one peer for an intent and a batch within the same millisecond, and then asks again.
+QUERY_HZ = 1000.0
+QUERIED_KINDS = ("world/measure/{i}", "agent/{i}/history")
 
 
 def _ingress_rules() -> list[dict]:
@@ -65,6 +73,11 @@ def _ingress_rules() -> list[dict]:
     rules += [{"key_expr": f"{keys.ROOT}/*/agent/{i}/{kind}", "freq": AGENT_HZ}
               for i in range(LIMITED_AGENTS) for kind in AGENT_PUT_KINDS]
     return rules
+
+
+def _query_rules() -> list[dict]:
+    return [{"key_expr": f"{keys.ROOT}/*/{kind.format(i=i)}", "freq": QUERY_HZ}
+            for i in range(LIMITED_AGENTS) for kind in QUERIED_KINDS]
 
 
 # Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
@@ -106,10 +119,11 @@ def config(mode: str, listen: list[str] | None = None, connect: list[str] | None
             "id": "agent-size", "flows": ["ingress"], "messages": ["put"],
             "key_exprs": [f"{keys.ROOT}/*/agent/*/{k}" for k in AGENT_PUT_KINDS],
             "size_limit": AGENT_WIRE_CAP}]))
-        c.insert_json5("downsampling", json.dumps([{
-            "id": "team-ingress", "flows": ["ingress"], "messages": ["put"],
-            "link_protocols": ["tcp"],
-            "rules": _ingress_rules()}]))
+        c.insert_json5("downsampling", json.dumps([
+            {"id": "team-ingress", "flows": ["ingress"], "messages": ["put"],
+             "link_protocols": ["tcp"], "rules": _ingress_rules()},
+            {"id": "team-queries", "flows": ["ingress"], "messages": ["query"],
+             "link_protocols": ["tcp"], "rules": _query_rules()}]))
     return c
 
 
@@ -198,10 +212,15 @@ def ask_after(stream) -> float:
 def ask_again(session: zenoh.Session, team: str, stream, counters, only=None) -> None:
     """Ask each peer's history queryable for what `stream` still misses from it (from the
     peers in `only`, where given); the answers (the payloads as first sent) go through the
-    stream's door like any message."""
+    stream's door like any message. A second ask of one peer (its intent, then its batch)
+    waits out the router's query limit of that key (QUERY_HZ), or the router drops it."""
+    asked: dict[int, float] = {}
     for agent, kind, seq in stream.missing():
         if only is None or agent in only:
+            if agent in asked:
+                time.sleep(max(0.0, asked[agent] + 1.5 / QUERY_HZ - time.monotonic()))
             ask_for(session, team, stream, counters, agent, kind, seq)
+            asked[agent] = time.monotonic()
 
 
 def ask_for(session: zenoh.Session, team: str, stream, counters, agent: int, kind: str,
