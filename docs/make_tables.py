@@ -40,6 +40,7 @@ ONE_CALL = "one_call_test_episodes.csv"  # aid-search-fast's run, 3 and 5 agents
 TEAMS = "targets_teams_episodes.csv"  # 10 and 20 agents
 SHOOT_MORE = "targets_shoot_episodes.csv"  # shoot with as many paths as aid-search-fast, and 4x
 AID_TARGETS = "aid_targets_episodes.csv"  # aid's targets run: 3, 5, 10 agents (0-99), 20 (0-19)
+SCORING_TARGETS = "scoring_targets_episodes.csv"  # the targets again after the faster scoring
 INPUTS = "input_ablation_episodes.csv"  # aid with one input hidden (planning blind)
 SENSITIVITY = "input_sensitivity.csv"  # launcher.benches.sensitivity, a line an episode
 CEM = "shoot@candidates=64,method=cem,iterations=3"
@@ -392,6 +393,7 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "targets-teams": lambda: table_teams(TEAMS, ("greedy", "aid-search-fast")),
           "targets-shoot": lambda: table_teams(SHOOT_MORE, ("greedy", "aid-search-fast")),
           "aid-targets": lambda: table_teams(AID_TARGETS, ("greedy", "aid")),
+          "scoring-targets": lambda: table_teams(SCORING_TARGETS, ("greedy", "aid")),
           "readme-aid": table_readme_aid,
           "suite-aid": lambda: table_suite(SUITE_AID), "inputs": table_inputs,
           "sensitivity": table_sensitivity}
