@@ -39,6 +39,24 @@ def test_single_is_within_tolerance_of_double(n, p, seed):
     assert not np.array_equal(single, double) or n == 0  # float32 ran: the bits differ
 
 
+def test_the_float32_kernel_is_within_1e_6_of_float64():
+    """The float32 kernel (complex64 points, one np.abs a pair) against the float64 one:
+    every entry within 1e-6 of the prior variance (measured: 3e-7 at the default length
+    scale 0.25, 6e-7 at 0.1), at the map's corners, on repeated points and for the length
+    scales and variances of the scenario families."""
+    from belief_service.core.gp import matern32
+
+    rng = np.random.default_rng(7)
+    for ls, pv in ((0.25, 1.0), (0.1, 2.0), (0.5, 0.3)):
+        a, b = rng.uniform(size=(300, 2)), rng.uniform(size=(500, 2))
+        a[:4] = b[:4]  # distance 0
+        a[4:8] = rng.choice([0.0, 1.0], size=(4, 2))
+        single = matern32(a, b, ls, pv, np.float32)
+        assert single.dtype == np.float32 and single.shape == (300, 500)
+        np.testing.assert_allclose(single, matern32(a, b, ls, pv), rtol=0, atol=1e-6 * pv)
+    assert matern32(np.zeros((0, 2)), b, 0.25, 1.0, np.float32).shape == (0, 500)
+
+
 def test_single_refuses_zero_values_and_unknown_precisions():
     gp = belief(30, 3)
     cands = np.random.default_rng(0).uniform(size=(8, 8, 2))

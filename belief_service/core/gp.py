@@ -41,8 +41,9 @@ def _matern32_single(a: np.ndarray, b: np.ndarray, length_scale: float,
     """matern32 in float32 throughout. Each point is one complex64 number, already scaled
     by sqrt(3) / length_scale, so that the scaled distance of every pair is one subtraction
     and one np.abs (a hypot: no cancellation), where float64 distances cast down took half
-    the time (cdist). Within 3e-7 of the float64 kernel (tests/test_scoring_single.py);
-    1.7x faster at the scoring's size (280 x 530)."""
+    the time (cdist). Within 1e-6 of the prior variance of the float64 kernel (3e-7 at
+    the default length scale; tests/test_scoring_single.py); 1.7x faster at the
+    scoring's size (280 x 530)."""
     scale = SQRT3 / length_scale
     za = ((a[:, 0] + 1j * a[:, 1]) * scale).astype(np.complex64)
     zb = ((b[:, 0] + 1j * b[:, 1]) * scale).astype(np.complex64)

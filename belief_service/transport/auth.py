@@ -164,9 +164,8 @@ def team_policy(p: _Policy, team: str, agents: int, zids: list[str]) -> None:
     # from its own session only, so the router's per-link query limit (bus.QUERY_HZ) is
     # one credential's too.
     _ask(p, ["monitor"], "history", [f"{t}/agent/*/history"])
-    for i in range(agents):
+    for i in range(agents):  # and the world on its own key: the world knows who asks
         _ask(p, [agent_user(i)], f"history.{i}", [f"{t}/agent/*/history"], [zids[i]])
-    for i in range(agents):  # each agent asks on its own key: the world knows who asks
         _ask(p, [agent_user(i)], f"measure.{i}", [f"{t}/world/measure/{i}"], [zids[i]])
     _serve(p, ["world"], "world.serve", [f"{t}/world/measure/*"])
     p.allow(["world"], "world.token", ["liveliness_token"], ["ingress"], [f"{t}/alive/world/0"])
