@@ -43,11 +43,12 @@ warnings.filterwarnings("ignore", message="TF32 acceleration on top of oneDNN")
 
 # the paper's rows: AID cloned from RIG-tree (PT, PT + FT) and from IntentMAIPP (PT, PT + FT);
 # `aid` is the project's best learned planner: `aid-search-fast`'s one-call proposer searched
-# on with 112 paths a decision; `aid-onestep` the one-step student of `aid-ddim` (its 5-step
-# DDIM teacher) and `aid-fast` that student with half the candidates (docs/MODEL_CARD.md)
+# on with 112 paths a decision; `aid-reward` the same block on that proposer trained through
+# the score; `aid-onestep` the one-step student of `aid-ddim` (its 5-step DDIM teacher) and
+# `aid-fast` that student with half the candidates (docs/MODEL_CARD.md)
 BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft",
-                                   "aid", "aid-onestep", "aid-ddim", "aid-fast", "aid-search",
-                                   "aid-search-fast")}
+                                   "aid", "aid-reward", "aid-onestep", "aid-ddim", "aid-fast",
+                                   "aid-search", "aid-search-fast")}
 ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
 
 
@@ -213,11 +214,13 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
                             margin_beta(self.policy.config.node_features, self.scenario.beta))
         if self.planning.blind != "none":
             frame = blind_frame(frame, self.planning.blind, self.scenario.budget)
+        self.frame = frame  # the last decision's, for trainers that record states
         node = torch.from_numpy(frame.node_feats)[None].to(self.device)
         agent = torch.from_numpy(frame.agent_feats)[None].to(self.device)
         t1 = time.perf_counter()
         p = self.policy  # read once: a swap between decisions takes effect at the next one
         cond = self._condition(p.encoder, "encoder", node, agent)
+        self.condition = cond  # the last decision's, for trainers that record states
         ft_cond = (self._condition(p.ft_encoder, "ft_encoder", node, agent)
                    if p.ft_encoder is not None else None)
         t2 = time.perf_counter()

@@ -1,4 +1,5 @@
-"""`aid train bc`, `aid train distill` and `aid train dppo`: flags to a config, then the trainer."""
+"""`aid train bc`, `distill`, `improve`, `states`, `reward` and `dppo`: flags to a config,
+then the trainer."""
 
 from __future__ import annotations
 
@@ -253,6 +254,100 @@ def train_improve_cmd(
     except ValueError as e:
         raise bad("--out", str(e)) from None
     typer.echo(f"improved {len(result['rounds'])} rounds; best policy {result['checkpoint']}")
+
+@train_app.command("states")
+@with_scenario_options
+def train_states_cmd(
+    planner: str = typer.Option("aid", help="the learned planner whose decisions are recorded"),
+    agents: int = typer.Option(3, min=1, help="team size"),
+    seeds: str = typer.Option("6000-6099", help="fine-tuning seeds (5000-9999)"),
+    every: int = typer.Option(1, min=1, help="keep every N-th decision"),
+    out: Path = typer.Option(..., help="the .npz file to write"),
+    threads: int = typer.Option(1, min=1, help="torch threads"),
+    scenario_overrides: dict = None,
+):
+    """Record decision states (belief, peers' plans, the encoder's condition) for
+    `aid train reward`."""
+    import torch
+
+    from agent_node.planners import make_planner
+    from trainer.reward import collect_states
+
+    planner_list(planner, "--planner")
+    if not hasattr(make_planner(planner), "policy"):
+        raise bad("--planner", f"{planner} is not a learned planner (no network to record "
+                  "the condition of)")
+    seed_list = seeds_option(seeds)
+    warn_seed_range(seed_list, range(5000, 10000), "fine-tuning")
+    if out.suffix != ".npz":
+        raise bad("--out", f"{out} should end in .npz")
+    torch.set_num_threads(threads)
+    sc = make_scenario(scenario_overrides, agents)
+    path = collect_states(planner, agents, seed_list, out, every, sc.model_dump(),
+                          progress=lambda s: typer.echo(f"states: seed {s}", err=True))
+    typer.echo(f"wrote {path}")
+
+
+@train_app.command("reward")
+def train_reward_cmd(
+    init: Path = typer.Option(..., help="a one-call checkpoint (prediction x0, sampler "
+                              "direct), e.g. checkpoints/aid"),
+    states: list[Path] = typer.Option(..., help="decision states from `aid train states` "
+                                      "(repeat the flag for several files)"),
+    out: Path = typer.Option(..., help="output directory (best/, last/, train_log.csv)"),
+    steps: int = typer.Option(1500, min=1, help="optimizer steps"),
+    batch: int = typer.Option(16, min=1, help="decisions a step"),
+    candidates: int = typer.Option(32, min=2, help="proposals a decision"),
+    lr: float = typer.Option(3e-4, help="AdamW learning rate (after a linear warm-up)"),
+    best_weight: float = typer.Option(0.5, min=0.0, max=1.0, help="weight of the proposals' "
+                                      "soft best in the loss (the rest: their mean)"),
+    train_encoder: bool = typer.Option(True, help="train the encoder too (from the "
+                                       "recorded frames); --no-train-encoder keeps it"),
+    eval_every: int = typer.Option(250, min=1, help="steps between evaluations"),
+    eval_seeds: str = typer.Option("100-119", help="validation seeds (100-199); 'none': "
+                                   "no episodes, only the held-out decisions"),
+    eval_agents: int = typer.Option(3, min=1, help="team size of the validation episodes"),
+    threads: int = typer.Option(1, min=1, help="torch threads"),
+    max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
+):
+    """Fine-tune a one-call proposer through the score itself (reward backpropagation):
+    its proposals for recorded decisions, walked and scored in torch, lowered directly."""
+    import torch
+
+    from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
+    from trainer.reward import RewardConfig, train_reward
+
+    try:
+        start = load_checkpoint(init)
+    except CheckpointError as e:
+        raise bad("--init", str(e)) from None
+    if start.config.prediction != "x0" or start.planning.sampler != "direct":
+        raise bad("--init", f"{init} does not propose in one call (prediction x0, sampler "
+                  "direct); distil it first (`aid train distill --target chain`)")
+    for f in states:
+        if not f.is_file():
+            raise bad("--states", f"{f} is not a file (write one with `aid train states`)")
+    seed_list = [] if eval_seeds == "none" else seeds_option(eval_seeds, "--eval-seeds")
+    if seed_list:
+        warn_seed_range(seed_list, range(100, 200), "validation")
+    torch.set_num_threads(threads)
+    cfg = RewardConfig(steps=steps, batch=batch, candidates=candidates, lr=lr,
+                       best_weight=best_weight, train_encoder=train_encoder,
+                       eval_every=eval_every, eval_seeds=seed_list, eval_agents=eval_agents,
+                       max_minutes=max_minutes)
+
+    def advance(row: dict) -> None:
+        typer.echo("reward: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else
+                                          f"{k} {v}" for k, v in row.items()), err=True)
+
+    try:
+        summary = train_reward(init, states, out, cfg, advance)
+    except ValueError as e:
+        raise bad("--states", str(e)) from None
+    typer.echo(f"reward: {summary['steps']} steps in {summary['wall_time_s']:.0f} s on "
+               f"{summary['states']} decisions; best validation trace "
+               f"{summary['best_val_trace']:.4g} -> {out}/best")
+
 
 @train_app.command("dppo")
 @with_scenario_options
