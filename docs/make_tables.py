@@ -43,6 +43,8 @@ AID_TARGETS = "aid_targets_episodes.csv"  # aid's targets run: 3, 5, 10 agents (
 SCORING_TARGETS = "scoring_targets_episodes.csv"  # the targets again after the faster scoring
 INPUTS = "input_ablation_episodes.csv"  # aid with one input hidden (planning blind)
 SENSITIVITY = "input_sensitivity.csv"  # launcher.benches.sensitivity, a line an episode
+REWARD_SUITE = "reward_suite_episodes.csv"  # aid-reward and aid on the suite; greedy's copied
+REWARD_TARGETS = "reward_targets_episodes.csv"  # aid-reward's test-seed runs (AVX-512 class)
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
@@ -227,21 +229,23 @@ def table_refine(name: str = REFINE) -> str:
     return "\n".join(lines)
 
 
-def table_suite(name: str = SUITE) -> str:
+def table_suite(name: str = SUITE, against: tuple[tuple[str, str], ...] = ()) -> str:
     """Each member of the validation suite: `greedy`'s trace, and each other planner's
-    paired with it (the CSV's `member` column names the member)."""
+    paired with it (the CSV's `member` column names the member); then each pair (a, b) of
+    `against`, a minus b."""
     groups = episodes(name, by_member=True)
     members = list(dict.fromkeys(m for m, _ in groups))
     others = [p for p in dict.fromkeys(p for _, p in groups) if p != "greedy"]
-    lines = ["| member | `greedy` | " + " | ".join(f"`{p}` minus `greedy`" for p in others)
-             + " |", "|---|---|" + "---|" * len(others)]
+    pairs = [(p, "greedy") for p in others] + list(against)
+    lines = ["| member | `greedy` | " + " | ".join(f"`{a}` minus `{b}`" for a, b in pairs)
+             + " |", "|---|---|" + "---|" * len(pairs)]
     for m in members:
         base = groups[(m, "greedy")]
         cells = []
-        for p in others:
-            d = paired(base, groups[(m, p)], 10000)
+        for p, b in pairs:
+            d = paired(groups[(m, b)], groups[(m, p)], 10000)
             lo, hi = d["trace_diff_ci95"]
-            pct = 100 * d["trace_diff_mean"] / mean(traces(base))
+            pct = 100 * d["trace_diff_mean"] / mean(traces(groups[(m, b)]))
             k = 2 if mean(traces(base)) >= 1 else 3  # a 20-agent member's traces are small
             cells.append(f"{d['trace_diff_mean']:+.{k}f} [{lo:+.{k}f}, {hi:+.{k}f}] "
                          f"({pct:+.0f}%), {d['wins']}/{d['seeds']}")
@@ -396,6 +400,8 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "scoring-targets": lambda: table_teams(SCORING_TARGETS, ("greedy", "aid")),
           "readme-aid": table_readme_aid,
           "suite-aid": lambda: table_suite(SUITE_AID), "inputs": table_inputs,
+          "reward-suite": lambda: table_suite(REWARD_SUITE, (("aid-reward", "aid"),)),
+          "reward-targets": lambda: table_teams(REWARD_TARGETS, ("greedy", "aid")),
           "sensitivity": table_sensitivity}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 

@@ -29,9 +29,11 @@ set:
 
 A planner bundled after a set was recorded, and only recordable on another machine class,
 is in the newer sets only: on a machine of an older set its episodes are skipped with that
-reason: `aid`, the one-step `aid-onestep` and `aid-fast`, `aid-search` and `aid-search-fast` are
-recorded in the epyc-haswell-avx2 set only, the machine class they were trained on (their
-teacher, `aid-ddim`, is in every set).
+reason: `aid`, the one-step `aid-onestep` and `aid-fast`, `aid-search` and `aid-search-fast`
+are recorded in the epyc-haswell-avx2 set only, the machine class they were trained on
+(their teacher, `aid-ddim`, is in every set); `aid-reward`, trained on an AMD EPYC with
+AVX-512, is in the epyc-avx512 set only, which holds the planners without a network, the
+paper's `diffusion` rows, `aid` and `aid-reward`.
 
 The default run checks a few cheap episodes of every planner; the rest are slow tests.
 """
@@ -58,7 +60,7 @@ NO_NETWORK = ("greedy", "random", "rigtree", "rigtree-pm", "rigtree-naive")
 FAST = {"greedy": (0, 1, 2), "random": (0, 1, 2), "rigtree": (0,), "rigtree-pm": (0,),
         "diffusion-ft": (1,), "diffusion-im": (0,), "diffusion-im-ft": (0,),
         "intentmaipp": (0,), "aid-fast": (0,), "aid-onestep": (0,), "aid": (0,),
-        "aid-search": (0,), "aid-search-fast": (0,)}
+        "aid-reward": (0,), "aid-search": (0,), "aid-search-fast": (0,)}
 
 
 def golden_entry(rec: dict) -> dict:

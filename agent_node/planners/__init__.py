@@ -9,8 +9,8 @@ import re
 from agent_node.core.planner import Observation, Plan, Planner
 
 BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random", "shoot")
-LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-onestep",
-           "aid-ddim", "aid-fast", "aid-search", "aid-search-fast", "intentmaipp")
+LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-reward",
+           "aid-onestep", "aid-ddim", "aid-fast", "aid-search", "aid-search-fast", "intentmaipp")
 NAMES = BUILTIN + LEARNED
 EXTERNAL = "py"  # py:MODULE:CLASS or py:FILE.py:CLASS, a planner of your own (external.py)
 # A name never changes what it runs: a retired one is refused, naming its successor.
