@@ -45,6 +45,7 @@ INPUTS = "input_ablation_episodes.csv"  # aid with one input hidden (planning bl
 SENSITIVITY = "input_sensitivity.csv"  # launcher.benches.sensitivity, a line an episode
 REWARD_SUITE = "reward_suite_episodes.csv"  # aid-reward and aid on the suite; greedy's copied
 REWARD_TARGETS = "reward_targets_episodes.csv"  # aid-reward's test-seed runs (AVX-512 class)
+REWARD_SENSITIVITY = "reward_sensitivity.csv"  # the sensitivity bench, aid and aid-reward
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
@@ -294,10 +295,10 @@ def table_inputs() -> str:
     return "\n".join(lines)
 
 
-def table_sensitivity() -> str:
+def table_sensitivity(name: str = SENSITIVITY) -> str:
     """How far the U-Net's output moves when one input is hidden, over each column's seeds
     (least-most), beside its variance across the noise."""
-    with open(BENCH / SENSITIVITY, newline="") as f:
+    with open(BENCH / name, newline="") as f:
         rows = list(csv.DictReader(f))
     cols = list(dict.fromkeys((r["planner"], int(r["agents"])) for r in rows))
 
@@ -402,6 +403,7 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "suite-aid": lambda: table_suite(SUITE_AID), "inputs": table_inputs,
           "reward-suite": lambda: table_suite(REWARD_SUITE, (("aid-reward", "aid"),)),
           "reward-targets": lambda: table_teams(REWARD_TARGETS, ("greedy", "aid")),
+          "reward-sensitivity": lambda: table_sensitivity(REWARD_SENSITIVITY),
           "sensitivity": table_sensitivity}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
