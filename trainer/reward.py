@@ -468,7 +468,7 @@ def train_reward(init: Path, state_files: list[Path], out: Path, cfg: RewardConf
             total += float(loss.detach()) / cfg.batch
             best += float(rel.min()) / cfg.batch
             if len(scores) > 4000:  # a bound on memory: conditioned states are rebuilt
-                scores.pop(next(k for k in scores if k not in held))
+                scores.pop(next(old for old in scores if old not in held))
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         if step % cfg.eval_every == 0 or step == cfg.steps:
