@@ -141,13 +141,10 @@ def walk_t(start: torch.Tensor, deltas: torch.Tensor, step: float) -> torch.Tens
 
 
 def within_budget(start: torch.Tensor, way: torch.Tensor, budget: float) -> torch.Tensor:
-    """`planner.cut_to_budget` in torch (no gradient)."""
-    with torch.no_grad():
-        pts = torch.cat([start.expand(len(way), 1, 2), way], 1)
-        cum = torch.cumsum(torch.linalg.norm(pts[:, 1:] - pts[:, :-1], dim=-1), 1)
-        mask = cum <= budget + 1e-9
-        mask[:, 0] = True
-    return mask
+    """The planner's own `cut_to_budget` mask of torch waypoints (no gradient)."""
+    from agent_node.core.planner import cut_to_budget
+
+    return torch.from_numpy(cut_to_budget(start.detach().numpy(), way.detach().numpy(), budget))
 
 
 # ------------------------------------------------------------------ recorded decisions
