@@ -5,6 +5,7 @@ lowers the loss on the search's plans."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from agent_node.policy.checkpoint import load_checkpoint, save_checkpoint
@@ -139,3 +140,31 @@ def test_an_init_of_five_node_features_is_widened_to_the_same_function(tmp_path)
         init_encoder_state(start, dataclasses.replace(cfg, freeze_encoder=True))
     with pytest.raises(ValueError, match="is not of preset 'cpu'"):
         init_encoder_state(start, dataclasses.replace(cfg, preset="cpu"))
+
+
+def test_several_data_directories_read_as_one_set(tmp_path):
+    """Data of two team sizes, collected apart, is one training set: every sample of each,
+    its episode and previous-frame links kept; a different interest test is refused."""
+    two = elite_data(tmp_path / "two", seeds=(5000,), elite=1)
+    sc3 = Scenario(agents=3, budget=0.6)
+    (tmp_path / "three").mkdir()
+    save_shard(tmp_path / "three", [collect_episode(sc3, 5001, EXPERT, elite=1)])
+    write_config(tmp_path / "three", {"expert": EXPERT, "scenario": sc3.model_dump(),
+                                      "seeds": [5001]})
+    three = ExpertData.load(tmp_path / "three")
+    both = ExpertData.load([tmp_path / "two", tmp_path / "three"])
+    assert len(both) == len(two) + len(three) and len(both.seeds) == 2
+    assert np.array_equal(both.actions, np.concatenate([two.actions, three.actions]))
+    assert np.array_equal(both.prev[len(two):], three.prev + len(two))
+    assert np.array_equal(both.episode[len(two):], three.episode + 1)
+    nodes, _ = both.frames(np.arange(len(two), len(both)), SC.mu_th)
+    assert np.array_equal(nodes, three.frames(np.arange(len(three)), SC.mu_th)[0])
+    assert both.config["seeds"] == [5000, 5001] and len(both.config["sources"]) == 2
+
+    other = Scenario(agents=3, budget=0.6, mu_th=0.5)
+    (tmp_path / "other").mkdir()
+    write_config(tmp_path / "other", {"expert": EXPERT, "scenario": other.model_dump(),
+                                      "seeds": [5001]})
+    save_shard(tmp_path / "other", [collect_episode(other, 5001, EXPERT, elite=1)])
+    with pytest.raises(ValueError, match="mu_th"):
+        ExpertData.load([tmp_path / "two", tmp_path / "other"])

@@ -109,9 +109,12 @@ def test_collect_train_bench_round_trip(tmp_path):
             "--workers", "1", "--out", str(data))
     assert "skipped 2" in r.stdout, r.stdout
     r = aid("train", "bc", "--data", str(data), "--out", str(out), "--preset", "tiny",
-            "--steps", "6", "--batch", "8", "--eval-every", "3", "--eval-seeds", "100")
+            "--steps", "6", "--batch", "8", "--eval-every", "3", "--eval-seeds", "100",
+            "--eval-agents", "2")
     assert r.returncode == 0, r.stderr
     assert "bc: step 6/6 loss" in r.stderr
+    validation = json.loads((out / "best" / "config.json").read_text())["evaluation"]
+    assert validation["validation"]["agents"] == 2  # --eval-agents sets the team evaluated
     assert (out / "best" / "model.safetensors").exists()
     log = (out / "train_log.csv").read_text().splitlines()
     assert log[0].startswith("step") and len(log) == 3
@@ -130,5 +133,13 @@ def test_collect_train_bench_round_trip(tmp_path):
 def test_bad_training_arguments_name_the_flag(tmp_path):
     r = aid("train", "bc", "--data", str(tmp_path), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "--data" in r.stderr
+    for name, mu_th in (("a", 0.4), ("b", 0.5)):  # two sets whose frames would not compare
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(
+            {"expert": "greedy", "scenario": {"mu_th": mu_th, "beta": 1.0}, "seeds": [1000]}))
+    r = aid("train", "bc", "--data", str(tmp_path / "a"), "--data", str(tmp_path / "b"),
+            "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "--data" in r.stderr and "mu_th" in r.stderr
+    assert not (tmp_path / "o").exists()
     r = aid("bench", "--planners", f"diffusion:{tmp_path / 'nothing'}", "--seeds", "0")
     assert r.returncode == 2 and "--planners" in r.stderr

@@ -158,7 +158,7 @@ def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:
             "time_mean_s": float(np.mean(times))}
 
 
-def train_bc(data_dir: Path, out: Path, cfg: BCConfig, resume: bool = False,
+def train_bc(data_dir: Path | list[Path], out: Path, cfg: BCConfig, resume: bool = False,
              progress=None) -> dict:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)

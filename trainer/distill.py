@@ -161,7 +161,7 @@ def val_chain(targets: ChainTargets, student, cond, x0, n_noise: int = 4) -> flo
     return float(F.mse_loss(student(x, k, c), target))
 
 
-def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
+def distill(teacher_dir: Path, data_dir: Path | list[Path], out: Path, cfg: DistillConfig,
             resume: bool = False, progress=None) -> dict:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -226,7 +226,8 @@ def distill(teacher_dir: Path, data_dir: Path, out: Path, cfg: DistillConfig,
                          "eval_trace", "best"])
     deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else None
     summary = {"method": "distill", "teacher": str(teacher_dir),
-               "teacher_version": teacher.version, "data": str(data_dir),
+               "teacher_version": teacher.version, "data": [str(d) for d in data_dir] if isinstance(
+                   data_dir, list) else str(data_dir),
                "samples": len(data), "episodes": n_ep, "expert": data.config.get("expert"),
                "student_parameters": sum(p.numel() for p in student.parameters()),
                "teacher_parameters": sum(p.numel() for p in teacher.denoiser.parameters()),

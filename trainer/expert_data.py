@@ -132,6 +132,26 @@ def write_config(out: Path, config: dict) -> None:
     path.write_text(json.dumps(config, indent=2))
 
 
+def joined_config(configs: list[dict], dirs: list[Path]) -> dict:
+    """The collection config of several data directories read as one. The frames depend on
+    the interest test (mu_th, beta), so that must agree; the rest (team size, budget, the
+    expert) may differ and is kept per directory under "sources"."""
+    if len(configs) == 1:
+        return configs[0]
+    scenarios = [c.get("scenario", {}) for c in configs]
+    for key in ("mu_th", "beta"):
+        values = {sc.get(key) for sc in scenarios}
+        if len(values) > 1:
+            raise ValueError(f"the data directories differ in the interest test's {key} "
+                             f"({', '.join(map(str, sorted(values, key=str)))}); their frames "
+                             "would not compare")
+    experts = sorted({str(c.get("expert")) for c in configs})
+    return {"expert": experts[0] if len(experts) == 1 else experts,
+            "scenario": {k: scenarios[0][k] for k in ("mu_th", "beta") if k in scenarios[0]},
+            "seeds": sorted({s for c in configs for s in c.get("seeds", [])}),
+            "sources": [{"data": str(d), **c} for d, c in zip(dirs, configs)]}
+
+
 @dataclass
 class ExpertData:
     """All shards of a data directory, concatenated (episode arrays re-indexed)."""
@@ -155,16 +175,24 @@ class ExpertData:
         return len(self.agent)
 
     @classmethod
-    def load(cls, path: Path) -> ExpertData:
-        path = Path(path)
-        files = sorted(f for f in path.glob("shard_*.npz") if not f.name.endswith(".tmp.npz"))
-        if not files:
-            raise FileNotFoundError(f"no expert data shards in {path}")
+    def load(cls, paths: Path | str | list[Path]) -> ExpertData:
+        """One data directory, or several (say one a team size) read as one set."""
+        dirs = [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
+        files = []
+        for path in dirs:
+            found = sorted(f for f in path.glob("shard_*.npz")
+                           if not f.name.endswith(".tmp.npz"))
+            if not found:
+                raise FileNotFoundError(f"no expert data shards in {path}")
+            files += found
         parts: dict[str, list] = {}
         ep_off = s_off = 0
         for f in files:
             with np.load(f, allow_pickle=False) as z:
                 d = {k: z[k] for k in z.files}
+            if parts and set(d) != set(parts):  # a family's shards carry their scenarios
+                raise ValueError(f"{f} is not stored as the shards before it (a family's data "
+                                 "and a fixed scenario's cannot be read as one set)")
             d["episode"] = d["episode"] + ep_off
             d["prev"] = d["prev"] + s_off
             ep_off += len(d["seed"])
@@ -172,8 +200,8 @@ class ExpertData:
             for k, v in d.items():
                 parts.setdefault(k, []).append(v)
         cat = {k: np.concatenate(v) for k, v in parts.items()}
-        config = json.loads((path / "config.json").read_text()) if (
-            path / "config.json").exists() else {}
+        config = joined_config([json.loads((p / "config.json").read_text())
+                                if (p / "config.json").exists() else {} for p in dirs], dirs)
         mu_th = None
         if "scenario" in cat:  # a family's data: each episode's own interest threshold
             mu_th = np.array([json.loads(str(s))["mu_th"] for s in cat["scenario"]],

@@ -3,6 +3,7 @@ then the trainer."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Optional
@@ -24,9 +25,23 @@ train_app = typer.Typer(help="Train the diffusion policy: behaviour cloning, the
                         no_args_is_help=True)
 
 
+def data_dirs(dirs: list[Path]) -> None:
+    """Every --data directory holds expert data, and together they read as one set."""
+    from trainer.expert_data import joined_config
+
+    for d in dirs:
+        if not (d / "config.json").exists():
+            raise bad("--data", f"{d} holds no expert data (run `aid collect` first)")
+    try:
+        joined_config([json.loads((d / "config.json").read_text()) for d in dirs], dirs)
+    except ValueError as e:
+        raise bad("--data", str(e)) from None
+
+
 @train_app.command("bc")
 def train_bc_cmd(
-    data: Path = typer.Option(..., help="expert data directory from `aid collect`"),
+    data: list[Path] = typer.Option(..., help="expert data directory from `aid collect` "
+                                    "(repeat the flag to train on several as one set)"),
     out: Path = typer.Option(..., help="output directory (best/, last/, train_log.csv)"),
     preset: str = typer.Option("cpu", help="model size: cpu, reference or tiny"),
     steps: int = typer.Option(20000, min=1, help="optimizer steps"),
@@ -36,6 +51,7 @@ def train_bc_cmd(
     warmup: int = typer.Option(500, min=0, help="linear warm-up steps before the cosine"),
     eval_every: int = typer.Option(1000, min=1, help="steps between evaluations"),
     eval_seeds: str = typer.Option("100-115", help="validation seeds (100-199)"),
+    eval_agents: int = typer.Option(3, min=1, help="team size of the validation episodes"),
     device: str = typer.Option("cpu", help="cpu or cuda"),
     threads: int = typer.Option(2, min=1, help="torch threads"),
     resume: bool = typer.Option(False, help="continue from OUT/train_state.pt"),
@@ -61,8 +77,7 @@ def train_bc_cmd(
         raise bad("--preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise bad("--device", "CUDA is not available on this machine")
-    if not (data / "config.json").exists():
-        raise bad("--data", f"{data} holds no expert data (run `aid collect` first)")
+    data_dirs(data)
     seed_list = seeds_option(eval_seeds, "--eval-seeds")
     warn_seed_range(seed_list, range(100, 200), "validation")
     plan_cfg = planning_option(planning, "--planning")
@@ -72,9 +87,10 @@ def train_bc_cmd(
         raise bad("--freeze-encoder", "needs --init, the checkpoint whose encoder is kept")
     torch.set_num_threads(threads)
     cfg = BCConfig(preset=preset, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
-                   warmup=warmup, eval_every=eval_every, eval_seeds=seed_list, device=device,
-                   max_minutes=max_minutes, planning=plan_cfg, init=init,
-                   freeze_encoder=freeze_encoder, interest=interest)
+                   warmup=warmup, eval_every=eval_every, eval_seeds=seed_list,
+                   eval_agents=eval_agents, device=device, max_minutes=max_minutes,
+                   planning=plan_cfg, init=init, freeze_encoder=freeze_encoder,
+                   interest=interest)
     if init is not None:
         from agent_node.policy.checkpoint import load_checkpoint
 
@@ -100,7 +116,8 @@ def train_bc_cmd(
 @train_app.command("distill")
 def train_distill_cmd(
     teacher: Path = typer.Option(..., help="behaviour-cloned checkpoint to distil"),
-    data: Path = typer.Option(..., help="expert data directory from `aid collect`"),
+    data: list[Path] = typer.Option(..., help="expert data directory from `aid collect` "
+                                    "(repeat the flag to train on several as one set)"),
     out: Path = typer.Option(..., help="output directory (best/, last/, train_log.csv)"),
     channels: str = typer.Option("16,32", help="the student U-Net's channel widths"),
     steps: int = typer.Option(2000, min=1, help="optimizer steps"),
@@ -112,6 +129,7 @@ def train_distill_cmd(
     eval_seeds: str = typer.Option("100-119", help="validation seeds (100-199; 8 chose the "
                                    "wrong checkpoint once); 'none': keep the lowest "
                                    "validation loss instead"),
+    eval_agents: int = typer.Option(3, min=1, help="team size of the validation episodes"),
     target: str = typer.Option("noise", help="noise: learn the teacher's noise prediction "
                                "(samples with the teacher's chain); chain: learn what its "
                                "DDIM chain outputs, in one call (sampler 'direct')"),
@@ -132,8 +150,7 @@ def train_distill_cmd(
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise bad("--device", "CUDA is not available on this machine")
-    if not (data / "config.json").exists():
-        raise bad("--data", f"{data} holds no expert data (run `aid collect` first)")
+    data_dirs(data)
     try:
         widths = tuple(int(c) for c in channels.split(","))
     except ValueError:
@@ -169,7 +186,7 @@ def train_distill_cmd(
     torch.set_num_threads(threads)
     cfg = DistillConfig(channels=widths, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
                         warmup=warmup, eval_every=eval_every, eval_seeds=seed_list,
-                        device=device, max_minutes=max_minutes, target=target,
+                        eval_agents=eval_agents, device=device, max_minutes=max_minutes, target=target,
                         init=None if init is None else str(init))
 
     def advance(step: int, loss: float) -> None:
