@@ -113,6 +113,9 @@ def collect(
                                          "size too, unless --agents)"),
     elite: int = typer.Option(0, min=0, help="also clone the search expert's E best planned "
                               "paths of each decision (shoot's), beside the walked one"),
+    belief_seen: str = typer.Option("own", help="the belief the frames store: own, or peers "
+                                    "(after the peers' planned waypoints), for a policy "
+                                    "planning with belief_seen=peers"),
     scenario_overrides: dict = None,
 ):
     """Record expert demonstrations for behaviour cloning."""
@@ -120,7 +123,12 @@ def collect(
 
     from trainer.expert_data import collect as run_collect
 
+    from agent_node.policy.planning import BELIEFS_SEEN
+
     planner_list(expert, "--expert")
+    if belief_seen not in BELIEFS_SEEN:
+        raise bad("--belief-seen", f"expected one of {', '.join(BELIEFS_SEEN)}, got "
+                  f"{belief_seen!r}")
     seed_list = seeds_option(seeds)
     warn_seed_range(seed_list, range(1000, 5000), "behaviour-cloning")
     members, _ = members_option(family, None, scenario_overrides)
@@ -140,7 +148,7 @@ def collect(
         try:
             result = run_collect(out, expert, sc, seed_list, workers, max_minutes,
                                  shard_size, advance, family=fam, agents=agents,
-                                 elite=elite)
+                                 elite=elite, belief_seen=belief_seen)
         except ValueError as e:
             raise bad("--out", str(e)) from None
     typer.echo(f"collected {result['collected']} episodes, skipped {result['skipped']} "

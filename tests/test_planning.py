@@ -47,7 +47,8 @@ def test_planning_round_trips_through_config_json(tmp_path):
                                 "intent": "samples", "peer_intents": "fused",
                                 "peer_plans": "scored", "random_candidates": 0, "hold": 0,
                                 "refine": 0, "elite": 8, "stride": "free",
-                                "precision": "double", "keep_plan": 0, "blind": "none"}
+                                "precision": "double", "keep_plan": 0, "blind": "none",
+                                "belief_seen": "own"}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")

@@ -158,11 +158,22 @@ def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:
             "time_mean_s": float(np.mean(times))}
 
 
+def check_belief_seen(data_config: dict, planning: PlanningConfig | None) -> None:
+    """The checkpoint must plan seeing the belief its data stored (aid collect
+    --belief-seen), or its network would read another input than it learnt on."""
+    stored = data_config.get("belief_seen", "own")
+    planned = (planning or PlanningConfig()).belief_seen
+    if stored != planned:
+        raise ValueError(f"the data stores the {stored!r} belief but the planning block sees "
+                         f"{planned!r}: give --planning belief_seen={stored}")
+
+
 def train_bc(data_dir: Path | list[Path], out: Path, cfg: BCConfig, resume: bool = False,
              progress=None) -> dict:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     data = ExpertData.load(data_dir)
+    check_belief_seen(data.config, cfg.planning)
     mu_th = float(data.config.get("scenario", {}).get("mu_th", 0.4))
     policy_cfg = preset_config(cfg.preset, cfg.interest)
     out.mkdir(parents=True, exist_ok=True)

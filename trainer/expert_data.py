@@ -31,13 +31,18 @@ STEP = 0.1  # arc length between target waypoints
 
 
 def collect_episode(scenario: Scenario, seed: int, expert: str,
-                    elite: int = 0) -> dict[str, np.ndarray]:
+                    elite: int = 0, belief_seen: str = "own") -> dict[str, np.ndarray]:
     """Run one expert episode and return its samples as arrays: a sample a decision, whose
     action is the path the agent then walked. With `elite` E > 0 and a search expert that
     reports its best paths (plan.info["elite"], `shoot`'s), each decision adds up to E
     samples more, the same observation with each of the search's E best planned paths (cut
-    to the remaining budget) as the action: a spread of good plans to clone, not one."""
+    to the remaining budget) as the action: a spread of good plans to clone, not one.
+    `belief_seen` "peers" stores the belief after the peers' planned waypoints instead, as a
+    planner of that planning setting sees it (agent_node/policy/planning.py)."""
+    from dataclasses import replace
+
     from agent_node.planners import make_planner
+    from agent_node.planners.diffusion import peers_measured
 
     roadmap = make_roadmap(scenario, seed)
     rows: list[dict] = []
@@ -47,7 +52,8 @@ def collect_episode(scenario: Scenario, seed: int, expert: str,
     def on_decision(agent: int, obs, plan) -> None:
         # The planner's own frame; only the per-node belief columns (mean, std, fused
         # intent) are stored, the relative positions are rebuilt from the roadmap.
-        frame = build_frame(obs, roadmap, scenario.mu_th)
+        seen = obs if belief_seen == "own" else replace(obs, belief=peers_measured(obs, "mean"))
+        frame = build_frame(seen, roadmap, scenario.mu_th)
         rows.append({"agent": agent, "position": obs.position, "remaining": obs.remaining,
                      "distance": obs.distance, "belief": frame.node_feats[:, 2:5],
                      "prev": last_row.get(agent, len(rows))})
@@ -124,7 +130,7 @@ def write_config(out: Path, config: dict) -> None:
     path = out / "config.json"
     if path.exists():
         old = json.loads(path.read_text())
-        for key in ("expert", "scenario", "family"):
+        for key in ("expert", "scenario", "family", "belief_seen"):
             if old.get(key) != config.get(key):
                 raise ValueError(f"{out} holds data of another {key} "
                                  f"({old.get(key)!r}); use a new --out")
@@ -145,8 +151,13 @@ def joined_config(configs: list[dict], dirs: list[Path]) -> dict:
             raise ValueError(f"the data directories differ in the interest test's {key} "
                              f"({', '.join(map(str, sorted(values, key=str)))}); their frames "
                              "would not compare")
+    seen = {c.get("belief_seen", "own") for c in configs}
+    if len(seen) > 1:
+        raise ValueError(f"the data directories store different beliefs ({', '.join(sorted(seen))}"
+                         "); their frames would not compare")
     experts = sorted({str(c.get("expert")) for c in configs})
     return {"expert": experts[0] if len(experts) == 1 else experts,
+            **({"belief_seen": seen.pop()} if seen != {"own"} else {}),
             "scenario": {k: scenarios[0][k] for k in ("mu_th", "beta") if k in scenarios[0]},
             "seeds": sorted({s for c in configs for s in c.get("seeds", [])}),
             "sources": [{"data": str(d), **c} for d, c in zip(dirs, configs)]}
@@ -235,8 +246,8 @@ class ExpertData:
 
 
 def _collect_worker(args):
-    scenario_dict, seed, expert, drawn, elite = args
-    episode = collect_episode(Scenario(**scenario_dict), seed, expert, elite)
+    scenario_dict, seed, expert, drawn, elite, belief_seen = args
+    episode = collect_episode(Scenario(**scenario_dict), seed, expert, elite, belief_seen)
     if drawn:  # a family's episode keeps the scenario it was drawn (JSON, no pickle)
         episode["scenario"] = np.array(json.dumps(scenario_dict))
     return episode
@@ -244,11 +255,13 @@ def _collect_worker(args):
 
 def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], workers: int,
             max_minutes: float | None = None, shard_size: int = 50, progress=None,
-            family=None, agents: int | None = None, elite: int = 0) -> dict:
+            family=None, agents: int | None = None, elite: int = 0,
+            belief_seen: str = "own") -> dict:
     """Collect expert episodes into shards, skipping seeds already collected. With a
     `family` (belief_service/core/family.py), each seed's scenario is drawn from it over
     `scenario` (the team size too, unless `agents`), and stored with its episode. `elite`:
-    the search's best paths cloned beside each decision's walked one (collect_episode)."""
+    the search's best paths cloned beside each decision's walked one; `belief_seen`: the
+    belief the frames store (collect_episode)."""
     import time
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
@@ -258,7 +271,8 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
     out.mkdir(parents=True, exist_ok=True)
     write_config(out, {"expert": expert, "scenario": scenario.model_dump(), "seeds": seeds,
                        "horizon": HORIZON, "step": STEP, **({"elite": elite} if elite else {}),
-                       **({"family": family.name} if family is not None else {})})
+                       **({"family": family.name} if family is not None else {}),
+                       **({"belief_seen": belief_seen} if belief_seen != "own" else {})})
     have = done_seeds(out)
     todo = [s for s in seeds if s not in have]
     deadline = time.monotonic() + 60 * max_minutes if max_minutes else None
@@ -275,8 +289,9 @@ def collect(out: Path, expert: str, scenario: Scenario, seeds: list[int], worker
             if deadline is not None and time.monotonic() > deadline:
                 break
             chunk = todo[i:i + shard_size]
-            jobs = [(member.scenario(sc, s, agents), s, expert, True, elite)
-                    if family is not None else (sc, s, expert, False, elite) for s in chunk]
+            jobs = [(member.scenario(sc, s, agents), s, expert, True, elite, belief_seen)
+                    if family is not None else (sc, s, expert, False, elite, belief_seen)
+                    for s in chunk]
             buffer = list(pool.map(_collect_worker, jobs))
             save_shard(out, buffer)
             written += len(buffer)

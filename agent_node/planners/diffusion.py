@@ -24,7 +24,15 @@ import torch
 
 from agent_node.core.intent import fit_intent
 from agent_node.core.planner import Observation, Plan, cut_to_budget, peer_virtual_points
-from agent_node.planners.shoot import cem_refine, cold_walks, heading_walk, plan_rest, walks_on
+from agent_node.planners.shoot import (
+    best_by_source,
+    cem_refine,
+    cold_walks,
+    heading_walk,
+    plan_rest,
+    refine_sources,
+    walks_on,
+)
 from agent_node.planners.traced import attention_bias, traced_graph, traced_unet
 from agent_node.policy.checkpoint import LoadedPolicy, load_checkpoint
 from agent_node.policy.encoder import neighbor_mask
@@ -35,6 +43,7 @@ from agent_node.policy.observation import (
     margin_beta,
 )
 from belief_service.core.field import planner_rng
+from belief_service.core.gp import GP
 from belief_service.core.metric import VirtualValue, predicted_traces, with_virtual
 from belief_service.core.scenario import Scenario
 
@@ -50,6 +59,13 @@ BUNDLED = {name: name for name in ("diffusion", "diffusion-ft", "diffusion-im", 
                                    "aid", "aid-reward", "aid-onestep", "aid-ddim", "aid-fast",
                                    "aid-search", "aid-search-fast")}
 ONEDNN_MIN_BATCH = 8  # candidates from which oneDNN convolutions pay on CPU
+
+
+def peers_measured(obs: Observation, virtual: VirtualValue) -> GP:
+    """The agent's belief after virtual measurements at the peers' planned waypoints: what
+    the scoring conditions each candidate on, as a GP the observation can be built from."""
+    belief = with_virtual(obs.belief, peer_virtual_points(obs.peers), virtual)
+    return belief if isinstance(belief, GP) else belief.gp()
 
 
 def checkpoint_root() -> Path:
@@ -210,6 +226,8 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         if self.roadmap is not obs.roadmap:
             self._static(obs)
         seen = obs if self.planning.peer_intents == "fused" else replace(obs, peers={})
+        if self.planning.belief_seen == "peers":
+            seen = replace(seen, belief=peers_measured(obs, self.virtual))
         frame = build_frame(seen, obs.roadmap, self.scenario.mu_th,
                             margin_beta(self.policy.config.node_features, self.scenario.beta))
         if self.planning.blind != "none":
@@ -273,14 +291,18 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         sc = self.scenario
         way, timings = self.sample_paths(obs)
         t0 = time.perf_counter()
+        # The warm proposals are the last of the network's (the sampler's order).
+        sources = [("network", len(way) - self.warmed), ("network warm", self.warmed)]
         if self.planning.random_candidates:
             walks = cold_walks(self.rng, obs.position, self.planning.random_candidates,
                                way.shape[1], sc.spacing)
             way = np.concatenate([way, walks])
+            sources.append(("walks", len(walks)))
         kept = walks_on(self.rng, obs.position, self.kept, self.planning.keep_plan,
                         way.shape[1], sc.spacing)
         if kept is not None:
             way = np.concatenate([way, kept])
+            sources.append(("warm walks", len(kept)))
         scored = self.score_with_peers and self.planning.peer_plans == "scored"
         peers = peer_virtual_points(obs.peers) if scored else np.zeros((0, 2))
         base = with_virtual(obs.belief, peers, self.virtual)
@@ -295,6 +317,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
             way, traces = cem_refine(self.rng, obs.position, way, traces, score,
                                      self.candidates, self.planning.refine,
                                      self.planning.elite, sc.spacing)
+            sources += refine_sources(self.candidates, self.planning.refine)
         best = int(np.argmin(traces))
         path = way[best]
         pts = np.vstack([obs.position[None], path])
@@ -307,6 +330,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
                    intent=fit_intent(way.reshape(-1, 2) if self.planning.intent == "samples"
                                      else path, path, obs.distance),
                    info={"candidates": len(way), "best_trace": float(traces[best]),
+                         "sources": best_by_source(sources, traces),
                          "timings": timings, "version": self.policy.version,
                          "evaluations": self.evaluations, "warm": self.warmed})
         self._keep_for_hold(obs, out, 0)

@@ -190,6 +190,25 @@ def circular_mean_std(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.arctan2(s, c), np.sqrt(-2.0 * np.log(r))
 
 
+def best_by_source(sources: list[tuple[str, int]], traces: np.ndarray) -> dict[str, float]:
+    """Each source's best trace: sources are (name, paths) in the order their paths were
+    stacked, covering all of traces; a source of no paths is left out. Where a planner's
+    chosen path came from, for `python -m launcher.benches.sources`."""
+    if sum(n for _, n in sources) != len(traces):
+        raise ValueError(f"sources {sources} do not cover the {len(traces)} paths scored")
+    out, start = {}, 0
+    for name, n in sources:
+        if n:
+            out[name] = float(traces[start:start + n].min())
+        start += n
+    return out
+
+
+def refine_sources(candidates: int, rounds: int) -> list[tuple[str, int]]:
+    """The sources cem_refine appends: a round of `candidates` walks each."""
+    return [(f"refine {r + 1}", candidates) for r in range(rounds)]
+
+
 def cem_refine(rng: np.random.Generator, start: np.ndarray, way: np.ndarray,
                traces: np.ndarray, score, candidates: int, rounds: int, elite: int,
                step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -233,12 +252,15 @@ class ShootPlanner(BasePlanner):
         return walks_on(self.rng, position, self.carry, n, self.config.horizon, self.step,
                         self.config.turn)
 
-    def _draw(self, position: np.ndarray) -> np.ndarray:
+    def _draw(self, position: np.ndarray) -> tuple[np.ndarray, list[tuple[str, int]]]:
+        """The first draw and its sources (warm walks first, then cold ones)."""
         cfg = self.config
         warm = self._warm_paths(position, cfg.warm)  # at most the candidates (checked)
-        cold_n = cfg.candidates - (0 if warm is None else len(warm))
-        cold = cold_walks(self.rng, position, cold_n, cfg.horizon, self.step, cfg.turn)
-        return cold if warm is None else np.concatenate([warm, cold], axis=0)
+        warm_n = 0 if warm is None else len(warm)
+        cold = cold_walks(self.rng, position, cfg.candidates - warm_n, cfg.horizon, self.step,
+                          cfg.turn)
+        sources = [("warm walks", warm_n), ("walks", cfg.candidates - warm_n)]
+        return (cold if warm is None else np.concatenate([warm, cold], axis=0)), sources
 
     def _score(self, obs: Observation, base, way: np.ndarray) -> np.ndarray:
         sc = self.scenario
@@ -255,12 +277,13 @@ class ShootPlanner(BasePlanner):
     def plan(self, obs: Observation) -> Plan:
         cfg = self.config
         t0 = time.perf_counter()
-        way = self._draw(obs.position)
+        way, sources = self._draw(obs.position)
         t1 = time.perf_counter()
         base = with_virtual(obs.belief, peer_virtual_points(obs.peers), "mean")
         traces = self._score(obs, base, way)
         if cfg.method == "cem":
             way, traces = self._refine(obs, base, way, traces)
+            sources += refine_sources(cfg.candidates, cfg.iterations - 1)
         best = int(np.argmin(traces))
         path = way[best]
         seg = np.linalg.norm(np.diff(np.vstack([obs.position[None], path]), axis=0), axis=1)
@@ -273,6 +296,7 @@ class ShootPlanner(BasePlanner):
                     intent=fit_intent(sampled, path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
                           "timings": {"sample": t1 - t0, "score": t2 - t1},
+                          "sources": best_by_source(sources, traces),
                           # the best paths of the search, which expert data may clone
                           "elite": way[np.argsort(traces, kind="stable")[: cfg.elite]]})
 

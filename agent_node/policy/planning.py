@@ -52,6 +52,7 @@ PEER_PLANS = ("scored", "ignored")
 STRIDES = ("free", "spacing")
 PRECISIONS = ("double", "single")  # belief_service.core.metric.PRECISIONS
 BLIND = ("none", "mean", "std", "budget", "position", "previous")
+BELIEFS_SEEN = ("own", "peers")
 
 
 class PlanningError(ValueError):
@@ -80,6 +81,8 @@ class PlanningConfig:
     precision: str = "double"  # scoring's cross-covariances in float64, or "single" (float32)
     keep_plan: int = 0  # walks keeping the last plan's rest (the first all of it), as shoot's warm
     blind: str = "none"  # an input hidden from the network (an ablation; see above)
+    belief_seen: str = "own"  # the network's std: the agent's belief's, or "peers": after
+    # measuring the peers' planned waypoints (virtual values, as the scoring conditions)
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -104,7 +107,8 @@ class PlanningConfig:
                                 f"got {self.kernels!r}")
         for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS),
                               ("peer_plans", PEER_PLANS), ("stride", STRIDES),
-                              ("precision", PRECISIONS), ("blind", BLIND)):
+                              ("precision", PRECISIONS), ("blind", BLIND),
+                              ("belief_seen", BELIEFS_SEEN)):
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
@@ -197,7 +201,7 @@ FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sam
                "kernels": str, "intent": str, "peer_intents": str,
                "peer_plans": str, "random_candidates": int, "hold": int,
                "refine": int, "elite": int, "stride": str, "precision": str,
-               "keep_plan": int, "blind": str}
+               "keep_plan": int, "blind": str, "belief_seen": str}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:

@@ -25,15 +25,16 @@ train_app = typer.Typer(help="Train the diffusion policy: behaviour cloning, the
                         no_args_is_help=True)
 
 
-def data_dirs(dirs: list[Path]) -> None:
-    """Every --data directory holds expert data, and together they read as one set."""
+def data_dirs(dirs: list[Path]) -> dict:
+    """Every --data directory holds expert data, and together they read as one set: their
+    joined collection config."""
     from trainer.expert_data import joined_config
 
     for d in dirs:
         if not (d / "config.json").exists():
             raise bad("--data", f"{d} holds no expert data (run `aid collect` first)")
     try:
-        joined_config([json.loads((d / "config.json").read_text()) for d in dirs], dirs)
+        return joined_config([json.loads((d / "config.json").read_text()) for d in dirs], dirs)
     except ValueError as e:
         raise bad("--data", str(e)) from None
 
@@ -71,16 +72,20 @@ def train_bc_cmd(
     import torch
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from trainer.bc import PRESETS, BCConfig, init_encoder_state, train_bc
+    from trainer.bc import PRESETS, BCConfig, check_belief_seen, init_encoder_state, train_bc
 
     if preset not in PRESETS:
         raise bad("--preset", f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise bad("--device", "CUDA is not available on this machine")
-    data_dirs(data)
+    data_config = data_dirs(data)
     seed_list = seeds_option(eval_seeds, "--eval-seeds")
     warn_seed_range(seed_list, range(100, 200), "validation")
     plan_cfg = planning_option(planning, "--planning")
+    try:
+        check_belief_seen(data_config, plan_cfg)
+    except ValueError as e:
+        raise bad("--planning", str(e)) from None
     if init is not None:
         planner_list(f"diffusion:{init}", "--init")  # loadable, or say why not
     if freeze_encoder and init is None:
