@@ -45,6 +45,8 @@ INPUTS = "input_ablation_episodes.csv"  # aid with one input hidden (planning bl
 SENSITIVITY = "input_sensitivity.csv"  # launcher.benches.sensitivity, a line an episode
 REWARD_SUITE = "reward_suite_episodes.csv"  # aid-reward and aid on the suite; greedy's copied
 REWARD_TARGETS = "reward_targets_episodes.csv"  # aid-reward's test-seed runs (AVX-512 class)
+SOURCES = "chosen_sources.csv"  # launcher.benches.sources, a line a planner, team and source
+TEAM_CLONE = "team_clone_validation.csv"  # cloning the search at every team size (validation)
 REWARD_SENSITIVITY = "reward_sensitivity.csv"  # the sensitivity bench, aid and aid-reward
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
@@ -316,6 +318,23 @@ def table_sensitivity(name: str = SENSITIVITY) -> str:
     return "\n".join(lines)
 
 
+def table_sources(name: str = SOURCES) -> str:
+    """Where each planner's chosen paths come from, per team size: for every source of its
+    scored paths, the share of decisions it drew at and whose chosen path it holds, and how
+    far its own best is above the chosen one (median, mean; 0 where it holds it)."""
+    with open(BENCH / name, newline="") as f:
+        rows = list(csv.DictReader(f))
+    lines = ["| planner | agents | seeds (decisions) | source | drawn at | chosen | "
+             "its best over the chosen: median | mean |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| `{r['planner']}` | {r['agents']} | {r['seeds']} ({r['decisions']}) | "
+                     f"{r['source']} | {100 * float(r['drawn']):.0f}% | "
+                     f"{100 * float(r['chosen']):.1f}% | "
+                     f"{100 * float(r['excess_median']):.2f}% | "
+                     f"{100 * float(r['excess_mean']):.2f}% |")
+    return "\n".join(lines)
+
+
 def table_proposals(name: str = PROPOSALS) -> str:
     """The network's proposals as drawn and walked at the spacing, alone and searched on:
     each row's trace paired with `shoot` (64 walks) and with `cem` 64x3 (192 paths scored,
@@ -404,7 +423,8 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "reward-suite": lambda: table_suite(REWARD_SUITE, (("aid-reward", "aid"),)),
           "reward-targets": lambda: table_teams(REWARD_TARGETS, ("greedy", "aid")),
           "reward-sensitivity": lambda: table_sensitivity(REWARD_SENSITIVITY),
-          "sensitivity": table_sensitivity}
+          "sensitivity": table_sensitivity, "sources": table_sources,
+          "team-clone": lambda: table_teams(TEAM_CLONE, ("aid", CEM + ",precision=single"))}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
