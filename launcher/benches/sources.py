@@ -25,8 +25,9 @@ def tally(decisions: list[dict[str, float]]) -> dict[str, dict[str, float]]:
     chosen path it holds (ties go to the first source), and its best's excess over the
     chosen one (relative: median and mean) on the decisions where it drew paths ("present":
     the share of those)."""
-    names = set(name for d in decisions for name in d)  # in the order the planner stacks them
-    names = sorted(names, key=lambda n: np.mean([list(d).index(n) for d in decisions if n in d]))
+    drawn = {name for d in decisions for name in d}
+    names = sorted(drawn,  # in the order the planner stacks them
+                   key=lambda n: np.mean([list(d).index(n) for d in decisions if n in d]))
     out = {}
     for name in names:
         excess = [d[name] / min(d.values()) - 1.0 for d in decisions if name in d]
