@@ -121,9 +121,8 @@ def collect(
     """Record expert demonstrations for behaviour cloning."""
     from rich.progress import Progress
 
-    from trainer.expert_data import collect as run_collect
-
     from agent_node.policy.planning import BELIEFS_SEEN
+    from trainer.expert_data import collect as run_collect
 
     planner_list(expert, "--expert")
     if belief_seen not in BELIEFS_SEEN:

@@ -4,6 +4,7 @@ and real expert data."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -109,6 +110,13 @@ def test_a_fine_tuned_teacher_and_bad_widths_are_refused_naming_the_flag(teacher
     assert r.returncode == 2 and "--channels" in r.stderr and "n_groups" in r.stderr
     r = aid("--teacher", str(tmp_path / "nothing"))
     assert r.returncode == 2 and "--teacher" in r.stderr
+    peers = tmp_path / "peers"  # a teacher seeing another belief than the data stores
+    teacher = load_checkpoint(teacher_dir)
+    save_checkpoint(peers, encoder=teacher.encoder, denoiser=teacher.denoiser,
+                    config=teacher.config,
+                    planning=dataclasses.replace(teacher.planning, belief_seen="peers"))
+    r = aid("--teacher", str(peers))
+    assert r.returncode == 2 and "--teacher" in r.stderr and "belief_seen=own" in r.stderr
     assert not (tmp_path / "o").exists()  # nothing written for a refused run
 
 

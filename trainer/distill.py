@@ -40,6 +40,7 @@ from agent_node.policy.unet import ConditionalUnet1D
 from belief_service.core import atomic
 from trainer.bc import (  # lr_at reads steps, warmup, lr
     Batches,
+    check_belief_seen,
     ema_update,
     encode_all,
     evaluate,
@@ -189,6 +190,7 @@ def distill(teacher_dir: Path, data_dir: Path | list[Path], out: Path, cfg: Dist
     if chain:  # the student samples in one call, its warm candidates where the teacher's were
         planning = dataclasses.replace(teacher.planning, sampler="direct", steps=None)
     data = ExpertData.load(data_dir)
+    check_belief_seen(data.config, teacher.planning)  # the student keeps the teacher's block
     mu_th = float(data.config.get("scenario", {}).get("mu_th", 0.4))
     out.mkdir(parents=True, exist_ok=True)
 
@@ -226,8 +228,9 @@ def distill(teacher_dir: Path, data_dir: Path | list[Path], out: Path, cfg: Dist
                          "eval_trace", "best"])
     deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else None
     summary = {"method": "distill", "teacher": str(teacher_dir),
-               "teacher_version": teacher.version, "data": [str(d) for d in data_dir] if isinstance(
-                   data_dir, list) else str(data_dir),
+               "teacher_version": teacher.version,
+               "data": (str(data_dir) if isinstance(data_dir, (str, Path))
+                        else [str(d) for d in data_dir]),
                "samples": len(data), "episodes": n_ep, "expert": data.config.get("expert"),
                "student_parameters": sum(p.numel() for p in student.parameters()),
                "teacher_parameters": sum(p.numel() for p in teacher.denoiser.parameters()),

@@ -151,11 +151,12 @@ def train_distill_cmd(
 
     from agent_node.policy.checkpoint import CheckpointError, load_checkpoint
     from agent_node.policy.config import PolicyConfig
+    from trainer.bc import check_belief_seen
     from trainer.distill import TARGETS, DistillConfig, check_chain_teacher, check_init, distill
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise bad("--device", "CUDA is not available on this machine")
-    data_dirs(data)
+    data_config = data_dirs(data)
     try:
         widths = tuple(int(c) for c in channels.split(","))
     except ValueError:
@@ -178,6 +179,10 @@ def train_distill_cmd(
             check_chain_teacher(start.planning)
     except ValueError as e:
         raise bad("--target", f"{teacher}: {e}") from None
+    try:
+        check_belief_seen(data_config, start.planning)
+    except ValueError as e:
+        raise bad("--teacher", f"{teacher}: {e}") from None
     if init is not None:
         try:
             check_init(load_checkpoint(init).config.unet_channels, widths, init)
@@ -191,8 +196,8 @@ def train_distill_cmd(
     torch.set_num_threads(threads)
     cfg = DistillConfig(channels=widths, steps=steps, batch=batch, n_noise=n_noise, lr=lr,
                         warmup=warmup, eval_every=eval_every, eval_seeds=seed_list,
-                        eval_agents=eval_agents, device=device, max_minutes=max_minutes, target=target,
-                        init=None if init is None else str(init))
+                        eval_agents=eval_agents, device=device, max_minutes=max_minutes,
+                        target=target, init=None if init is None else str(init))
 
     def advance(step: int, loss: float) -> None:
         if step % 50 == 0 or step == steps:
