@@ -13,7 +13,7 @@ from agent_node.policy.config import PolicyConfig
 from agent_node.policy.encoder import ObservationEncoder
 from agent_node.policy.unet import ConditionalUnet1D
 from belief_service.core.scenario import Scenario
-from trainer.bc import Batches, BCConfig, encode_all, train_bc
+from trainer.bc import Batches, BCConfig, encode_all, spread, train_bc
 from trainer.expert_data import ExpertData, collect_episode, save_shard, write_config
 
 SC = Scenario(agents=2, budget=0.6)
@@ -168,3 +168,15 @@ def test_several_data_directories_read_as_one_set(tmp_path):
     save_shard(tmp_path / "other", [collect_episode(other, 5001, EXPERT, elite=1)])
     with pytest.raises(ValueError, match="mu_th"):
         ExpertData.load([tmp_path / "two", tmp_path / "other"])
+
+
+def test_the_validation_samples_cover_every_held_out_episode():
+    # 5 held-out episodes of 1,000 samples each: the 1,024 validation samples reach all 5
+    # (the first 1,024 would be one episode and a bit of the next).
+    idx = np.arange(10_000, 15_000)
+    val = spread(idx)
+    assert len(val) == 1024 and np.all(np.diff(val) > 0)
+    assert val[0] == idx[0] and val[-1] == idx[-1]
+    assert set((val - idx[0]) // 1000) == set(range(5))
+    few = np.array([3, 7, 9])
+    assert np.array_equal(spread(few), few)

@@ -128,15 +128,28 @@ class Batches:
         return x0.clamp(-self.policy.clip_sample, self.policy.clip_sample)
 
 
+VAL_SAMPLES = 1024  # held-out samples the validation loss is measured on
+
+
+def spread(idx: np.ndarray, limit: int = VAL_SAMPLES) -> np.ndarray:
+    """At most `limit` of the sorted indices idx, evenly spaced over all of them: every
+    held-out episode is in the validation loss, not only the first (an episode of a large
+    team, or of a search's elites, holds more than `limit` samples on its own)."""
+    if len(idx) <= limit:
+        return idx
+    return idx[np.linspace(0, len(idx) - 1, limit).round().astype(int)]
+
+
 def held_out(data: ExpertData, seed: int, fraction: float = 0.05,
              rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(train, validation) sample indices: whole episodes held out for the validation loss
-    (at most 1,024 samples of them), drawn from `rng` (default_rng(seed) if not given)."""
+    (at most 1,024 samples, spread over all of them), drawn from `rng` (default_rng(seed)
+    if not given)."""
     rng = np.random.default_rng(seed) if rng is None else rng
     n_ep = len(data.seeds)
     val_eps = set(rng.choice(n_ep, size=max(1, int(n_ep * fraction)), replace=False))
     is_val = np.isin(data.episode, list(val_eps))
-    return np.flatnonzero(~is_val), np.flatnonzero(is_val)[:1024]
+    return np.flatnonzero(~is_val), spread(np.flatnonzero(is_val))
 
 
 def evaluate(ckpt_dir: Path, seeds: list[int], agents: int) -> dict:

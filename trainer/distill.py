@@ -45,6 +45,7 @@ from trainer.bc import (  # lr_at reads steps, warmup, lr
     encode_all,
     evaluate,
     lr_at,
+    spread,
 )
 from trainer.expert_data import ExpertData
 
@@ -77,14 +78,15 @@ def conditions(cache: Path, teacher, data: ExpertData, mu_th: float, is_val: np.
                device: str):
     """Training and held-out (cond, x0), encoded once and cached beside the run: a resume
     reuses them when the teacher and the samples are the same (encoding takes minutes)."""
-    key = {"teacher": teacher.version, "samples": len(data), "val": int(is_val.sum())}
+    key = {"teacher": teacher.version, "samples": len(data), "val": int(is_val.sum()),
+           "val_rows": "spread"}  # an older cache held the first 1,024 rows
     if cache.exists():
         st = torch.load(cache, map_location=device, weights_only=True)
         if st.get("key") == key:
             return st["cond"], st["x0"], st["val_cond"], st["val_x0"]
     lookup = encode_all(teacher.encoder, Batches(data, teacher.config, mu_th, device), data)
     cond, x0 = lookup(np.flatnonzero(~is_val))
-    val_cond, val_x0 = lookup(np.flatnonzero(is_val)[:1024])
+    val_cond, val_x0 = lookup(spread(np.flatnonzero(is_val)))
     blob = {"key": key, "cond": cond, "x0": x0, "val_cond": val_cond, "val_x0": val_x0}
     atomic.write(cache, lambda tmp: torch.save(blob, tmp))
     return cond, x0, val_cond, val_x0
