@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -142,6 +143,19 @@ def test_training_through_the_score_lowers_it_and_keeps_the_planning(proposer, t
                                                       gen)[1].mean()) for k in ids]))
 
     assert mean_loss(after) < mean_loss(before) - 1e-3
+
+
+def test_a_cache_too_small_for_any_state_trains_the_same_weights(proposer, tmp_path):
+    # Conditioned states dropped past the memory bound are rebuilt when drawn again, the
+    # same numbers: a bound that keeps none of them changes nothing but the time.
+    init, path = proposer
+    cfg = RewardConfig(steps=6, batch=3, candidates=4, warmup=2, eval_every=6,
+                       eval_seeds=[], held_out=1)
+    train_reward(init, [path], tmp_path / "kept", cfg)
+    train_reward(init, [path], tmp_path / "dropped", replace(cfg, cache_gb=0.0))
+    kept, dropped = (load_checkpoint(tmp_path / d / "last") for d in ("kept", "dropped"))
+    for a, b in zip(kept.denoiser.parameters(), dropped.denoiser.parameters(), strict=True):
+        assert torch.equal(a, b)
 
 
 def test_a_checkpoint_that_does_not_propose_in_one_call_is_refused(tmp_path):

@@ -67,6 +67,11 @@ class ScoreState:
     beta: float
 
     @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.points, self.L, self.grid,
+                                                           self.Vg, self.mean, self.var))
+
+    @property
     def trace(self) -> float:
         """The trace before any candidate: what a candidate's score is relative to."""
         return float(self.var.sum())
@@ -296,6 +301,9 @@ class RewardConfig:
     temperature: float = 0.01  # of the soft best, in relative trace
     train_encoder: bool = True  # the encoder too, from the recorded frames
     held_out: int = 200  # recorded decisions kept out of training, for the offline check
+    # Conditioned states kept between steps (a 20-agent one is MBs: its factor and grid
+    # rows); past this, the oldest are dropped and rebuilt when drawn again.
+    cache_gb: float = 4.0
     seed: int = 0
     max_minutes: float | None = None
 
@@ -398,11 +406,19 @@ def train_reward(init: Path, state_files: list[Path], out: Path, cfg: RewardConf
     states = States(state_files)
     ids = rng.permutation(len(states))
     held, train = [int(i) for i in ids[:cfg.held_out]], ids[cfg.held_out:]
-    scores: dict[int, ScoreState] = {}
+    held_set = set(held)
+    scores: dict[int, ScoreState] = {}  # in the order they were built
+    cached = [0]  # their bytes
 
     def score_of(k: int) -> ScoreState:
         if k not in scores:
             scores[k] = state_score(states.get(k))
+            cached[0] += scores[k].nbytes
+            while cached[0] > cfg.cache_gb * 2**30:  # the held-out ones are kept
+                old = next((o for o in scores if o not in held_set), None)
+                if old is None or old == k:
+                    break
+                cached[0] -= scores.pop(old).nbytes
         return scores[k]
 
     for k in held:
@@ -464,8 +480,6 @@ def train_reward(init: Path, state_files: list[Path], out: Path, cfg: RewardConf
             (loss / cfg.batch).backward()
             total += float(loss.detach()) / cfg.batch
             best += float(rel.min()) / cfg.batch
-            if len(scores) > 4000:  # a bound on memory: conditioned states are rebuilt
-                scores.pop(next(old for old in scores if old not in held))
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         if step % cfg.eval_every == 0 or step == cfg.steps:

@@ -335,6 +335,8 @@ def train_reward_cmd(
                                    "no episodes, only the held-out decisions"),
     eval_agents: int = typer.Option(3, min=1, help="team size of the validation episodes"),
     threads: int = typer.Option(1, min=1, help="torch threads"),
+    cache_gb: float = typer.Option(4.0, min=0.0, help="memory for conditioned decision "
+                                   "states kept between steps (the rest are rebuilt)"),
     max_minutes: Optional[float] = typer.Option(None, help="stop after this many minutes"),
 ):
     """Fine-tune a one-call proposer through the score itself (reward backpropagation):
@@ -361,7 +363,7 @@ def train_reward_cmd(
     cfg = RewardConfig(steps=steps, batch=batch, candidates=candidates, lr=lr,
                        best_weight=best_weight, train_encoder=train_encoder,
                        eval_every=eval_every, eval_seeds=seed_list, eval_agents=eval_agents,
-                       max_minutes=max_minutes)
+                       cache_gb=cache_gb, max_minutes=max_minutes)
 
     def advance(row: dict) -> None:
         typer.echo("reward: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else
