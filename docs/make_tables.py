@@ -48,6 +48,7 @@ REWARD_TARGETS = "reward_targets_episodes.csv"  # aid-reward's test-seed runs (A
 SOURCES = "chosen_sources.csv"  # launcher.benches.sources, a line a planner, team and source
 TEAM_CLONE = "team_clone_validation.csv"  # cloning the search at every team size (validation)
 REWARD_TEAMS = "reward_teams_validation.csv"  # trained through the score on larger teams
+SCORING_AVX512 = "scoring_targets_avx512_episodes.csv"  # the scoring targets, AVX-512 class
 REWARD_SENSITIVITY = "reward_sensitivity.csv"  # the sensitivity bench, aid and aid-reward
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 SIZES = (3, 5, 10)
@@ -426,7 +427,8 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "reward-sensitivity": lambda: table_sensitivity(REWARD_SENSITIVITY),
           "sensitivity": table_sensitivity, "sources": table_sources,
           "team-clone": lambda: table_teams(TEAM_CLONE, ("aid", CEM + ",precision=single")),
-          "reward-teams": lambda: table_teams(REWARD_TEAMS, ("aid", "aid-reward"))}
+          "reward-teams": lambda: table_teams(REWARD_TEAMS, ("aid", "aid-reward")),
+          "scoring-avx": lambda: table_teams(SCORING_AVX512, ("rigtree", "aid"))}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
