@@ -408,17 +408,18 @@ def train_reward(init: Path, state_files: list[Path], out: Path, cfg: RewardConf
     held, train = [int(i) for i in ids[:cfg.held_out]], ids[cfg.held_out:]
     held_set = set(held)
     scores: dict[int, ScoreState] = {}  # in the order they were built
-    cached = [0]  # their bytes
+    cached = 0  # their bytes
 
     def score_of(k: int) -> ScoreState:
+        nonlocal cached
         if k not in scores:
             scores[k] = state_score(states.get(k))
-            cached[0] += scores[k].nbytes
-            while cached[0] > cfg.cache_gb * 2**30:  # the held-out ones are kept
+            cached += scores[k].nbytes
+            while cached > cfg.cache_gb * 2**30:  # the held-out ones are kept
                 old = next((o for o in scores if o not in held_set), None)
                 if old is None or old == k:
                     break
-                cached[0] -= scores.pop(old).nbytes
+                cached -= scores.pop(old).nbytes
         return scores[k]
 
     for k in held:
