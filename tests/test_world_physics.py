@@ -133,6 +133,9 @@ def test_a_credential_asks_only_as_itself(tmp_path):
         got = [r.ok for r in agent0.get(f"aid/{team}/world/measure/*", payload=req,
                                         timeout=3)]
         assert not any(got)
+        # The wildcard query passed the router's limit on key 0 too (bus.QUERY_HZ, a query
+        # a millisecond a link and key): an honest asker waits it out, as bus.ask_again does.
+        time.sleep(1.5 / bus.QUERY_HZ)
         assert ask(agent0, team, 0, 0, path)[0] == "ok"
         assert world.counters.snapshot()["measured"] == 2
     finally:
