@@ -88,7 +88,9 @@ class DecisionOrder:
             # the last ends the wait: behind 49 peers that is 2 wake-ups a round, not 49.
             # What comes with time (the head's deadline, asking again) has its timeout.
             last = sorted(blocking, key=lambda j: (self.peers[j].distance, j))[-2:]
-            self.waiting = set(last)
+            if self.waiting != set(last):
+                self.waiting = set(last)
+                self.stream.inbox.hurry(self.waiting)  # one may be queued, not urgent
             # Fuse ahead what no batch still to come can precede: past BOUND_POINTS (a long
             # wait), or once one peer alone blocks (we are next: its decision runs on one
             # core and our block update on another, so our turn fuses only its batch, not

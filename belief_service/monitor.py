@@ -47,6 +47,13 @@ log = logging.getLogger("monitor")
 FINAL_GRACE_S = 1.0  # how long to wait for the last intents and odometry after the end
 
 
+def _not_odometry(kind: str, _sender: int) -> bool:
+    """What wakes the monitor: a heartbeat (4 a second from every agent) changes nothing
+    it can apply, and liveness is judged on arrival times (queued ones included), so
+    odometry waits for the worker's next round (transport/inbox.py)."""
+    return kind != "odom"
+
+
 @dataclass
 class AgentView(Peer):
     """A peer's stream, plus what the record needs."""
@@ -81,7 +88,8 @@ class Monitor:
                                  died=lambda j: self.alive.died("agent", j),
                                  on_start=self._on_start, on_stop=self._on_stop,
                                  on_batch=self._on_batch, on_intent=self._on_intent,
-                                 on_odom=self._on_odom, peer_type=AgentView)
+                                 on_odom=self._on_odom, peer_type=AgentView,
+                                 wakes=_not_odometry)
         self.stream.ask = bus.asker(session, team, self.stream, self.counters)
         self.agents: dict[int, AgentView] = self.stream.peers  # filled in place at the start
         self.entities = [

@@ -204,3 +204,38 @@ def test_a_peer_checks_the_claimed_walk_against_the_worlds_count(lie):
         seq=1, distance=0.4, **honest)))
     s.pump()
     assert s.peers[0].batches == 2 and s.measured[0] == 4 and s.peers[0].distance == 0.4
+
+
+def test_a_receipt_is_the_same_ed25519_bytes_as_openssl_signs():
+    """The world's receipts are standard Ed25519 (deterministic): the seed a key file holds
+    signs the same bytes under OpenSSL (`cryptography`, which signed earlier recordings),
+    and those verify here; a key file round-trips, and one of the wrong length is refused."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from belief_service.transport.signing import COUNT, signed_bytes
+
+    signer = Signer()
+    pts, vals = walk(3), np.array([0.1, 0.2, 0.3])
+    openssl = Ed25519PrivateKey.from_private_bytes(bytes(signer.key))
+    receipt = COUNT.pack(4) + openssl.sign(signed_bytes("e1", 2, 4, pts, vals))
+    assert receipt == signer.sign("e1", 2, pts, vals, before=4)
+    verifier = Verifier(signer.public_hex)
+    assert verifier.before("e1", 2, pts, vals, receipt) == 4
+    assert verifier.before("e1", 1, pts, vals, receipt) is None
+    flipped = receipt[:-1] + bytes([receipt[-1] ^ 1])
+    assert verifier.before("e1", 2, pts, vals, flipped) is None
+    assert verifier.before("e1", 2, pts, vals, receipt[:-1]) is None
+
+
+def test_a_signing_key_file_round_trips_and_a_bad_one_is_refused(tmp_path):
+    signer = Signer()
+    path = signer.save(tmp_path / "world.key")
+    assert Signer.load(path).public_hex == signer.public_hex
+    short = tmp_path / "short.key"
+    short.write_text("ab" * 16 + "\n")
+    short.chmod(0o600)
+    with pytest.raises(ValueError, match="short.key is not a signing key"):
+        Signer.load(short)
+    path.chmod(0o644)
+    with pytest.raises(ValueError, match="readable by others"):
+        Signer.load(path)

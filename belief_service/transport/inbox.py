@@ -6,6 +6,12 @@ behind it on that link, odometry and world replies included: 5,000 junk intents 
 starved a whole team. Here a callback only reads the key, checks the size and queues the
 payload (microseconds). One worker thread decodes and applies, taking the queues in turn,
 so a flood on one key delays the others by its share of the worker and never starves them.
+
+Why the worker is not woken for every message: an agent of a team of N hears N - 1 batches
+for each of its own decisions, and most of them cannot end its wait (docs/SCALE.md). A
+message that may (`urgent`, from the owner's wait) wakes the worker at once; the rest wait
+for it to wake, or for its next round (ROUND_S), and are then decoded together: one wake-up
+for several messages instead of one each.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any
 
 import intent_proto as ip
@@ -24,6 +31,7 @@ QUEUE_BYTES = 4 << 20
 TOTAL_BYTES = 64 << 20
 MAX_QUEUES = 256  # before the team size is known, senders are not bounded otherwise
 TAKE = 16  # per queue per round of the worker
+ROUND_S = 0.1  # the longest a message that is not urgent waits for the worker
 CONTROL = ("control", -1)  # the control key's queue
 
 
@@ -39,13 +47,19 @@ class Inbox:
     turns by one worker. Overflow is dropped and counted as `dropped.<kind>`: the newest
     message, or for heartbeats the oldest."""
 
-    def __init__(self, counters: ip.RejectCounter):
+    def __init__(self, counters: ip.RejectCounter,
+                 urgent: Callable[[tuple[str, int]], bool] | None = None):
         self.counters = counters
+        # Whether a message on this queue must be decoded at once (None: every one).
+        # Called on zenoh's threads without the owner's lock: a stale answer costs at
+        # most ROUND_S, and hurry() closes the gap when the owner's wait changes.
+        self.urgent = urgent
         self._cond = threading.Condition()
         self._queues: dict[tuple[str, int], deque] = {CONTROL: deque()}
         self._bytes: dict[tuple[str, int], int] = {CONTROL: 0}
         self._total = 0
         self._waiting = 0
+        self._hot = False  # an urgent message is queued: the worker takes at once
 
     def put(self, queue: tuple[str, int], payload: Any, size: int, arrived: float) -> bool:
         kind = queue[0]
@@ -68,8 +82,18 @@ class Inbox:
             self._bytes[queue] += size
             self._total += size
             self._waiting += 1
-            self._cond.notify()
+            if self.urgent is None or self.urgent(queue):
+                self._hot = True
+                self._cond.notify()
         return True
+
+    def hurry(self, senders) -> None:
+        """Wake the worker if a message of one of `senders` is queued (the owner now waits
+        for them: one may have been queued as not urgent just before)."""
+        with self._cond:
+            if any(q and key[1] in senders for key, q in self._queues.items()):
+                self._hot = True
+                self._cond.notify()
 
     def _pop(self, queue, q):
         arrived, payload, size = q.popleft()
@@ -80,10 +104,11 @@ class Inbox:
 
     def take(self, timeout: float = 0.0) -> list[tuple[tuple[str, int], float, Any]]:
         """Up to TAKE messages from every non-empty queue, control first; waits up to
-        `timeout` for one."""
+        `timeout` for an urgent one (messages that are not urgent wait that long)."""
         with self._cond:
-            if not self._waiting and timeout > 0:
+            if not self._hot and timeout > 0:
                 self._cond.wait(timeout)
+            self._hot = False
             out = []
             for queue, q in self._queues.items():  # CONTROL was inserted first
                 for _ in range(min(TAKE, len(q))):

@@ -13,6 +13,11 @@ again as a new one (its count is behind what it already fused).
 The launcher makes the key pair; the world reads the private half from a 0600 file
 (`--signing-key`); the public half travels in the start message (Control.world_key), which
 only the launcher may put on a secured bus.
+
+Why libsodium (PyNaCl) and not `cryptography`'s OpenSSL: every peer and the monitor check
+every batch, so at N agents a decision costs N checks; libsodium's check takes 52 us
+against OpenSSL's 124 us on the project's machine (docs/SCALE.md). Ed25519 is
+deterministic, so the keys, signatures and recordings are the same bytes either way.
 """
 
 from __future__ import annotations
@@ -22,12 +27,8 @@ import struct
 from pathlib import Path
 
 import numpy as np
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives import serialization
-from cryptography.hazmat.primitives.asymmetric.ed25519 import (
-    Ed25519PrivateKey,
-    Ed25519PublicKey,
-)
+from nacl.exceptions import BadSignatureError
+from nacl.signing import SigningKey, VerifyKey
 
 DOMAIN = b"aid measurement v2\0"  # what the signature is for, so it means nothing else
 COUNT = struct.Struct("<Q")  # the receipt's head: the agent's points answered before these
@@ -46,25 +47,23 @@ def signed_bytes(episode: str, agent: int, before: int, points: np.ndarray,
 
 
 class Signer:
-    def __init__(self, key: Ed25519PrivateKey | None = None):
-        self.key = key or Ed25519PrivateKey.generate()
+    def __init__(self, key: SigningKey | None = None):
+        self.key = key or SigningKey.generate()
 
     @property
     def public_hex(self) -> str:
-        return self.key.public_key().public_bytes(serialization.Encoding.Raw,
-                                                  serialization.PublicFormat.Raw).hex()
+        return bytes(self.key.verify_key).hex()
 
     def sign(self, episode: str, agent: int, points, values, before: int = 0) -> bytes:
         """The receipt of an answer: `before` (the agent's points answered before these),
         then the signature."""
         return COUNT.pack(before) + self.key.sign(
-            signed_bytes(episode, agent, before, points, values))
+            signed_bytes(episode, agent, before, points, values)).signature
 
     def save(self, path: Path) -> Path:
-        """The private half, to a file only its owner may read (created so)."""
-        raw = self.key.private_bytes(serialization.Encoding.Raw,
-                                     serialization.PrivateFormat.Raw,
-                                     serialization.NoEncryption())
+        """The private half (its 32-byte seed), to a file only its owner may read (created
+        so)."""
+        raw = bytes(self.key)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(raw.hex() + "\n")
@@ -79,7 +78,9 @@ class Signer:
             if path.stat().st_mode & 0o077:
                 raise ValueError(f"{path} is readable by others: chmod 600 {path}")
             raw = bytes.fromhex(path.read_text().strip())
-            return cls(Ed25519PrivateKey.from_private_bytes(raw))
+            if len(raw) != 32:
+                raise ValueError(f"{len(raw)} bytes, not a 32-byte Ed25519 seed")
+            return cls(SigningKey(raw))
         except OSError as e:
             raise ValueError(f"cannot read the signing key {path}: {e}") from None
         except ValueError as e:
@@ -90,7 +91,7 @@ class Verifier:
     """Checks the world's signatures with the public half (hex, from the start message)."""
 
     def __init__(self, public_hex: str):
-        self.key = Ed25519PublicKey.from_public_bytes(bytes.fromhex(public_hex))
+        self.key = VerifyKey(bytes.fromhex(public_hex))
 
     def before(self, episode: str, agent: int, points, values, receipt: bytes) -> int | None:
         """The world's count of `agent`'s points before these, if `receipt` is the world's
@@ -100,9 +101,9 @@ class Verifier:
             return None
         (before,) = COUNT.unpack_from(receipt)
         try:
-            self.key.verify(receipt[COUNT.size:],
-                            signed_bytes(episode, agent, before, points, values))
-        except (InvalidSignature, ValueError, TypeError):
+            self.key.verify(signed_bytes(episode, agent, before, points, values),
+                            receipt[COUNT.size:])
+        except (BadSignatureError, ValueError, TypeError):
             return None
         return before
 

@@ -31,7 +31,13 @@ from belief_service.transport.door import (  # noqa: F401  (the stream's public 
     TYPES,
     Door,
 )
-from belief_service.transport.inbox import MAX_QUEUES, QUEUE_LIMIT, Inbox, RateLimit  # noqa: F401
+from belief_service.transport.inbox import (  # noqa: F401
+    MAX_QUEUES,
+    QUEUE_LIMIT,
+    ROUND_S,
+    Inbox,
+    RateLimit,
+)
 from belief_service.transport.peers import HANG_S, Liveness, Peer  # noqa: F401
 from belief_service.transport.reorder import HOLD_MAX, HOLD_S, Reorder  # noqa: F401
 from belief_service.transport.signing import Verifier
@@ -77,7 +83,9 @@ class TeamStream(Door, Liveness, Reorder):
         self.cv = cv or threading.Condition()
         self.me = me
         self.gate = ControlGate(counters, episode)
-        self.inbox = Inbox(counters)
+        # Only a message that may end the owner's wait wakes the worker at once.
+        self.inbox = Inbox(counters, urgent=None if wakes is None else
+                           lambda queue: queue[0] == "control" or wakes(*queue))
         self.control: ip.Control | None = None
         self.scenario: Scenario | None = None
         self.stopped = False
@@ -114,7 +122,7 @@ class TeamStream(Door, Liveness, Reorder):
 
     def _work(self) -> None:
         while not self._closed.is_set():
-            items = self.inbox.take(timeout=0.1)
+            items = self.inbox.take(timeout=ROUND_S)
             try:
                 if items:
                     self.handle(items)
