@@ -366,3 +366,39 @@ def test_one_refused_message_marks_its_sender_flooded_and_wakes_the_waiters():
     assert woke == [True]
     assert s.flooding(0) and not s.flooding(2) and s.flooded == -float("inf")
     assert bus.ask_after(s) == bus.ASK_FLOODED_S
+
+
+
+def test_only_a_message_that_may_end_the_wait_wakes_the_worker_at_once():
+    """A worker's take waits out its round while only messages that cannot end the owner's
+    wait are queued, then returns them all; an urgent one returns at once, with the rest;
+    hurry() ends the round when the owner begins waiting for a peer already queued."""
+    import threading
+
+    waiting = {2}
+    s, _ = make(wakes=lambda kind, sender: sender in waiting)
+    s.offer_control(start())
+    s.pump()
+    inbox = s.inbox
+
+    def take(timeout):
+        t0 = time.monotonic()
+        items = inbox.take(timeout=timeout)
+        return time.monotonic() - t0, sorted(sender for (_, sender), _, _ in items)
+
+    s.offer(key(0, "measurements"), batch(0, 0, 0.2))  # agent 0 is not waited for
+    waited, got = take(timeout=0.3)
+    assert waited >= 0.25 and got == [0]  # it waited out the round
+    s.offer(key(0, "measurements"), batch(0, 1, 0.4))
+    s.offer(key(2, "measurements"), batch(2, 0, 0.2))  # agent 2 is
+    waited, got = take(timeout=5.0)
+    assert waited < 2.0 and got == [0, 2]  # at once, and the queued one with it
+    s.offer(key(0, "measurements"), batch(0, 2, 0.6))
+    waiting.add(0)  # the owner now waits for agent 0, whose batch was queued before
+    threading.Timer(0.05, inbox.hurry, args=(waiting,)).start()
+    waited, got = take(timeout=5.0)
+    assert waited < 2.0 and got == [0]
+    # Without an owner's wait (the monitor's odometry aside, the world) every message is
+    # urgent, as before.
+    assert st.Inbox(ip.RejectCounter()).urgent is None
+    assert make()[0].inbox.urgent is None
