@@ -162,7 +162,8 @@ class AgentNode(DecisionOrder, Swapping):
         query.reply(ip.keys.stats(self.team, self.id), ip.encode(reply))
 
     def _heartbeat(self) -> None:
-        while not self.stop.wait(bus.HEARTBEAT_S):
+        while not self.stop.wait(bus.HEARTBEAT_S if self.control is None else
+                                 bus.heartbeat_s(self.control.agents)):
             self._send_odom()
 
     def _send_odom(self) -> None:

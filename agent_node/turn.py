@@ -29,8 +29,9 @@ class DecisionOrder:
     def _gone(self, j: int, peer, now: float) -> bool:
         """Dead (token gone, which a stopped process's lease expiry also brings) or, where
         odometry is followed (async order), hung (none for HANG_S): no longer waited for."""
-        why = self.stream.gone(j, now)
-        return why == "dead" or (why == "hung" and self.odom_sub is not None)
+        if self.odom_sub is None:  # an ordered run: only a death counts (no odometry)
+            return self.alive.died("agent", j)
+        return self.stream.gone(j, now) in ("dead", "hung")
 
     def _blocking(self, distance: float) -> list[int]:
         """The live peers this agent waits for before it decides at `distance`.

@@ -41,16 +41,16 @@ from belief_service.core.metric import covariance_trace
 from belief_service.core.record import episode_record, planner_label
 from belief_service.core.scenario import EPS, Scenario
 from belief_service.transport import bus, supervise
-from belief_service.transport.stream import HANG_S, KINDS, Peer, TeamStream
+from belief_service.transport.stream import KINDS, Peer, TeamStream
 
 log = logging.getLogger("monitor")
 FINAL_GRACE_S = 1.0  # how long to wait for the last intents and odometry after the end
 
 
 def _not_odometry(kind: str, _sender: int) -> bool:
-    """What wakes the monitor: a heartbeat (4 a second from every agent) changes nothing
-    it can apply, and liveness is judged on arrival times (queued ones included), so
-    odometry waits for the worker's next round (transport/inbox.py)."""
+    """What wakes the monitor: a heartbeat (up to 4 a second from every agent) changes
+    nothing it can apply, and liveness is judged on arrival times (queued ones included),
+    so odometry waits for the worker's next round (transport/inbox.py)."""
     return kind != "odom"
 
 
@@ -146,7 +146,7 @@ class Monitor:
         """Mark dead/hung agents, apply every batch that is safe; True when it is over."""
         for j, why in self.stream.mark_gone():
             log.warning("agent %d %s at distance %.3f", j, "died (liveliness token gone)"
-                        if why == "dead" else f"hung (no odometry for {HANG_S:.0f} s)"
+                        if why == "dead" else f"hung (no odometry for {self.stream.hang_s:.0f} s)"
                         if why == "hung" else "is back (its odometry came again)",
                         self.agents[j].distance)
         while self.heap:
@@ -301,7 +301,7 @@ class Monitor:
             if v.dead:
                 why.append(f"agent {j} died {where} (its liveliness token went away)")
             elif v.hung:
-                why.append(f"agent {j} hung {where} (no odometry for {HANG_S:g} s)")
+                why.append(f"agent {j} hung {where} (no odometry for {self.stream.hang_s:g} s)")
             elif not v.done:
                 why.append(f"agent {j} unfinished {where}")
         if self.heap:

@@ -402,3 +402,22 @@ def test_only_a_message_that_may_end_the_wait_wakes_the_worker_at_once():
     # urgent, as before.
     assert st.Inbox(ip.RejectCounter()).urgent is None
     assert make()[0].inbox.urgent is None
+
+
+def test_a_large_team_beats_more_slowly_and_waits_as_many_beats_for_a_hang():
+    """Up to 12 agents: 4 heartbeats a second and hung after 3 s of silence; a larger team
+    sends at most 50 a second in all, and its hang verdict waits the same 12 beats."""
+    from belief_service.transport.peers import HEARTBEAT_S, hang_s, heartbeat_s
+
+    assert heartbeat_s(3) == heartbeat_s(12) == HEARTBEAT_S == 0.25
+    assert hang_s(3) == st.HANG_S == 3.0
+    assert heartbeat_s(50) == 1.0 and hang_s(50) == 12.0
+    for agents in (2, 13, 20, 50, 64):
+        assert agents / heartbeat_s(agents) <= 50.0
+        assert hang_s(agents) / heartbeat_s(agents) == pytest.approx(12.0)
+    s, _ = make()
+    s.offer_control(start(agents=50))
+    s.pump()
+    t = time.monotonic()
+    assert s.hang_s == 12.0
+    assert s.gone(0, t + 11.0) is None and s.gone(0, t + 13.0) == "hung"

@@ -22,7 +22,11 @@ import time
 import zenoh
 
 from belief_service.transport import auth
-from belief_service.transport.stream import HANG_S  # noqa: F401  (one value for every process)
+from belief_service.transport.peers import (  # noqa: F401  (one value for every process)
+    HANG_S,
+    HEARTBEAT_S,
+    heartbeat_s,
+)
 from intent_proto import keys
 
 DEFAULT_PORT = 7447
@@ -79,10 +83,6 @@ def _query_rules() -> list[dict]:
     return [{"key_expr": f"{keys.ROOT}/*/{kind.format(i=i)}", "freq": QUERY_HZ}
             for i in range(LIMITED_AGENTS) for kind in QUERIED_KINDS]
 
-
-# Odometry heartbeat period (4 Hz): every agent and the monitor decode every peer's, so the
-# load grows with the square of the team (10 Hz starved a 20-agent team on 2 cores).
-HEARTBEAT_S = 0.25
 
 # Congestion control per key kind (docs/DESIGN.md "Bus").
 BLOCK = zenoh.CongestionControl.BLOCK

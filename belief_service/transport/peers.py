@@ -10,7 +10,25 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-HANG_S = 3.0  # a peer with no odometry for this long is hung
+HANG_S = 3.0  # a peer with no odometry for this long is hung (12 heartbeats)
+# Odometry heartbeat period (4 Hz) of a team of up to TEAM_HEARTBEATS_PER_S / 4 agents.
+# The monitor and the launcher hear every agent's, each a wake-up of their process: at 50
+# agents on 2 cores the heartbeats were 18% of the team's time (docs/SCALE.md), so a larger
+# team beats more slowly, and its hang verdict waits as many heartbeats.
+HEARTBEAT_S = 0.25
+TEAM_HEARTBEATS_PER_S = 50.0
+
+
+def heartbeat_s(agents: int) -> float:
+    """An agent's heartbeat period in a team of `agents`: 0.25 s up to 12 agents, then
+    slower, so that the team sends at most TEAM_HEARTBEATS_PER_S a second."""
+    return max(HEARTBEAT_S, agents / TEAM_HEARTBEATS_PER_S)
+
+
+def hang_s(agents: int) -> float:
+    """The silence after which an agent of a team of `agents` is hung: 12 heartbeats
+    (HANG_S up to 12 agents, 12 s at 50)."""
+    return HANG_S * heartbeat_s(agents) / HEARTBEAT_S
 
 
 @dataclass
@@ -54,13 +72,18 @@ class Liveness:
         return last if queued is None else max(last, queued)
 
     def gone(self, j: int, now: float | None = None) -> str | None:
-        """"dead" (token gone), "hung" (no odometry for HANG_S, and no flood on our side
+        """"dead" (token gone), "hung" (no odometry for hang_s, and no flood on our side
         in that time: a flood may delay this, never fake it) or None."""
         if self._died(j):
             return "dead"
         now = time.monotonic() if now is None else now
         quiet = now - max(self.heard(j), self.flooded)
-        return "hung" if quiet > HANG_S else None
+        return "hung" if quiet > self.hang_s else None
+
+    @property
+    def hang_s(self) -> float:
+        """This team's hang verdict: no odometry for this long (hang_s of its size)."""
+        return HANG_S if self.control is None else hang_s(self.control.agents)
 
     def mark_gone(self, now: float | None = None) -> list[tuple[int, str]]:
         """Mark unfinished peers dead (for good) or hung (until their odometry comes back,
