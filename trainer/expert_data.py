@@ -160,7 +160,7 @@ def joined_config(configs: list[dict], dirs: list[Path]) -> dict:
             **({"belief_seen": seen.pop()} if seen != {"own"} else {}),
             "scenario": {k: scenarios[0][k] for k in ("mu_th", "beta") if k in scenarios[0]},
             "seeds": sorted({s for c in configs for s in c.get("seeds", [])}),
-            "sources": [{"data": str(d), **c} for d, c in zip(dirs, configs)]}
+            "sources": [{"data": str(d), **c} for d, c in zip(dirs, configs, strict=True)]}
 
 
 @dataclass
