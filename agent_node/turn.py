@@ -28,7 +28,8 @@ class DecisionOrder:
 
     def _gone(self, j: int, peer, now: float) -> bool:
         """Dead (token gone, which a stopped process's lease expiry also brings) or, where
-        odometry is followed (async order), hung (none for HANG_S): no longer waited for."""
+        odometry is followed (async order), hung (none for the team's hang_s): no longer
+        waited for."""
         if self.odom_sub is None:  # an ordered run: only a death counts (no odometry)
             return self.alive.died("agent", j)
         return self.stream.gone(j, now) in ("dead", "hung")
@@ -89,9 +90,9 @@ class DecisionOrder:
             # the last ends the wait: behind 49 peers that is 2 wake-ups a round, not 49.
             # What comes with time (the head's deadline, asking again) has its timeout.
             last = sorted(blocking, key=lambda j: (self.peers[j].distance, j))[-2:]
-            if self.waiting != set(last):
-                self.waiting = set(last)
-                self.stream.inbox.hurry(self.waiting)  # one may be queued, not urgent
+            if self.waiting != (wanted := set(last)):
+                self.waiting = wanted
+                self.stream.inbox.hurry(wanted)  # one may be queued, not urgent
             # Fuse ahead what no batch still to come can precede: past BOUND_POINTS (a long
             # wait), or once one peer alone blocks (we are next: its decision runs on one
             # core and our block update on another, so our turn fuses only its batch, not
