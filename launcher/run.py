@@ -1,8 +1,9 @@
 """`aid run`: one episode with every agent a separate process on the bus.
 
 The launcher starts a zenoh router inside itself (or joins one with --connect), spawns the
-world, the monitor and N agents as subprocesses (never fork with a session open: a
-forked child's zenoh session is broken), starts the episode with the control message once
+world and the monitor as subprocesses and N agents forked from one fork server that has
+warmed up their planners (never fork with a session open: a forked child's zenoh session
+is broken; run_children.py), starts the episode with the control message once
 every liveliness token is present, shows live progress, and writes a run directory:
 
     scenario.json   what was run (scenario, seed, planners, lockstep, command)
@@ -321,6 +322,7 @@ def run(cfg: RunConfig, console=None, before_start=None, before_stop=None) -> di
         stats = team.collect_stats()
         summary = summarize(team, record, stats)
         summary["peak_memory_mb"] = team.peak_memory_mb()
+        summary["shared_memory_mb"] = team.shared_memory_mb()
         (team.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     finally:
         # No second Ctrl-C may cut the cleanup short.

@@ -14,7 +14,8 @@ def children_of(pid: int) -> dict[int, str]:
         if not d.name.isdigit():
             continue
         try:
-            argv = (d / "cmdline").read_bytes().split(b"\0")
+            # split on spaces too: a forked agent's title is one string (setproctitle)
+            argv = (d / "cmdline").read_bytes().replace(b"\0", b" ").split()
             state = (d / "stat").read_text().split(") ")[-1].split()[0]
         except OSError:
             continue

@@ -328,8 +328,10 @@ class Liveliness:
 
 
 def stop_event(parent: int | None = None) -> threading.Event:
-    """An Event set by SIGTERM/SIGINT, or when the parent process `parent` goes away
-    (so a child of a launcher that was SIGKILLed does not linger)."""
+    """An Event set by SIGTERM/SIGINT, or when the process `parent` (the launcher) goes
+    away, so that a child of a launcher that was SIGKILLed does not linger: when it is
+    gone, or when this process's own parent changes (an agent forked by the launcher's
+    fork server is its child, and the server exits with the launcher)."""
     import os
     import signal
 
@@ -337,9 +339,20 @@ def stop_event(parent: int | None = None) -> threading.Event:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     if parent:
+        first = os.getppid()
+
+        def gone() -> bool:
+            try:
+                os.kill(parent, 0)
+            except ProcessLookupError:
+                return True
+            except PermissionError:
+                pass  # alive, another user's
+            return os.getppid() != first
+
         def watch():
             while not stop.wait(0.5):
-                if os.getppid() != parent:
+                if gone():
                     stop.set()
         threading.Thread(target=watch, daemon=True, name="parent-watch").start()
     return stop

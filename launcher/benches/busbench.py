@@ -69,6 +69,9 @@ def bus_episode(sc: Scenario, spec: str, seed: int, order: str, out: Path,
     waits = [d["wait_s"] for d in record["decisions"] if d.get("wait_s") is not None]
     mem = summary.get("peak_memory_mb", {})
     agent_mem = [v for k, v in mem.items() if k.startswith("agent-")]
+    shared = summary.get("shared_memory_mb", {})
+    agent_pss = [v["pss"] for k, v in shared.items() if k.startswith("agent-")]
+    agent_uss = [v["uss"] for k, v in shared.items() if k.startswith("agent-")]
     return {"trace": record["final_trace"], "complete": record["complete"],
             "episode_s": record["wall_time_s"], "launcher_s": total,
             "decisions": len(record["decisions"]),
@@ -77,7 +80,10 @@ def bus_episode(sc: Scenario, spec: str, seed: int, order: str, out: Path,
             "sent_per_agent": sent(stats), "costs": costs(stats),
             "latency_ms": [x * 1e3 for x in latencies],
             "agent_peak_mb": float(np.mean(agent_mem)) if agent_mem else None,
-            "peak_mb": mem, "paths": record["paths"]}
+            "agent_pss_mb": float(np.mean(agent_pss)) if agent_pss else None,
+            "agent_uss_mb": float(np.mean(agent_uss)) if agent_uss else None,
+            "team_pss_mb": sum(v["pss"] for v in shared.values()) if shared else None,
+            "peak_mb": mem, "shared_mb": shared, "paths": record["paths"]}
 
 
 def _quiet():
@@ -186,7 +192,9 @@ def summarize(rows: list[dict]) -> list[dict]:
                 "sent_per_agent": {k: float(np.mean([r["sent_per_agent"].get(k, 0)
                                                      for r in rs]))
                                    for k in sorted({k for r in rs for k in r["sent_per_agent"]})},
-                "agent_peak_mb": _mean([r["agent_peak_mb"] for r in rs])}
+                "agent_peak_mb": _mean([r["agent_peak_mb"] for r in rs]),
+                **{k: _mean([r.get(k) for r in rs])
+                   for k in ("agent_pss_mb", "agent_uss_mb", "team_pss_mb")}}
         line["diff_rel"] = line["diff_mean"] / line["engine_mean"]
         line["diff_rel_ci95"] = [v / line["engine_mean"] for v in line["diff_ci95"]]
         out.append(line)
@@ -216,13 +224,17 @@ def spread(rows: list[dict]) -> list[dict]:
 def markdown(summary: list[dict], spreads: list[dict]) -> str:
     lines = ["| planner | agents | order | seeds | in-process | bus | bus - in-process "
              "[95% CI] | relative | exact | identical paths | wait/decision mean, p95 (ms) "
-             "| deadline missed | episode (s) | msgs/agent | peak MB/agent |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| deadline missed | episode (s) | msgs/agent | peak MB/agent | PSS, USS MB/agent "
+             "| team PSS MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         lo, hi = s["diff_ci95"]
         rlo, rhi = s["diff_rel_ci95"]
         msgs = sum(v for k, v in s["sent_per_agent"].items() if k.startswith("sent."))
         mb = f"{s['agent_peak_mb']:.0f}" if s["agent_peak_mb"] else "-"
+        pss = (f"{s['agent_pss_mb']:.0f}, {s['agent_uss_mb']:.0f}"
+               if s.get("agent_pss_mb") else "-")
+        team = f"{s['team_pss_mb']:.0f}" if s.get("team_pss_mb") else "-"
         lines.append(
             f"| {s['planner']} | {s['agents']} | {s['order']} | {s['seeds']} | "
             f"{s['engine_mean']:.1f} | {s['bus_mean']:.1f} | {s['diff_mean']:+.1f} "
@@ -230,7 +242,7 @@ def markdown(summary: list[dict], spreads: list[dict]) -> str:
             f"{s['exact']}/{s['seeds']} | {s['identical_paths']}/{s['seeds']} | "
             f"{s['wait_ms_mean']:.0f}, {s['wait_ms_p95']:.0f} | "
             f"{s['deadline_missed']}/{s['decisions']} | {s['episode_s']:.2f} "
-            f"(engine {s['engine_s']:.2f}) | {msgs:.0f} | {mb} |")
+            f"(engine {s['engine_s']:.2f}) | {msgs:.0f} | {mb} | {pss} | {team} |")
     if spreads:
         lines += ["", "| planner | agents | order | seed | runs | in-process | bus mean +- sd "
                   "| min | max |", "|---|---|---|---|---|---|---|---|---|"]
