@@ -18,10 +18,15 @@ SUPPORTED_CORES = 2
 # log and pipes, zenoh's own), measured at 50 agents with margin; plus its own.
 FDS_PER_AGENT = 8
 FDS_BASE = 256
-# Peak resident memory of one agent process (docs/SCALE.md), with margin: a built-in
-# planner's (155 MB measured at 50 agents), a learned one's (torch and a checkpoint: 390 MB
-# measured at 10 agents, and its belief grows with the team as a built-in's does).
-MB_PER_AGENT = {"builtin": 170, "learned": 450}
+# Memory an agent adds to the team (its PSS: the pages it shares with the fork server it
+# was forked from counted once; docs/SCALE.md "Memory"), with margin: a built-in planner's
+# (46 MB measured at 50 agents), a learned one's (its belief and the network's buffers;
+# torch, the checkpoint and the traces are the fork server's: 64 MB measured at 20
+# agents, and its belief grows with the team as a built-in's does).
+MB_PER_AGENT = {"builtin": 100, "learned": 150}
+# The fork server, once: the agents' imports (77 MB peak), and torch, a checkpoint and the
+# traces when a planner is learned (349 MB peak).
+MB_FORK_SERVER = {"builtin": 100, "learned": 400}
 MB_OTHERS = 400  # the launcher, the world and the monitor
 
 
@@ -64,8 +69,8 @@ def check(specs: list[str], cores: int | None = None, free_mb: float | None = No
             f"{n} agents need about {need_fds} open files in the launcher, over this "
             f"shell's limit of {fd_limit} (raise it with `ulimit -n {need_fds}`)")
     learned = sum(is_learned(s) for s in specs)
-    need_mb = MB_OTHERS + learned * MB_PER_AGENT["learned"] + \
-        (n - learned) * MB_PER_AGENT["builtin"]
+    need_mb = MB_OTHERS + MB_FORK_SERVER["learned" if learned else "builtin"] + \
+        learned * MB_PER_AGENT["learned"] + (n - learned) * MB_PER_AGENT["builtin"]
     if free_mb is not None and need_mb > free_mb:
         raise TeamTooLarge(
             f"{n} agents ({learned} learned) need about {need_mb:.0f} MB, and {free_mb:.0f} "

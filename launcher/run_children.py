@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,11 +26,12 @@ class Child:
 
 
 class TeamChildren:
-    """Spawn, list and stop the run's children (every one in its own process group). The
-    agents are forked from one fork server (agent_node/forkserver.py) that imported and
-    warmed up their planners once, started first so that it does so while the world and
-    the monitor start: a learned agent's torch, checkpoint and traced networks are then
-    paid once a team and shared, not once an agent (docs/SCALE.md, "Memory")."""
+    """Spawn, list and stop the run's children (every one in its own process group). On
+    Linux the agents are forked from one fork server (agent_node/forkserver.py) that
+    imported them and warmed up their planners once, started first so that it does so
+    while the world and the monitor start: a learned agent's torch, checkpoint and traced
+    networks are then paid once a team and shared, not once an agent (docs/SCALE.md,
+    "Memory"). Elsewhere each agent is spawned."""
 
     forks: supervise.ForkServer | None = None
 
@@ -38,9 +40,9 @@ class TeamChildren:
         for sub in ("logs", "agents"):
             (d / sub).mkdir(parents=True, exist_ok=True)
         ids = list(range(self.n)) if cfg.spawn is None else list(cfg.spawn)
-        if ids:
-            preload = [a for i in dict.fromkeys(cfg.planners[i] for i in ids)
-                       for a in ("--planner", i)]
+        if ids and sys.platform.startswith("linux"):  # macOS: not fork-safe; Windows: no fork
+            preload = [a for spec in dict.fromkeys(cfg.planners[i] for i in ids)
+                       for a in ("--planner", spec)]
             self.forks = supervise.ForkServer("agent_node.forkserver", preload,
                                               d / "logs" / "forkserver.log")
         (d / "scenario.json").write_text(json.dumps({

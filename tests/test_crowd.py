@@ -211,7 +211,7 @@ def test_a_team_too_large_for_the_machine_is_refused_with_the_reason():
     with pytest.raises(capacity.TeamTooLarge, match="open files.*ulimit -n"):
         capacity.check(team, cores=2, free_mb=64_000, fd_limit=256)
     with pytest.raises(capacity.TeamTooLarge, match=r"50 agents \(50 learned\) need about"):
-        capacity.check(["aid"] * 50, cores=2, free_mb=8_000, fd_limit=20_000)
+        capacity.check(["aid"] * 50, cores=2, free_mb=4_000, fd_limit=20_000)
     (warning,) = capacity.check(["greedy"] * 80, cores=2, free_mb=64_000, fd_limit=20_000)
     assert "largest team measured is 50" in warning
 
