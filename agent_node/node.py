@@ -54,6 +54,7 @@ from belief_service.core.field import make_roadmap, new_belief, start_point
 from belief_service.core.scenario import Scenario
 from belief_service.transport import bus
 from belief_service.transport.history import History
+from belief_service.transport.inbox import ORDERED_ROUND_S, ROUND_S
 from belief_service.transport.stream import TeamStream
 
 log = logging.getLogger("agent")
@@ -234,6 +235,8 @@ class AgentNode(DecisionOrder, Swapping):
         if not self._async() and self.odom_sub is not None:
             self.odom_sub.undeclare()
             self.odom_sub = None
+        # What can end an ordered run's wait wakes the stream at once; the rest can wait.
+        self.stream.round_s = ROUND_S if self._async() else ORDERED_ROUND_S
         planner = self.planner
         planner.reset(sc, ctl.seed, self.id)
         start = start_point(ctl.seed)

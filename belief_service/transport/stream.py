@@ -113,6 +113,7 @@ class TeamStream(Door, Liveness, Reorder):
         self.ask: Callable[[int, str, int], None] | None = None  # bus.ask_for, bound
         self._asks: list[tuple[int, str, int]] = []  # to send once the lock is released
         self._holding: set[int] = set()  # peers with held batches
+        self.round_s = ROUND_S  # the worker's round (inbox.py); an ordered agent's is longer
 
     # --- the worker --------------------------------------------------------------------------
 
@@ -122,7 +123,7 @@ class TeamStream(Door, Liveness, Reorder):
 
     def _work(self) -> None:
         while not self._closed.is_set():
-            items = self.inbox.take(timeout=ROUND_S)
+            items = self.inbox.take(timeout=self.round_s)
             try:
                 if items:
                     self.handle(items)
