@@ -34,7 +34,7 @@ TAKE = 16  # per queue per round of the worker
 ROUND_S = 0.1  # the longest a message that is not urgent waits for the worker
 # The same in an ordered run's agent (sequential, lockstep): there the messages that may
 # end its wait are urgent, so what waits is only what it fuses ahead or at its turn, and
-# fewer rounds are fewer cold wake-ups of a process among 50. 0.4 s against 0.1 s: 10-16%
+# fewer rounds are fewer cold wake-ups of a process among 50. 0.4 s against 0.1 s: 8-13%
 # shorter `greedy` episodes at 20 and 50 agents, every one exact (docs/SCALE.md). The
 # monitor and the async order, which act on what arrives, keep ROUND_S.
 ORDERED_ROUND_S = 0.4
