@@ -201,8 +201,8 @@ def serve_forks(main, title: str) -> int:
     "mode": "w"|"a"}) fork a child that runs main(args) in its own session with its
     output to PATH, titled `title args...` (what ps and /proc/PID/cmdline show), and
     answer {"pid": P}; when a child ends, {"exit": P, "rc": R}.
-    Ends when stdin closes (the launcher is gone or done): its children then see their
-    --parent gone and stop."""
+    Ends when stdin closes (the launcher is done, or gone): a child still running then
+    sees its parent change and stops (bus.stop_event)."""
     import gc
     import json
     import select
