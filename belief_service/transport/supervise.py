@@ -378,12 +378,10 @@ class ForkServer:
                                                "mode": mode}) + "\n").encode())
             self.proc.stdin.flush()
             deadline = time.monotonic() + self.REPLY_S
-            while not self._replies:
+            while not self._replies:  # (a wait past the deadline returns False at once)
                 if self._closed or not self._cv.wait(deadline - time.monotonic()):
                     raise ForkServerError("the fork server did not answer (exit "
                                           f"{self.proc.poll()})")
-                if time.monotonic() > deadline:
-                    raise ForkServerError("the fork server did not answer in time")
             reply = self._replies.pop(0)
             if "pid" not in reply:
                 raise ForkServerError(reply.get("error", f"unexpected reply {reply}"))
