@@ -43,7 +43,7 @@ import zenoh
 
 import intent_proto as ip
 from agent_node.core.episode import AgentState, execute_plan, is_done
-from agent_node.core.fusion import FusionQueue, GrowingGP, fuse
+from agent_node.core.fusion import FusionQueue, fuse
 from agent_node.core.intent import Intent
 from agent_node.core.planner import Observation
 from agent_node.planners import make_planner
@@ -242,9 +242,7 @@ class AgentNode(DecisionOrder, Swapping):
         start = start_point(ctl.seed)
         state = AgentState(start.copy(), path=[start.tolist()])
         roadmap = make_roadmap(sc, ctl.seed) if planner.needs_roadmap else None
-        base = new_belief(sc)  # grown in place: a block update needs no second copy of it
-        belief = self.belief = GrowingGP(base.grid, base.length_scale, base.noise_var,
-                                         base.prior_var)
+        belief = self.belief = new_belief(sc)  # grown in place: an update copies nothing
         self.track = {"agent": self.id, "planner": spec, "episode": ctl.episode,
                       "seed": ctl.seed, "decisions": [], "intents": [], "path": state.path,
                       "done": False}

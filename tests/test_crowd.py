@@ -55,6 +55,21 @@ def test_one_block_update_equals_message_by_message_fusion():
     assert_same_belief(queued, one_by_one)
 
 
+def test_a_first_batch_of_one_point_is_fused_alone_as_the_engine_does():
+    """A GP's grid rows are column-major after a first update of one point, row-major after
+    one of more; the block must not lay them out otherwise than the engine's belief."""
+    sc = Scenario(agents=20)
+    items = batches(2, 40, 19)
+    items[0] = (items[0][0], items[0][1][:1], items[0][2][:1])
+    one_by_one, queued = new_belief(sc), new_belief(sc)
+    for _, points, values in items:
+        one_by_one.add(points, values)
+    counters = ip.RejectCounter()
+    assert fuse(queued, items, counters) == 79 and counters.get("gp.adds") == 2
+    assert queued.Vg.strides == one_by_one.Vg.strides and queued.Vg.flags.f_contiguous
+    assert_same_belief(queued, one_by_one)
+
+
 def test_a_queue_gives_only_what_comes_before_the_frontier():
     q = FusionQueue()
     for item in batches(1, 40, 4):
@@ -235,27 +250,33 @@ def test_aid_run_refuses_a_team_over_the_file_limit_at_once(tmp_path):
     assert time.monotonic() - t0 < 60
 
 
-def test_the_agents_belief_grown_in_place_is_gp_bit_for_bit():
-    """GrowingGP (the agent's belief) against GP through blocks of every size and the
-    reallocation of its buffers: the same factor, grid rows, weights and predictions."""
-    from agent_node.core.fusion import GrowingGP
+def test_the_belief_grown_in_place_is_gp_bit_for_bit():
+    """GrowingGP (every belief: the engine's, the monitor's, an agent's) against GP through
+    blocks of every size and the reallocation of its buffers: the same factor, grid rows,
+    weights and predictions, in the same layout (GP's grid rows are column-major when its
+    first batch had one point, row-major otherwise, and a product's bits depend on it)."""
+    from belief_service.core.gp import GP, GrowingGP
 
-    plain = new_belief(Scenario(agents=20))
-    grown = GrowingGP(plain.grid, plain.length_scale, plain.noise_var, plain.prior_var)
-    grown.RESERVE = 64  # reallocate often
-    rng = np.random.default_rng(4)
-    for _ in range(25):
-        m = int(rng.integers(1, 40))
-        points, values = rng.uniform(0, 1, (m, 2)), rng.normal(size=m)
-        plain.add(points, values)
-        grown.add(points, values)
-        for name in ("L", "Vg", "w", "X", "y", "grid_mean", "grid_var"):
-            np.testing.assert_array_equal(getattr(grown, name), getattr(plain, name))
-        query = rng.uniform(0, 1, (20, 2))
-        for a, b in zip(grown.predict(query), plain.predict(query), strict=True):
-            np.testing.assert_array_equal(a, b)
-    assert grown._cap >= grown.n > 256 and grown.L.flags.c_contiguous
-    copy = grown.copy()  # a plain GP of copies: the live buffers stay the agent's
-    assert type(copy) is type(plain) and not np.shares_memory(copy.L, grown.L)
-    copy.add(rng.uniform(0, 1, (3, 2)), np.zeros(3))
-    np.testing.assert_array_equal(grown.L, plain.L)
+    for first in (1, 29):
+        grown = new_belief(Scenario(agents=20))
+        assert type(grown) is GrowingGP
+        plain = GP(grown.grid, grown.length_scale, grown.noise_var, grown.prior_var)
+        grown.RESERVE = 64  # reallocate often
+        rng = np.random.default_rng(4)
+        for step in range(40):
+            m = first if step == 0 else int(rng.choice([1, 2, int(rng.integers(3, 40))]))
+            points, values = rng.uniform(0, 1, (m, 2)), rng.normal(size=m)
+            plain.add(points, values)
+            grown.add(points, values)
+            for name in ("L", "Vg", "w", "X", "y", "grid_mean", "grid_var"):
+                np.testing.assert_array_equal(getattr(grown, name), getattr(plain, name))
+                assert getattr(grown, name).strides == getattr(plain, name).strides, name
+            query = rng.uniform(0, 1, (20, 2))
+            for a, b in zip(grown.predict(query), plain.predict(query), strict=True):
+                np.testing.assert_array_equal(a, b)
+        assert grown._cap >= grown.n > 2 * 64 and grown.L.flags.c_contiguous  # reallocated twice
+        assert grown.Vg.flags.f_contiguous == (first == 1) != grown.Vg.flags.c_contiguous
+        copy = grown.copy()  # a plain GP of copies: the live buffers stay the belief's
+        assert type(copy) is type(plain) and not np.shares_memory(copy.L, grown.L)
+        copy.add(rng.uniform(0, 1, (3, 2)), np.zeros(3))
+        np.testing.assert_array_equal(grown.L, plain.L)

@@ -16,8 +16,6 @@ then fuses while that peer decides, and at its turn only that peer's batch.
 
 from __future__ import annotations
 
-import mmap
-
 import numpy as np
 
 from belief_service.core.gp import GP
@@ -70,6 +68,11 @@ def fuse(belief: GP, batches, counters=None) -> int:
     batches = [b for b in batches if len(b[1])]
     if not batches:
         return 0
+    if belief.n == 0 and len(batches[0][1]) == 1 and len(batches) > 1:
+        # The engine's first update alone: a GP's layout follows its first update (one
+        # point: column-major grid rows), and a product's bits follow the layout.
+        fused = fuse(belief, batches[:1], counters)
+        return fused + fuse(belief, batches[1:], counters)
     points = np.concatenate([b[1] for b in batches])
     values = np.concatenate([b[2] for b in batches])
     belief.add(points, values)
@@ -77,65 +80,3 @@ def fuse(belief: GP, batches, counters=None) -> int:
         counters.count("gp.adds")
         counters.count("gp.points", len(points))
     return len(points)
-
-
-class GrowingGP(GP):
-    """The agent's own belief: GP's posterior bit for bit, with its two large arrays (the
-    factor L, n x n, and the grid rows Vg, n x G) grown in place. GP.add allocates the grown
-    copies while the old ones live, and freed blocks of many sizes stay mapped: at the 1,500
-    measurements of a 50-agent team that was 55 MB an agent over its imports. Here both live
-    in reserved buffers (anonymous memory: only the pages written become resident), L's rows
-    move to their new stride and Vg's rows append, so a block update needs the grown arrays
-    and its own temporaries only. L and Vg stay C-contiguous views holding the same numbers
-    GP.add makes, so every reader (planners, scoring, the metric) computes the same bits.
-
-    Only this class writes the buffers: a reader must not keep L or Vg across an add (GP.copy
-    gives a plain GP of copies; no planner keeps the live arrays)."""
-
-    RESERVE = 2048  # points a buffer holds before it is reallocated at twice the size
-
-    def __init__(self, grid: np.ndarray, length_scale: float, noise_var: float,
-                 prior_var: float = 1.0):
-        super().__init__(grid, length_scale, noise_var, prior_var)
-        self._cap = 0
-        self._lbuf = self._vbuf = np.zeros(0)
-
-    def copy(self) -> GP:
-        plain = GP.__new__(GP)
-        plain.__dict__.update({k: (v.copy() if isinstance(v, np.ndarray) else v)
-                               for k, v in self.__dict__.items() if not k.startswith("_")})
-        plain.grid = self.grid
-        return plain
-
-    def _extend_factor(self, lower: np.ndarray, corner: np.ndarray, rows: np.ndarray) -> None:
-        """GP's L and Vg of n + m points, grown in the reserved buffers instead of copied."""
-        n, g = self.n, len(self.grid)
-        size = n + len(corner)
-        if size > self._cap:  # reallocate: once per RESERVE points, doubling
-            cap = max(self.RESERVE, 2 * self._cap, size)
-            lbuf, vbuf = _reserve(cap * cap), _reserve(cap * g)
-            lbuf[:n * n] = self._lbuf[:n * n]
-            vbuf[:n * g] = self._vbuf[:n * g]
-            self.L = self.Vg = None  # the old views go with the old buffers
-            self._lbuf, self._vbuf, self._cap = lbuf, vbuf, cap
-        flat = self._lbuf
-        # Row i moves from i*n to i*size, the last first: a row's new place starts past the
-        # old end of every row before it, so nothing is overwritten before it has moved.
-        # Numpy buffers a chunk whose own old and new places overlap.
-        step = 64
-        for hi in range(n, 0, -step):
-            lo = max(hi - step, 0)
-            flat[lo * size:hi * size].reshape(hi - lo, size)[:, :n] = \
-                flat[lo * n:hi * n].reshape(hi - lo, n)
-        grown = flat[:size * size].reshape(size, size)
-        grown[:n, n:] = 0.0
-        grown[n:, :n] = lower
-        grown[n:, n:] = corner
-        self.L = grown
-        self._vbuf[n * g:size * g] = rows.reshape(-1)
-        self.Vg = self._vbuf[:size * g].reshape(size, g)
-
-
-def _reserve(count: int) -> np.ndarray:
-    """count doubles of anonymous memory, resident only where written."""
-    return np.frombuffer(mmap.mmap(-1, max(count, 1) * 8), dtype=float, count=max(count, 1))

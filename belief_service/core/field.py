@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 from scipy.spatial import cKDTree
 
-from belief_service.core.gp import GP
+from belief_service.core.gp import GrowingGP
 from belief_service.core.procedural import PlumeField, fractal_terrain
 from belief_service.core.raster import RasterField, cached_raster
 from belief_service.core.scenario import Scenario
@@ -134,9 +134,9 @@ class Environment:
         return self.truth(points)
 
 
-def new_belief(scenario: Scenario) -> GP:
-    """An empty belief on the scenario's evaluation grid."""
-    return GP(grid_points(scenario.grid), scenario.length_scale, scenario.noise_var)
+def new_belief(scenario: Scenario) -> GrowingGP:
+    """An empty belief on the scenario's evaluation grid (grown in place: GP's bits)."""
+    return GrowingGP(grid_points(scenario.grid), scenario.length_scale, scenario.noise_var)
 
 
 def start_point(seed: int) -> np.ndarray:

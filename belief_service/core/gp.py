@@ -8,6 +8,8 @@ metric read it after every move.
 
 from __future__ import annotations
 
+import mmap
+
 import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.spatial.distance import cdist
@@ -178,6 +180,104 @@ class GP:
 
     def grid_std(self) -> np.ndarray:
         return np.sqrt(np.maximum(self.grid_var, 0.0))
+
+
+class GrowingGP(GP):
+    """GP's posterior bit for bit, with its two large arrays (the factor L, n x n, and the
+    grid rows Vg, n x G) grown in place: the belief of the engine, the monitor and every
+    agent (field.new_belief). GP.add allocates the grown copies while the old ones live: at
+    the 1,500 measurements of a 50-agent team that copying was half the engine's GP time,
+    and freed blocks of many sizes stayed mapped (55 MB an agent over its imports). Here
+    both live in reserved buffers (anonymous memory: only the pages written become
+    resident), and each moves its rows (L) or columns (Vg) to their new stride, so an update
+    needs the grown arrays and its own temporaries only. L and Vg are views of GP's numbers
+    in GP's layout (L row-major, Vg column-major: a product's bits depend on its operands'
+    layout), so every reader (planners, scoring, the metric) computes the same bits.
+
+    Only this class writes the buffers: a reader must not keep L or Vg across an add (GP.copy
+    gives a plain GP of copies; no planner keeps the live arrays, and a VirtualBelief refuses
+    a belief that grew since it was made)."""
+
+    RESERVE = 2048  # points a buffer holds before it is reallocated at twice the size
+
+    def __init__(self, grid: np.ndarray, length_scale: float, noise_var: float,
+                 prior_var: float = 1.0):
+        super().__init__(grid, length_scale, noise_var, prior_var)
+        self._cap = 0
+        self._lbuf = self._vbuf = np.zeros(0)
+        self._column_major = False  # Vg's layout (see _extend_factor)
+
+    def copy(self) -> GP:
+        plain = GP.__new__(GP)
+        plain.__dict__.update({k: (v.copy() if isinstance(v, np.ndarray) else v)
+                               for k, v in self.__dict__.items() if not k.startswith("_")})
+        plain.grid = self.grid
+        return plain
+
+    def _extend_factor(self, lower: np.ndarray, corner: np.ndarray, rows: np.ndarray) -> None:
+        """GP's L and Vg of n + m points, grown in the reserved buffers instead of copied."""
+        n, g = self.n, len(self.grid)
+        size = n + len(corner)
+        column_major = _stacks_column_major(self.Vg, rows)
+        if size > self._cap:  # reallocate: once per RESERVE points, doubling
+            cap = max(self.RESERVE, 2 * self._cap, size)
+            lbuf, vbuf = _reserve(cap * cap), _reserve(cap * g)
+            lbuf[:n * n] = self._lbuf[:n * n]
+            vbuf[:n * g] = self._vbuf[:n * g]
+            self.L = self.Vg = None  # the old views go with the old buffers
+            self._lbuf, self._vbuf, self._cap = lbuf, vbuf, cap
+        _restride(self._lbuf, n, n, size)
+        grown = self._lbuf[:size * size].reshape(size, size)
+        grown[:n, n:] = 0.0
+        grown[n:, :n] = lower
+        grown[n:, n:] = corner
+        self.L = grown
+        # Vg in the layout GP's np.vstack gives it (its bits depend on it): column-major
+        # when the first batch had one point, else row-major, and so it stays. Column-major,
+        # its transpose (G, n) grows by the same row move as L; row-major, its rows append.
+        if n and column_major != self._column_major:  # only while n is 1
+            old_rows = self.Vg.copy()
+            self._place_vg(old_rows, n, column_major)
+        self._column_major = column_major
+        if column_major:
+            _restride(self._vbuf, g, n, size)
+            rows_t = self._vbuf[:g * size].reshape(g, size)
+            rows_t[:, n:] = rows.T
+            self.Vg = rows_t.T
+        else:
+            self._vbuf[n * g:size * g] = rows.reshape(-1)
+            self.Vg = self._vbuf[:size * g].reshape(size, g)
+
+    def _place_vg(self, values: np.ndarray, n: int, column_major: bool) -> None:
+        g = len(self.grid)
+        if column_major:
+            self._vbuf[:g * n].reshape(g, n)[:] = values.T
+        else:
+            self._vbuf[:n * g].reshape(n, g)[:] = values
+
+
+def _stacks_column_major(top: np.ndarray, rows: np.ndarray) -> bool:
+    """Whether np.vstack([top, rows]) comes out column-major: numpy orders its output's
+    axes by its inputs' strides, so two-by-two corners (the same strides) decide it."""
+    probe = np.vstack([top[:2, :2], rows[:2, :2]])
+    return probe.shape[0] > 1 and probe.strides[0] < probe.strides[1]
+
+
+def _restride(flat: np.ndarray, count: int, old: int, new: int) -> None:
+    """Move `count` rows of `old` doubles, stored back to back in `flat`, to a stride of
+    `new` >= old. Row i moves from i*old to i*new, the last first: a row's new place starts
+    past the old end of every row before it, so nothing is overwritten before it has moved
+    (numpy buffers a chunk whose own old and new places overlap)."""
+    step = 64
+    for hi in range(count, 0, -step):
+        lo = max(hi - step, 0)
+        flat[lo * new:hi * new].reshape(hi - lo, new)[:, :old] = \
+            flat[lo * old:hi * old].reshape(hi - lo, old)
+
+
+def _reserve(count: int) -> np.ndarray:
+    """count doubles of anonymous memory, resident only where written."""
+    return np.frombuffer(mmap.mmap(-1, max(count, 1) * 8), dtype=float, count=max(count, 1))
 
 
 def dense_posterior(X, y, P, length_scale, noise_var, prior_var=1.0):
