@@ -157,23 +157,26 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_it_is_next(crowd)
     assert node.queue.points == 500 and len(node.queue) == 500 and 500 < BOUND_POINTS
 
     # Agent 0 moves (its batch; its intent still to come): agent 21 is next, one peer alone
-    # blocks it, so it fuses ahead in one block what nothing can precede any more (agent
-    # 0's batch and the peers' first ones, keyed before its own (0, 21)), and waits.
+    # blocks it, so it fuses ahead what nothing can precede any more (agent 0's batch and
+    # the peers' first ones, keyed before its own (0, 21)), and waits: agent 0's batch of
+    # one point alone, as the engine's first update (the belief's layout follows it), then
+    # the rest in one block.
     zero = client.declare_publisher(ip.keys.measurements(team, 0))
     zero.put(ip.encode(ip.MeasurementBatch(agent=0, seq=0, episode="e",
                                            points=np.full((1, 2), 0.05), values=np.ones(1),
                                            distance=0.1)))
     sent.append(((0.0, 0), np.full((1, 2), 0.05), np.ones(1)))
-    wait_for(lambda: node.counters.get("gp.adds") == 1)
+    wait_for(lambda: node.counters.get("gp.adds") == 2)
     time.sleep(0.3)
     assert node.counters.get("gp.points") == 21 and node.counters.get("decisions") == 0
+    assert node.counters.get("gp.adds") == 2
     # Its intent: agent 21 decides, fusing the rest at its turn in one more block.
     client.declare_publisher(ip.keys.intent(team, 0)).put(ip.encode(ip.Intent(
         agent=0, episode="e", mean=(0.1, 0.1), cov=np.eye(2) * 0.01,
         waypoints=np.full((1, 2), 0.1), distance=0.0, stamp=time.time(), seq=0)))
     wait_for(lambda: node.counters.get("decisions") >= 1)
     adds, belief = planned[0]
-    assert adds == 2 and belief.n == 501
+    assert adds == 3 and belief.n == 501
     one_by_one = new_belief(sc)
     for _, points, values in sorted(sent, key=lambda b: b[0]):
         one_by_one.add(points, values)
