@@ -35,9 +35,10 @@ from belief_service.transport.inbox import CONTROL, MAX_QUEUES, QUEUE_LIMIT, pay
 from belief_service.transport.peers import HANG_S, Peer
 
 SEQ_AHEAD = 64  # a batch or intent further ahead of its sender's next seq is forged
-# Past a quarter of its limit a queue is under a flood: each new arrival is screened at the
-# door (its envelope's fields, on zenoh's thread) and only a plausible one joins the queue,
-# so junk at any rate cannot push the sender's real messages out.
+# Past a quarter of its limit a queue is under a flood (noted for the hang test). An agent's
+# message is always screened at the door (its envelope's fields, on zenoh's thread), so
+# junk at any rate cannot push the sender's real messages out; the control queue, which
+# only the launcher feeds, is screened there only under a flood.
 PRESSURE = 4
 # This many refusals within a second is a flood (a healthy team causes none): while one
 # lasts and for HANG_S after, a peer's silence is no evidence that it hung (see gone).
