@@ -191,8 +191,9 @@ class GrowingGP(GP):
     both live in reserved buffers (anonymous memory: only the pages written become
     resident), and each moves its rows (L) or columns (Vg) to their new stride, so an update
     needs the grown arrays and its own temporaries only. L and Vg are views of GP's numbers
-    in GP's layout (L row-major, Vg column-major: a product's bits depend on its operands'
-    layout), so every reader (planners, scoring, the metric) computes the same bits.
+    in GP's layout (L row-major; Vg as GP's first update leaves it, see _extend_factor: a
+    product's bits depend on its operands' layout), so every reader (planners, scoring,
+    the metric) computes the same bits.
 
     Only this class writes the buffers: a reader must not keep L or Vg across an add (GP.copy
     gives a plain GP of copies; no planner keeps the live arrays, and a VirtualBelief refuses
@@ -232,28 +233,25 @@ class GrowingGP(GP):
         grown[n:, :n] = lower
         grown[n:, n:] = corner
         self.L = grown
-        # Vg in the layout GP's np.vstack gives it (its bits depend on it): column-major
-        # when the first batch had one point, else row-major, and so it stays. Column-major,
-        # its transpose (G, n) grows by the same row move as L; row-major, its rows append.
-        if n and column_major != self._column_major:  # only while n is 1
-            old_rows = self.Vg.copy()
-            self._place_vg(old_rows, n, column_major)
-        self._column_major = column_major
+        # Vg in the layout GP's np.vstack gives it (a product's bits depend on it):
+        # column-major after a first update of one point, else row-major. Column-major, its
+        # transpose (G, n) grows by the same row move as L; row-major, its rows append.
+        if n > 1 and column_major != self._column_major:  # numpy keeps a top's order
+            values = self.Vg.copy()  # were that to change: the rows in the new order
+            self._column_major = column_major
+            self._vg_view(n)[:] = values
+        self._column_major = column_major  # (one row reads the same in both orders)
         if column_major:
             _restride(self._vbuf, g, n, size)
-            rows_t = self._vbuf[:g * size].reshape(g, size)
-            rows_t[:, n:] = rows.T
-            self.Vg = rows_t.T
-        else:
-            self._vbuf[n * g:size * g] = rows.reshape(-1)
-            self.Vg = self._vbuf[:size * g].reshape(size, g)
+        self.Vg = self._vg_view(size)
+        self.Vg[n:] = rows
 
-    def _place_vg(self, values: np.ndarray, n: int, column_major: bool) -> None:
+    def _vg_view(self, rows: int) -> np.ndarray:
+        """The first `rows` grid rows in the buffer, in Vg's layout."""
         g = len(self.grid)
-        if column_major:
-            self._vbuf[:g * n].reshape(g, n)[:] = values.T
-        else:
-            self._vbuf[:n * g].reshape(n, g)[:] = values
+        if self._column_major:
+            return self._vbuf[:g * rows].reshape(g, rows).T
+        return self._vbuf[:rows * g].reshape(rows, g)
 
 
 def _stacks_column_major(top: np.ndarray, rows: np.ndarray) -> bool:
