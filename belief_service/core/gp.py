@@ -206,7 +206,7 @@ class GrowingGP(GP):
         super().__init__(grid, length_scale, noise_var, prior_var)
         self._cap = 0
         self._lbuf = self._vbuf = np.zeros(0)
-        self._column_major = False  # Vg's layout (see _extend_factor)
+        self._column_major = False  # Vg's layout, settled by its first rows (_extend_factor)
 
     def copy(self) -> GP:
         plain = GP.__new__(GP)
@@ -219,7 +219,8 @@ class GrowingGP(GP):
         """GP's L and Vg of n + m points, grown in the reserved buffers instead of copied."""
         n, g = self.n, len(self.grid)
         size = n + len(corner)
-        column_major = _stacks_column_major(self.Vg, rows)
+        if n <= 1:  # Vg's layout is settled by the update that gives it two rows
+            self._column_major = _stacks_column_major(self.Vg, rows)
         if size > self._cap:  # reallocate: once per RESERVE points, doubling
             cap = max(self.RESERVE, 2 * self._cap, size)
             lbuf, vbuf = _reserve(cap * cap), _reserve(cap * g)
@@ -234,24 +235,16 @@ class GrowingGP(GP):
         grown[n:, n:] = corner
         self.L = grown
         # Vg in the layout GP's np.vstack gives it (a product's bits depend on it):
-        # column-major after a first update of one point, else row-major. Column-major, its
-        # transpose (G, n) grows by the same row move as L; row-major, its rows append.
-        if n > 1 and column_major != self._column_major:  # numpy keeps a top's order
-            values = self.Vg.copy()  # were that to change: the rows in the new order
-            self._column_major = column_major
-            self._vg_view(n)[:] = values
-        self._column_major = column_major  # (one row reads the same in both orders)
-        if column_major:
-            _restride(self._vbuf, g, n, size)
-        self.Vg = self._vg_view(size)
-        self.Vg[n:] = rows
-
-    def _vg_view(self, rows: int) -> np.ndarray:
-        """The first `rows` grid rows in the buffer, in Vg's layout."""
-        g = len(self.grid)
+        # column-major after a first update of one point, else row-major, and np.vstack
+        # keeps the order of a top of two rows or more (the strides are tested against
+        # GP's). One row reads the same in both orders. Column-major, its transpose (G, n)
+        # grows by the same row move as L; row-major, its rows append.
         if self._column_major:
-            return self._vbuf[:g * rows].reshape(g, rows).T
-        return self._vbuf[:rows * g].reshape(rows, g)
+            _restride(self._vbuf, g, n, size)
+            self.Vg = self._vbuf[:g * size].reshape(g, size).T
+        else:
+            self.Vg = self._vbuf[:size * g].reshape(size, g)
+        self.Vg[n:] = rows
 
 
 def _stacks_column_major(top: np.ndarray, rows: np.ndarray) -> bool:
