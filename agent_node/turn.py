@@ -186,7 +186,7 @@ class DecisionOrder:
             return False
         self.cv.release()
         try:
-            fuse(self.belief, batches, self.counters)
+            fuse(self.belief, batches, self.counters, one_by_one=self.planner.learned)
         finally:
             self.cv.acquire()
         return True

@@ -3,7 +3,8 @@
 An agent that is not deciding only queues its peers' measurements; once it is next (one
 peer alone blocks it) and at its turn they enter its belief in a block update each
 (agent_node/core/fusion.py), which must equal the belief fused message by message (to
-float rounding: only the triangular solves group differently).
+float rounding: only the triangular solves group differently), or, for a learned planner,
+one by one: the engine's belief bit for bit.
 Real zenoh sessions on loopback, a real agent node, a real planner.
 """
 
@@ -80,16 +81,33 @@ def test_a_queue_gives_only_what_comes_before_the_frontier():
     assert all(b[0] >= (0.5, 2) for b in q.take()) and len(q) == 0
 
 
-@pytest.fixture
-def crowd():
-    """A router, a client that plays the peers and the world, and agent 21 of 22."""
+def test_one_by_one_fusion_is_the_engine_belief_bit_for_bit():
+    """What a learned planner's agent does: each batch its own update, in event order."""
+    sc = Scenario(agents=20)
+    items = batches(3, 120, 19)
+    engine, agent = new_belief(sc), new_belief(sc)
+    for _, points, values in items:
+        engine.add(points, values)
+    counters = ip.RejectCounter()
+    assert fuse(agent, items[:70], counters, one_by_one=True) == 140
+    assert fuse(agent, items[70:], counters, one_by_one=True) == 100
+    assert counters.get("gp.adds") == 120
+    for name in ("L", "Vg", "w", "grid_mean", "grid_var"):
+        a, b = getattr(agent, name), getattr(engine, name)
+        assert np.array_equal(a, b) and a.strides == b.strides, name
+
+
+@pytest.fixture(params=["greedy", "aid-onestep"])
+def crowd(request):
+    """A router, a client that plays the peers and the world, and agent 21 of 22 with a
+    lattice planner (it fuses in blocks) or a learned one (one by one)."""
     from agent_node.node import AgentNode
 
     port = bus.free_port()
     router = bus.open_router(port)
     client = bus.open_client(bus.endpoint(port))
     team, me = "crowd", 21
-    node = AgentNode(router, team, me, "greedy")
+    node = AgentNode(router, team, me, request.param)
     world = client.declare_queryable(ip.keys.world_measure(team, me), lambda q: q.reply(
         q.key_expr, ip.encode(ip.MeasureReply(values=np.zeros(
             len(ip.decode(bus.payload_bytes(q), ip.MeasureRequest).points))))))
@@ -158,29 +176,35 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_it_is_next(crowd)
 
     # Agent 0 moves (its batch; its intent still to come): agent 21 is next, one peer alone
     # blocks it, so it fuses ahead what nothing can precede any more (agent 0's batch and
-    # the peers' first ones, keyed before its own (0, 21)), and waits: agent 0's batch of
-    # one point alone, as the engine's first update (the belief's layout follows it), then
-    # the rest in one block.
+    # the peers' first ones, keyed before its own (0, 21)), and waits. In blocks: agent 0's
+    # batch of one point alone, as the engine's first update (the belief's layout follows
+    # it), then the rest in one block; one by one: 21 updates.
+    learned = node.planner.learned
     zero = client.declare_publisher(ip.keys.measurements(team, 0))
     zero.put(ip.encode(ip.MeasurementBatch(agent=0, seq=0, episode="e",
                                            points=np.full((1, 2), 0.05), values=np.ones(1),
                                            distance=0.1)))
     sent.append(((0.0, 0), np.full((1, 2), 0.05), np.ones(1)))
-    wait_for(lambda: node.counters.get("gp.adds") == 2)
+    ahead = 21 if learned else 2
+    wait_for(lambda: node.counters.get("gp.adds") == ahead)
     time.sleep(0.3)
     assert node.counters.get("gp.points") == 21 and node.counters.get("decisions") == 0
-    assert node.counters.get("gp.adds") == 2
-    # Its intent: agent 21 decides, fusing the rest at its turn in one more block.
+    assert node.counters.get("gp.adds") == ahead
+    # Its intent: agent 21 decides, fusing the rest at its turn: one more block, or an
+    # update a batch.
     client.declare_publisher(ip.keys.intent(team, 0)).put(ip.encode(ip.Intent(
         agent=0, episode="e", mean=(0.1, 0.1), cov=np.eye(2) * 0.01,
         waypoints=np.full((1, 2), 0.1), distance=0.0, stamp=time.time(), seq=0)))
     wait_for(lambda: node.counters.get("decisions") >= 1)
     adds, belief = planned[0]
-    assert adds == 3 and belief.n == 501
+    assert adds == (501 if learned else 3) and belief.n == 501
     one_by_one = new_belief(sc)
     for _, points, values in sorted(sent, key=lambda b: b[0]):
         one_by_one.add(points, values)
     assert_same_belief(belief, one_by_one)
+    if learned:  # the engine's arithmetic: the same bits
+        assert np.array_equal(belief.Vg, one_by_one.Vg)
+        assert np.array_equal(belief.grid_var, one_by_one.grid_var)
     # Its decision went out as one message, the batch carrying the intent; the intent
     # alone is kept for a peer that asks for it again.
     sent_batch = ip.decode(node.sent[("measurements", 0)], ip.MeasurementBatch)

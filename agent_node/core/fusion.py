@@ -12,6 +12,13 @@ A queue that passes BOUND_POINTS is fused early, in blocks, but only its safe pr
 batches that no batch still to come can precede in the event order (FusionQueue.safe). So
 is the queue of an agent that is next (one peer alone blocks it: agent_node/turn.py), which
 then fuses while that peer decides, and at its turn only that peer's batch.
+
+A learned planner's agent fuses the same batches at the same moments, but one by one
+(`one_by_one`): the engine's own arithmetic, so its belief is the engine's to the last bit.
+A network's waypoints follow its input's last bits where a lattice planner's argmax does
+not, and blocks once moved a 50-agent `aid` trace by 0.5% (docs/SCALE.md); one by one costs
+the O(n^2 + nG) traffic of each batch (2.1 s of CPU for 750 batches at n = 1,500, against
+0.2 s in blocks of 50).
 """
 
 from __future__ import annotations
@@ -62,12 +69,15 @@ class FusionQueue:
         return min(frontier) if frontier else None
 
 
-def fuse(belief: GP, batches, counters=None) -> int:
-    """Condition `belief` on `batches` (in the given order) in one block update; returns
-    the points fused. Counts `gp.adds` and `gp.points` (the GP work an agent did)."""
+def fuse(belief: GP, batches, counters=None, one_by_one: bool = False) -> int:
+    """Condition `belief` on `batches` (in the given order) in one block update, or in an
+    update each (`one_by_one`, as the engine adds them); returns the points fused. Counts
+    `gp.adds` and `gp.points` (the GP work an agent did)."""
     batches = [b for b in batches if len(b[1])]
     if not batches:
         return 0
+    if one_by_one and len(batches) > 1:
+        return sum(fuse(belief, [b], counters) for b in batches)
     if belief.n == 0 and len(batches[0][1]) == 1 and len(batches) > 1:
         # The engine's first update alone: a GP's layout follows its first update (one
         # point: column-major grid rows), and a product's bits follow the layout.
