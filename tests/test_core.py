@@ -101,6 +101,30 @@ def test_kernel_is_bit_identical_to_the_broadcast_form():
         assert np.array_equal(matern32(a, b, ls, pv), pv * (1.0 + r) * np.exp(-r))
 
 
+def test_the_in_place_solve_is_scipys_bit_for_bit():
+    """core/lapack.py: scipy's LAPACK routine on a factor inside a larger buffer gives
+    solve_triangular's bits on the contiguous copy, for every shape a GP solves."""
+    from scipy.linalg import solve_triangular
+
+    from belief_service.core.lapack import solve_lower_rows
+
+    rng = np.random.default_rng(8)
+    for n, k, cap in ((1, 1, 1), (2, 5, 9), (37, 1, 64), (300, 64, 512), (513, 2, 600)):
+        A = rng.normal(size=(n, n))
+        L = np.linalg.cholesky(A @ A.T + n * np.eye(n))
+        buf = np.full((cap, cap), np.nan)  # the unused part must not be read
+        buf[:n, :n] = np.tril(L)
+        for B in (rng.normal(size=(n, k)), rng.normal(size=n)):
+            want = solve_triangular(np.tril(L), B, lower=True, check_finite=False)
+            got = solve_lower_rows(buf[:n, :n], n, B)
+            assert got.shape == want.shape and got.strides == want.strides
+            np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="row-major"):
+        solve_lower_rows(np.asfortranarray(np.eye(3)), 2, np.ones(2))
+    with pytest.raises(ValueError, match="rows"):
+        solve_lower_rows(np.eye(3), 3, np.ones(2))
+
+
 @pytest.mark.parametrize("mode", ["zero", "mean"])
 def test_vectorised_predicted_trace_equals_naive_refit(mode):
     gp, X, y, grid = random_gp(24, seed=3)

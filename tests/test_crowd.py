@@ -280,8 +280,9 @@ def test_aid_run_refuses_a_team_over_the_file_limit_at_once(tmp_path):
 def test_the_belief_grown_in_place_is_gp_bit_for_bit():
     """GrowingGP (every belief: the engine's, the monitor's, an agent's) against GP through
     blocks of every size and the reallocation of its buffers: the same factor, grid rows,
-    weights and predictions, in the same layout (GP's grid rows are column-major when its
-    first batch had one point, row-major otherwise, and a product's bits depend on it)."""
+    weights, solves and predictions, the grid rows in the same layout (GP's are
+    column-major when its first batch had one point, row-major otherwise, and a product's
+    bits depend on it)."""
     from belief_service.core.gp import GP, GrowingGP
 
     for first in (1, 29):
@@ -297,11 +298,16 @@ def test_the_belief_grown_in_place_is_gp_bit_for_bit():
             grown.add(points, values)
             for name in ("L", "Vg", "w", "X", "y", "grid_mean", "grid_var"):
                 np.testing.assert_array_equal(getattr(grown, name), getattr(plain, name))
-                assert getattr(grown, name).strides == getattr(plain, name).strides, name
+                if name != "L":
+                    assert getattr(grown, name).strides == getattr(plain, name).strides, name
+            # L's rows keep the buffer's stride: row-major, solved in place
+            assert grown.L.strides == (8 * grown._cap, 8)
+            B = np.random.default_rng(step).normal(size=(grown.n, 3))  # rng draws the batches
+            np.testing.assert_array_equal(grown._solve_factor(B), plain._solve_factor(B))
             query = rng.uniform(0, 1, (20, 2))
             for a, b in zip(grown.predict(query), plain.predict(query), strict=True):
                 np.testing.assert_array_equal(a, b)
-        assert grown._cap >= grown.n > 2 * 64 and grown.L.flags.c_contiguous  # reallocated twice
+        assert grown._cap >= grown.n > 2 * 64  # reallocated twice
         assert grown.Vg.flags.f_contiguous == (first == 1) != grown.Vg.flags.c_contiguous
         copy = grown.copy()  # a plain GP of copies: the live buffers stay the belief's
         assert type(copy) is type(plain) and not np.shares_memory(copy.L, grown.L)

@@ -14,6 +14,8 @@ import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.spatial.distance import cdist
 
+from belief_service.core.lapack import solve_lower_rows
+
 SQRT3 = np.sqrt(3.0)
 
 
@@ -128,11 +130,8 @@ class GP:
         if not (np.isfinite(Z).all() and np.isfinite(yz).all()):
             raise ValueError("measurement points and values must be finite")
         Kzz = self.kernel(Z, Z) + self.noise_var * np.eye(len(Z))
-        # L is ours and finite, Z and yz were checked above: no scan of L by scipy (at n
-        # = 1600 it was a fifth of an update).
         if self.n:
-            A = solve_triangular(self.L, self.kernel(self.X, Z), lower=True,
-                                 check_finite=False)  # (n,m)
+            A = self._solve_factor(self.kernel(self.X, Z))  # (n,m)
             S = Kzz - A.T @ A
             r = yz - A.T @ self.w
             Kzg = self.kernel(Z, self.grid) - A.T @ self.Vg
@@ -166,9 +165,12 @@ class GP:
             return np.zeros((0, len(points)))
         if not np.isfinite(points).all():
             raise ValueError("query points must be finite")
-        # L is ours and finite (add checks its inputs): skip scipy's scan of it each call.
-        return solve_triangular(self.L, self.kernel(self.X, points), lower=True,
-                                check_finite=False)
+        return self._solve_factor(self.kernel(self.X, points))
+
+    def _solve_factor(self, B: np.ndarray) -> np.ndarray:
+        """L^-1 B. L is ours and finite (add checks its inputs): no scan of it by scipy (at
+        n = 1600 it was a fifth of an update)."""
+        return solve_triangular(self.L, B, lower=True, check_finite=False)
 
     def predict(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posterior mean and variance at points (m,2)."""
@@ -189,11 +191,12 @@ class GrowingGP(GP):
     the 1,500 measurements of a 50-agent team that copying was half the engine's GP time,
     and freed blocks of many sizes stayed mapped (55 MB an agent over its imports). Here
     both live in reserved buffers (anonymous memory: only the pages written become
-    resident), and each moves its rows (L) or columns (Vg) to their new stride, so an update
-    needs the grown arrays and its own temporaries only. L and Vg are views of GP's numbers
-    in GP's layout (L row-major; Vg as GP's first update leaves it, see _extend_factor: a
-    product's bits depend on its operands' layout), so every reader (planners, scoring,
-    the metric) computes the same bits.
+    resident), so an update needs its own temporaries only. L's rows keep the buffer's
+    stride (a solve reads them in place, core/lapack.py); Vg is laid out as GP's first update
+    leaves it (see _extend_factor: a product's bits depend on its operands' layout), its
+    rows appended or, column-major, its columns moved to their new stride. L and Vg are views
+    of GP's numbers, so every reader (planners, scoring, the metric) computes the same
+    bits.
 
     Only this class writes the buffers: a reader must not keep L or Vg across an add (GP.copy
     gives a plain GP of copies; no planner keeps the live arrays, and a VirtualBelief refuses
@@ -215,6 +218,11 @@ class GrowingGP(GP):
         plain.grid = self.grid
         return plain
 
+    def _solve_factor(self, B: np.ndarray) -> np.ndarray:
+        """L^-1 B by the LAPACK routine scipy uses, on L's rows where they lie (their
+        stride is the buffer's): the same bits as GP's solve, no copy of L."""
+        return solve_lower_rows(self.L, self.n, B)
+
     def _extend_factor(self, lower: np.ndarray, corner: np.ndarray, rows: np.ndarray) -> None:
         """GP's L and Vg of n + m points, grown in the reserved buffers instead of copied."""
         n, g = self.n, len(self.grid)
@@ -224,16 +232,16 @@ class GrowingGP(GP):
         if size > self._cap:  # reallocate: once per RESERVE points, doubling
             cap = max(self.RESERVE, 2 * self._cap, size)
             lbuf, vbuf = _reserve(cap * cap), _reserve(cap * g)
-            lbuf[:n * n] = self._lbuf[:n * n]
+            lbuf[:cap * cap].reshape(cap, cap)[:n, :n] = self.L
             vbuf[:n * g] = self._vbuf[:n * g]
             self.L = self.Vg = None  # the old views go with the old buffers
             self._lbuf, self._vbuf, self._cap = lbuf, vbuf, cap
-        _restride(self._lbuf, n, n, size)
-        grown = self._lbuf[:size * size].reshape(size, size)
-        grown[:n, n:] = 0.0
-        grown[n:, :n] = lower
-        grown[n:, n:] = corner
-        self.L = grown
+        # L's rows keep the buffer's stride (cap): new rows are written below the old ones,
+        # the old ones never move, and the solves read the buffer in place (_solve_factor).
+        factor = self._lbuf[:self._cap * self._cap].reshape(self._cap, self._cap)
+        factor[n:size, :n] = lower
+        factor[n:size, n:size] = corner
+        self.L = factor[:size, :size]
         # Vg in the layout GP's np.vstack gives it (a product's bits depend on it):
         # column-major after a first update of one point, else row-major, and np.vstack
         # keeps the order of a top of two rows or more (the strides are tested against
