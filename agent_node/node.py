@@ -75,8 +75,8 @@ class AgentNode(DecisionOrder, Swapping):
         self.control: ip.Control | None = None
         self.scenario: Scenario | None = None
         # Peers' batches (and our own) wait here until we plan: fused lazily, in one block
-        # (one by one for a learned planner: agent_node/core/fusion.py); `belief` is the
-        # episode's, touched by this thread only.
+        # (one by one for a planner with `exact_belief`: agent_node/core/fusion.py);
+        # `belief` is the episode's, touched by this thread only.
         self.queue = FusionQueue()
         self.belief = None
         self.waiting: set[int] | None = None  # the peers _wait_turn waits for, while it does
@@ -260,7 +260,7 @@ class AgentNode(DecisionOrder, Swapping):
                 peers = self._peer_intents()
             c1 = time.thread_time_ns()
             t0 = time.perf_counter()
-            fuse(belief, batches, self.counters, one_by_one=planner.learned)
+            fuse(belief, batches, self.counters, one_by_one=self._one_by_one())
             gp_update = time.perf_counter() - t0
             c2 = time.thread_time_ns()
             self.counters.count("fuse.batches", len(batches))

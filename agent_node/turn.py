@@ -177,6 +177,11 @@ class DecisionOrder:
                 if not p.done and self.stream.gone(j) != "dead"]
         return min([(distance, self.id), *keys])
 
+    def _one_by_one(self) -> bool:
+        """Whether our planner needs the engine's belief to the last bit (agent_node/core/
+        planner.py: `exact_belief`): then each batch is fused alone, as the engine adds it."""
+        return bool(getattr(self.planner, "exact_belief", False))
+
     def _fuse_safe_prefix(self, distance: float) -> bool:
         """Fuse the queued batches that come before the frontier (the lock is released
         meanwhile: the worker goes on queueing); whether there were any. Only this thread
@@ -186,7 +191,7 @@ class DecisionOrder:
             return False
         self.cv.release()
         try:
-            fuse(self.belief, batches, self.counters, one_by_one=self.planner.learned)
+            fuse(self.belief, batches, self.counters, one_by_one=self._one_by_one())
         finally:
             self.cv.acquire()
         return True

@@ -3,8 +3,8 @@
 An agent that is not deciding only queues its peers' measurements; once it is next (one
 peer alone blocks it) and at its turn they enter its belief in a block update each
 (agent_node/core/fusion.py), which must equal the belief fused message by message (to
-float rounding: only the triangular solves group differently), or, for a learned planner,
-one by one: the engine's belief bit for bit.
+float rounding: only the triangular solves group differently), or, for a planner with
+`exact_belief` (a diffusion planner), one by one: the engine's belief bit for bit.
 Real zenoh sessions on loopback, a real agent node, a real planner.
 """
 
@@ -82,7 +82,8 @@ def test_a_queue_gives_only_what_comes_before_the_frontier():
 
 
 def test_one_by_one_fusion_is_the_engine_belief_bit_for_bit():
-    """What a learned planner's agent does: each batch its own update, in event order."""
+    """What the agent of a planner with `exact_belief` does: each batch its own update, in
+    event order."""
     sc = Scenario(agents=20)
     items = batches(3, 120, 19)
     engine, agent = new_belief(sc), new_belief(sc)
@@ -100,7 +101,7 @@ def test_one_by_one_fusion_is_the_engine_belief_bit_for_bit():
 @pytest.fixture(params=["greedy", "aid-onestep"])
 def crowd(request):
     """A router, a client that plays the peers and the world, and agent 21 of 22 with a
-    lattice planner (it fuses in blocks) or a learned one (one by one)."""
+    lattice planner (it fuses in blocks) or a diffusion one (`exact_belief`: one by one)."""
     from agent_node.node import AgentNode
 
     port = bus.free_port()
@@ -179,13 +180,13 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_it_is_next(crowd)
     # the peers' first ones, keyed before its own (0, 21)), and waits. In blocks: agent 0's
     # batch of one point alone, as the engine's first update (the belief's layout follows
     # it), then the rest in one block; one by one: 21 updates.
-    learned = node.planner.learned
+    exact = node.planner.exact_belief
     zero = client.declare_publisher(ip.keys.measurements(team, 0))
     zero.put(ip.encode(ip.MeasurementBatch(agent=0, seq=0, episode="e",
                                            points=np.full((1, 2), 0.05), values=np.ones(1),
                                            distance=0.1)))
     sent.append(((0.0, 0), np.full((1, 2), 0.05), np.ones(1)))
-    ahead = 21 if learned else 2
+    ahead = 21 if exact else 2
     wait_for(lambda: node.counters.get("gp.adds") == ahead)
     time.sleep(0.3)
     assert node.counters.get("gp.points") == 21 and node.counters.get("decisions") == 0
@@ -197,12 +198,12 @@ def test_an_agent_does_no_gp_work_for_1000_peer_messages_until_it_is_next(crowd)
         waypoints=np.full((1, 2), 0.1), distance=0.0, stamp=time.time(), seq=0)))
     wait_for(lambda: node.counters.get("decisions") >= 1)
     adds, belief = planned[0]
-    assert adds == (501 if learned else 3) and belief.n == 501
+    assert adds == (501 if exact else 3) and belief.n == 501
     one_by_one = new_belief(sc)
     for _, points, values in sorted(sent, key=lambda b: b[0]):
         one_by_one.add(points, values)
     assert_same_belief(belief, one_by_one)
-    if learned:  # the engine's arithmetic: the same bits
+    if exact:  # the engine's arithmetic: the same bits
         assert np.array_equal(belief.Vg, one_by_one.Vg)
         assert np.array_equal(belief.grid_var, one_by_one.grid_var)
     # Its decision went out as one message, the batch carrying the intent; the intent

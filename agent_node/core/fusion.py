@@ -13,12 +13,13 @@ batches that no batch still to come can precede in the event order (FusionQueue.
 is the queue of an agent that is next (one peer alone blocks it: agent_node/turn.py), which
 then fuses while that peer decides, and at its turn only that peer's batch.
 
-A learned planner's agent fuses the same batches at the same moments, but one by one
-(`one_by_one`): the engine's own arithmetic, so its belief is the engine's to the last bit.
-A network's waypoints follow its input's last bits where a lattice planner's argmax does
-not, and blocks once moved a 50-agent `aid` trace by 0.5% (docs/SCALE.md); one by one costs
-the O(n^2 + nG) traffic of each batch (2.1 s of CPU for 750 batches at n = 1,500, against
-0.2 s in blocks of 50).
+The agent of a planner with `exact_belief` (the diffusion planners: agent_node/core/
+planner.py) fuses the same batches at the same moments, but one by one (`one_by_one`): the
+engine's own arithmetic, so its belief is the engine's to the last bit. A network's
+waypoints follow its input's last bits where a choice among discrete candidates does not,
+and blocks once moved a 50-agent `aid` trace by 0.5% (docs/SCALE.md); one by one costs
+the O(n^2 + nG) traffic of each batch (1.5-1.9 s of CPU for 750 batches at n = 1,500,
+against 0.2 s in blocks of 49).
 """
 
 from __future__ import annotations

@@ -3,7 +3,13 @@
 Every planner has a name, says whether it needs the roadmap, has a version (what it plans
 with), resets per episode, plans, and may pay its one-off costs in warm_up. A learned
 planner adds a checkpoint it can swap during a run (`learned` is True, `swap` takes a
-validated policy). Built-in planners inherit the defaults from BasePlanner."""
+validated policy). Built-in planners inherit the defaults from BasePlanner.
+
+One attribute is optional (read with a default): `exact_belief`, True for a planner whose
+waypoints move with the last bits of the belief (a network's continuous outputs, not a
+choice among discrete candidates). An agent process fuses such a planner's peers'
+batches one by one, as the engine does, so that a large team stays the engine's episode
+to the last bit (agent_node/core/fusion.py); otherwise in blocks, which costs less."""
 
 from __future__ import annotations
 
@@ -73,6 +79,7 @@ class BasePlanner:
     name: str
     needs_roadmap = False
     learned = False
+    exact_belief = False  # agents fuse peers' batches in blocks (module docstring)
 
     @property
     def version(self) -> str:

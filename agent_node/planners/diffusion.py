@@ -95,6 +95,7 @@ def shared_policy(path: Path, device: str = "cpu") -> LoadedPolicy:
 class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
     needs_roadmap = True
     learned = True
+    exact_belief = True  # its waypoints are the network's outputs: fused one by one
 
     def __init__(self, policy: LoadedPolicy, name: str = "diffusion",
                  candidates: int | None = None, execute_waypoints: int | None = None,

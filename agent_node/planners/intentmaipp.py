@@ -78,6 +78,7 @@ def score_paths(obs: Observation, scenario: Scenario, coords: list[np.ndarray],
 class IntentMAIPPPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
     needs_roadmap = True
     learned = True
+    exact_belief = False  # it picks roadmap nodes: blocks are exact in practice
 
     def __init__(self, policy: LoadedPointer, name: str = "intentmaipp",
                  options: dict[str, str] | None = None, record: str | None = None):
