@@ -19,15 +19,17 @@ _INT_P = ctypes.POINTER(ctypes.c_int)
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 
 
+# Prototypes of our own (setting argtypes on ctypes.pythonapi's would change them for all)
+_capsule_name = ctypes.PYFUNCTYPE(ctypes.c_char_p, ctypes.py_object)(
+    ("PyCapsule_GetName", ctypes.pythonapi))
+_capsule_pointer = ctypes.PYFUNCTYPE(ctypes.c_void_p, ctypes.py_object, ctypes.c_char_p)(
+    ("PyCapsule_GetPointer", ctypes.pythonapi))
+
+
 def _lapack_function(name: str, *argtypes):
     """A function of scipy's LAPACK, from the capsule cython_lapack exports for it."""
     capsule = cython_lapack.__pyx_capi__[name]
-    get_name = ctypes.pythonapi.PyCapsule_GetName
-    get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
-    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
-    get_pointer.restype = ctypes.c_void_p
-    get_pointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
-    return ctypes.CFUNCTYPE(None, *argtypes)(get_pointer(capsule, get_name(capsule)))
+    return ctypes.CFUNCTYPE(None, *argtypes)(_capsule_pointer(capsule, _capsule_name(capsule)))
 
 
 # dtrtrs(uplo, trans, diag, n, nrhs, a, lda, b, ldb, info), Fortran conventions
@@ -46,9 +48,9 @@ def solve_lower_rows(rows: np.ndarray, n: int, B: np.ndarray) -> np.ndarray:
             or rows.shape[1] < n or rows.strides[0] % 8:
         raise ValueError("rows must be a float64 row-major buffer of n rows or more")
     B = np.asarray(B, dtype=np.float64)
-    x = np.array(B.reshape(len(B), -1), dtype=np.float64, order="F")  # overwritten by x
     if B.shape[0] != n:
         raise ValueError(f"B has {B.shape[0]} rows, the factor {n}")
+    x = np.array(B.reshape(n, -1), dtype=np.float64, order="F")  # overwritten by x
     if n == 0 or x.shape[1] == 0:
         return x.reshape(B.shape)
     info = ctypes.c_int(0)
