@@ -116,13 +116,15 @@ def test_the_in_place_solve_is_scipys_bit_for_bit():
         buf[:n, :n] = np.tril(L)
         for B in (rng.normal(size=(n, k)), rng.normal(size=n)):
             want = solve_triangular(np.tril(L), B, lower=True, check_finite=False)
-            got = solve_lower_rows(buf[:n, :n], n, B)
+            got = solve_lower_rows(buf[:n, :n], B)
             assert got.shape == want.shape and got.strides == want.strides
             np.testing.assert_array_equal(got, want)
     with pytest.raises(ValueError, match="row-major"):
-        solve_lower_rows(np.asfortranarray(np.eye(3)), 2, np.ones(2))
+        solve_lower_rows(np.asfortranarray(np.eye(3)), np.ones(3))
+    with pytest.raises(ValueError, match="square"):
+        solve_lower_rows(np.eye(3)[:, :2], np.ones(3))
     with pytest.raises(ValueError, match="rows"):
-        solve_lower_rows(np.eye(3), 3, np.ones(2))
+        solve_lower_rows(np.eye(3), np.ones(2))
 
 
 @pytest.mark.parametrize("mode", ["zero", "mean"])

@@ -221,7 +221,7 @@ class GrowingGP(GP):
     def _solve_factor(self, B: np.ndarray) -> np.ndarray:
         """L^-1 B by the LAPACK routine scipy uses, on L's rows where they lie (their
         stride is the buffer's): the same bits as GP's solve, no copy of L."""
-        return solve_lower_rows(self.L, self.n, B)
+        return solve_lower_rows(self.L, B)
 
     def _extend_factor(self, lower: np.ndarray, corner: np.ndarray, rows: np.ndarray) -> None:
         """GP's L and Vg of n + m points, grown in the reserved buffers instead of copied."""

@@ -37,16 +37,17 @@ _dtrtrs = _lapack_function("dtrtrs", ctypes.c_char_p, ctypes.c_char_p, ctypes.c_
                            _INT_P, _INT_P, _DOUBLE_P, _INT_P, _DOUBLE_P, _INT_P, _INT_P)
 
 
-def solve_lower_rows(rows: np.ndarray, n: int, B: np.ndarray) -> np.ndarray:
-    """L^-1 B for L the leading n x n lower triangle of `rows`, a row-major buffer of at
-    least n rows (unit stride along a row, any row stride): what
-    `solve_triangular(rows[:n, :n], B, lower=True)` gives, without the copy.
+def solve_lower_rows(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """L^-1 B for L square and lower triangular, its rows laid out with unit stride along a
+    row and any stride between rows (a view into a larger buffer): what
+    `solve_triangular(L, B, lower=True)` gives, without the copy.
 
     As scipy does for a row-major matrix, it solves with the transpose: LAPACK reads the
     rows as the columns of an upper triangle U = L^T and solves U^T x = B."""
-    if rows.dtype != np.float64 or rows.strides[1] != 8 or rows.shape[0] < n \
-            or rows.shape[1] < n or rows.strides[0] % 8:
-        raise ValueError("rows must be a float64 row-major buffer of n rows or more")
+    n = L.shape[0]
+    if L.dtype != np.float64 or L.ndim != 2 or L.shape[1] != n or L.strides[1] != 8 \
+            or L.strides[0] % 8:
+        raise ValueError("L must be a square float64 matrix with row-major rows")
     B = np.asarray(B, dtype=np.float64)
     if B.shape[0] != n:
         raise ValueError(f"B has {B.shape[0]} rows, the factor {n}")
@@ -55,7 +56,7 @@ def solve_lower_rows(rows: np.ndarray, n: int, B: np.ndarray) -> np.ndarray:
         return x.reshape(B.shape)
     info = ctypes.c_int(0)
     _dtrtrs(b"U", b"T", b"N", ctypes.byref(ctypes.c_int(n)), ctypes.byref(ctypes.c_int(x.shape[1])),
-            rows.ctypes.data_as(_DOUBLE_P), ctypes.byref(ctypes.c_int(rows.strides[0] // 8)),
+            L.ctypes.data_as(_DOUBLE_P), ctypes.byref(ctypes.c_int(L.strides[0] // 8)),
             x.ctypes.data_as(_DOUBLE_P), ctypes.byref(ctypes.c_int(n)), ctypes.byref(info))
     if info.value:
         raise np.linalg.LinAlgError(f"dtrtrs failed: info {info.value} (a zero on the "
