@@ -49,8 +49,13 @@ SOURCES = "chosen_sources.csv"  # launcher.benches.sources, a line a planner, te
 TEAM_CLONE = "team_clone_validation.csv"  # cloning the search at every team size (validation)
 REWARD_TEAMS = "reward_teams_validation.csv"  # trained through the score on larger teams
 SCORING_AVX512 = "scoring_targets_avx512_episodes.csv"  # the scoring targets, AVX-512 class
+AID_ONE = "aid_one_waypoint_episodes.csv"  # aid walking one waypoint a decision, its targets
+AID_ONE_TIME = "aid_one_waypoint_time_episodes.csv"  # the same seeds 0-19: aid's blocks' time
+AID_ONE_4X = "aid_one_waypoint_4x_episodes.csv"  # shoot with 4x aid's paths; aid's rows copied
+SUITE_ONE = "suite_one_waypoint_episodes.csv"  # aid walking one waypoint on the whole suite
 REWARD_SENSITIVITY = "reward_sensitivity.csv"  # the sensitivity bench, aid and aid-reward
 CEM = "shoot@candidates=64,method=cem,iterations=3"
+CEM_ONE = "shoot@candidates=32,method=cem,iterations=3,precision=single,execute_waypoints=1"
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
 
@@ -389,14 +394,14 @@ def table_teams(name: str, bases: tuple[str, ...]) -> str:
 
 def table_readme_aid() -> str:
     """README's second table: `aid` and what it is set beside, mean trace at each team size
-    of its targets run and time per episode, with `aid` minus `greedy` in percent."""
-    g = episodes(AID_TARGETS)
+    of its targets run and time per episode."""
+    g = episodes(AID_ONE)
     sizes = sorted({n for _, n in g})
-    order = [p for p in ("greedy", "shoot", "shoot@candidates=256", CEM + ",precision=single",
-                         "aid-onestep", "aid") if all((p, n) in g for n in sizes)]
+    order = [p for p in ("greedy", "shoot", "shoot@candidates=256", CEM_ONE, "aid")
+             if all((p, n) in g for n in sizes)]
     lines = ["| planner | " + " | ".join(f"{n} agents" for n in sizes) + " | time per episode |",
              "|---|" + "---|" * len(sizes) + "---|"]
-    label = {CEM + ",precision=single": "`cem` 64x3"}
+    label = {CEM_ONE: "`cem` 32x3, one waypoint a decision"}
     for p in order:
         lines.append(f"| {label.get(p, f'`{p}`')} | "
                      + " | ".join(num(mean(traces(g[(p, n)]))) for n in sizes)
@@ -428,7 +433,11 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "sensitivity": table_sensitivity, "sources": table_sources,
           "team-clone": lambda: table_teams(TEAM_CLONE, ("aid", CEM + ",precision=single")),
           "reward-teams": lambda: table_teams(REWARD_TEAMS, ("aid", "aid-reward")),
-          "scoring-avx": lambda: table_teams(SCORING_AVX512, ("rigtree", "aid"))}
+          "scoring-avx": lambda: table_teams(SCORING_AVX512, ("rigtree", "aid")),
+          "aid-one": lambda: table_teams(AID_ONE, ("greedy", "aid")),
+          "aid-one-time": lambda: table_teams(AID_ONE_TIME, ("aid-onestep", "aid")),
+          "aid-one-shoot": lambda: table_teams(AID_ONE_4X, ("aid",)),
+          "suite-one": lambda: table_suite(SUITE_ONE)}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 

@@ -29,10 +29,11 @@ set:
 
 A planner bundled after a set was recorded, and only recordable on another machine class,
 is in the newer sets only: on a machine of an older set its episodes are skipped with that
-reason: `aid`, the one-step `aid-onestep` and `aid-fast`, `aid-search` and `aid-search-fast`
-are recorded in the epyc-haswell-avx2 set only, the machine class they were trained on
-(their teacher, `aid-ddim`, is in every set); `aid-reward`, trained on an AMD EPYC with
-AVX-512, is in the epyc-avx512 set only, which holds the planners without a network, the
+reason: the one-step `aid-onestep` and `aid-fast`, `aid-search` and `aid-search-fast` are
+recorded in the epyc-haswell-avx2 set only, the machine class they were trained on (their
+teacher, `aid-ddim`, is in every set); `aid-reward`, trained on an AMD EPYC with AVX-512,
+and `aid` since its block walks one waypoint a decision (2026-12-25, recorded where it was
+chosen) are in the epyc-avx512 set only, which holds the planners without a network, the
 paper's `diffusion` rows, `aid` and `aid-reward`.
 
 The default run checks a few cheap episodes of every planner; the rest are slow tests.

@@ -278,7 +278,9 @@ def test_hold_walks_on_along_the_last_plan_while_no_peer_replans_near_it():
 
     sc = Scenario(agents=2, budget=1.5)
     plans: dict[int, list] = {0: [], 1: []}
-    rec = run_episode(sc, 150, [make_planner("aid@hold=2") for _ in range(2)],
+    planners = [make_planner("aid@hold=2") for _ in range(2)]
+    walked = planners[0].execute_waypoints  # waypoints a decision walks
+    rec = run_episode(sc, 150, planners,
                       on_decision=lambda i, obs, plan: plans[i].append((obs, plan))).record
     held = [(i, k) for i in plans for k, (_, p) in enumerate(plans[i]) if p.info.get("held")]
     assert held, "no decision was held"
@@ -286,8 +288,8 @@ def test_hold_walks_on_along_the_last_plan_while_no_peer_replans_near_it():
         obs, plan = plans[i][k]
         before = plans[i][k - 1][1]
         assert plan.info["evaluations"] == {} and plan.intent is before.intent
-        assert np.array_equal(plan.path, before.path[2:])  # the rest, after 2 waypoints
-        assert np.allclose(obs.position, before.path[1])
+        assert np.array_equal(plan.path, before.path[walked:])  # the rest, after the walk
+        assert np.allclose(obs.position, before.path[walked - 1])
         assert plan.info["held"] <= 2
     assert rec["final_trace"] < rec["trace_curve"][0][1]
     plain = run_episode(sc, 150, [make_planner("aid") for _ in range(2)]).record
