@@ -48,7 +48,7 @@ def test_planning_round_trips_through_config_json(tmp_path):
                                 "peer_plans": "scored", "random_candidates": 0, "hold": 0,
                                 "refine": 0, "elite": 8, "stride": "free",
                                 "precision": "double", "keep_plan": 0, "blind": "none",
-                                "belief_seen": "own"}
+                                "belief_seen": "own", "beyond_budget": "kept"}
     assert load_checkpoint(tmp_path / "ck").planning == want
     # No block: the paper's setting, and no block is written for it.
     tiny(tmp_path / "old")
@@ -326,3 +326,39 @@ def test_warm_walks_keep_a_prefix_of_the_rest_and_walk_on_at_the_step():
     assert (way >= 0).all() and (way <= 1).all()
     for w in way:  # every walk starts with a prefix of the rest
         assert np.allclose(w[0], rest[0])
+
+
+def test_within_budget_keeps_the_reachable_prefix_and_the_first_waypoint():
+    from agent_node.core.planner import within_budget
+
+    path = np.array([[0.1, 0.0], [0.2, 0.0], [0.3, 0.0], [0.4, 0.0]])
+    start = np.zeros(2)
+    assert np.array_equal(within_budget(start, path, 0.25), path[:2])
+    assert np.array_equal(within_budget(start, path, 0.4), path)
+    assert np.array_equal(within_budget(start, path, 0.01), path[:1])  # walked towards, cut
+
+
+def test_beyond_budget_cut_hands_peers_only_waypoints_the_agent_can_reach(tmp_path):
+    """beyond_budget=cut: every plan handed back ends within the remaining budget, so the
+    rest a peer scores on holds no waypoint the agent cannot walk to; near the end of the
+    budget a plan is shorter than the horizon. "kept" (the default) plans as before."""
+    ck = tiny(tmp_path / "ck", PlanningConfig(candidates=8, virtual="mean"))
+    decisions = []
+    run_episode(SC, 3, [make_planner(f"diffusion:{ck}@beyond_budget=cut"), make_planner("greedy")],
+                "p", on_decision=lambda i, obs, plan: decisions.append((i, obs, plan)))
+    mine = [(obs, plan) for i, obs, plan in decisions if i == 0]
+    horizon = 8
+    for obs, plan in mine:
+        pts = np.vstack([obs.position[None], plan.path])
+        cum = np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+        assert (cum[1:] <= obs.remaining + 1e-9).all() and len(plan.path) >= 1
+    assert any(len(plan.path) < horizon for _, plan in mine)  # the budget cut some plan
+    seen = [obs.peers[0] for i, obs, _ in decisions if i == 1 and 0 in obs.peers
+            and len(obs.peers[0].waypoints)]
+    assert seen
+    for it in seen:  # the rest the peer scores on spans no more than what is left to walk
+        along = np.linalg.norm(np.diff(it.waypoints, axis=0), axis=1).sum()
+        assert along <= SC.budget - it.distance + 1e-9
+    same = [episode([make_planner(f"diffusion:{ck}{o}"), make_planner("greedy")])["final_trace"]
+            for o in ("", "@beyond_budget=kept")]
+    assert same[0] == same[1]

@@ -133,3 +133,19 @@ def test_intent_path_publishes_the_chosen_paths_gaussian():
     p.reset(sc, seed=1, agent_id=0)
     plan = p.plan(obs)
     assert np.allclose(plan.intent.mean, plan.path.mean(axis=0))
+
+
+@pytest.mark.parametrize("remaining, kept", [(1.0, 8), (0.35, 3), (0.05, 1)])
+def test_beyond_budget_cut_hands_back_only_the_reachable_waypoints(remaining, kept):
+    """The same draw and choice either way (the carry is the whole path); "cut" hands back
+    the prefix the remaining budget reaches, the first waypoint always."""
+    obs = Observation(position=np.array([0.5, 0.5]), remaining=remaining, distance=1.0 - remaining,
+                      residual=0.0, belief=new_belief(SC), roadmap=None)
+    plans = {}
+    for mode in ("kept", "cut"):
+        p = ShootPlanner(config=ShootConfig(candidates=8, beyond_budget=mode))
+        p.reset(SC, seed=0, agent_id=0)
+        plans[mode] = p.plan(obs)
+    whole, cut = plans["kept"].path, plans["cut"].path
+    assert len(whole) == 8 and len(cut) == kept  # steps of the spacing, 0.1
+    assert np.array_equal(cut, whole[:kept]) and plans["cut"].execute == plans["kept"].execute

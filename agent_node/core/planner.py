@@ -130,3 +130,10 @@ def cut_to_budget(start: np.ndarray, way: np.ndarray, budget: float) -> np.ndarr
     mask = cum <= budget + 1e-9
     mask[:, 0] = True  # the first waypoint is always walked towards (the walk is cut)
     return mask
+
+
+def within_budget(start: np.ndarray, path: np.ndarray, budget: float) -> np.ndarray:
+    """The waypoints of path (P, 2) reachable within budget from start, a prefix (the first
+    always: the walk is cut on the way to it). Peers count on a plan's unwalked waypoints as
+    measurements to come; those past the budget never come."""
+    return path[cut_to_budget(start, path[None], budget)[0]]

@@ -23,7 +23,13 @@ import numpy as np
 import torch
 
 from agent_node.core.intent import fit_intent
-from agent_node.core.planner import Observation, Plan, cut_to_budget, peer_virtual_points
+from agent_node.core.planner import (
+    Observation,
+    Plan,
+    cut_to_budget,
+    peer_virtual_points,
+    within_budget,
+)
 from agent_node.planners.shoot import (
     best_by_source,
     cem_refine,
@@ -327,7 +333,9 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         self._keep_for_warm(obs.position, path)
         self.kept = plan_rest(path, self.execute_waypoints)
         timings["score"] = time.perf_counter() - t0
-        out = Plan(path=path, execute=execute, chosen=best,
+        handed = (path if self.planning.beyond_budget == "kept"
+                  else within_budget(obs.position, path, obs.remaining))
+        out = Plan(path=handed, execute=execute, chosen=best,
                    intent=fit_intent(way.reshape(-1, 2) if self.planning.intent == "samples"
                                      else path, path, obs.distance),
                    info={"candidates": len(way), "best_trace": float(traces[best]),

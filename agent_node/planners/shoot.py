@@ -33,6 +33,7 @@ from agent_node.core.planner import (
     Plan,
     cut_to_budget,
     peer_virtual_points,
+    within_budget,
 )
 from belief_service.core.field import planner_rng
 from belief_service.core.metric import PRECISIONS, predicted_traces, with_virtual
@@ -40,6 +41,7 @@ from belief_service.core.scenario import Scenario
 
 METHODS = ("random", "cem")
 INTENTS = ("samples", "path")
+BEYOND_BUDGET = ("kept", "cut")  # agent_node.policy.planning.BEYOND_BUDGET
 MIN_SPREAD = 0.05  # cem: the headings never collapse to one path
 
 
@@ -60,6 +62,8 @@ class ShootConfig:
     elite: int = 8  # cem: paths the next draw is centred on
     intent: str = "samples"  # the Gaussian published: of every sampled waypoint, or the path's
     precision: str = "double"  # scoring's cross-covariances in float64, or "single" (float32)
+    beyond_budget: str = "kept"  # the plan's waypoints past the budget kept, or "cut" from the
+    # plan handed back (peers score on none an agent cannot reach; docs/PLANNERS.md)
 
     def __post_init__(self) -> None:
         for name in ("candidates", "horizon", "execute_waypoints", "iterations", "elite"):
@@ -77,7 +81,7 @@ class ShootConfig:
         if not self.step >= 0 or not self.turn >= 0:
             raise ShootError("shoot step and turn must be numbers >= 0")
         for name, allowed in (("method", METHODS), ("intent", INTENTS),
-                              ("precision", PRECISIONS)):
+                              ("precision", PRECISIONS), ("beyond_budget", BEYOND_BUDGET)):
             if getattr(self, name) not in allowed:
                 raise ShootError(f"shoot {name} must be one of {', '.join(allowed)}, "
                                  f"got {getattr(self, name)!r}")
@@ -292,7 +296,9 @@ class ShootPlanner(BasePlanner):
         self.carry = plan_rest(path, ta)
         sampled = way.reshape(-1, 2) if cfg.intent == "samples" else path
         t2 = time.perf_counter()
-        return Plan(path=path, execute=execute, chosen=best,
+        handed = (path if cfg.beyond_budget == "kept"
+                  else within_budget(obs.position, path, obs.remaining))
+        return Plan(path=handed, execute=execute, chosen=best,
                     intent=fit_intent(sampled, path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
                           "timings": {"sample": t1 - t0, "score": t2 - t1},

@@ -27,6 +27,10 @@ Each field of PlanningConfig is documented on its line below. What needs more th
   cold draws, from the planner's own seeded stream) beside the network's; `refine` R runs R
   rounds of the cross-entropy method (`shoot`'s) after the network's draw, each drawing
   `candidates` walks around the `elite` best paths so far.
+- Beyond the budget: a plan's last waypoints may lie past what the agent can still walk.
+  The engine hands its peers the plan's unwalked waypoints, which they score on as
+  measurements to come; `beyond_budget` "cut" hands back only the reachable prefix (the
+  first waypoint always), so no peer leaves an area to an agent that cannot reach it.
 - Stride: "free" walks the network's steps as drawn (the paper's), clipped to the map;
   "spacing" keeps each step's heading and sets its length to the measurement spacing,
   reflected at the map's edges as `shoot`'s walks are: the network picks where to go, and
@@ -53,6 +57,7 @@ STRIDES = ("free", "spacing")
 PRECISIONS = ("double", "single")  # belief_service.core.metric.PRECISIONS
 BLIND = ("none", "mean", "std", "budget", "position", "previous")
 BELIEFS_SEEN = ("own", "peers")
+BEYOND_BUDGET = ("kept", "cut")
 
 
 class PlanningError(ValueError):
@@ -83,6 +88,8 @@ class PlanningConfig:
     blind: str = "none"  # an input hidden from the network (an ablation; see above)
     belief_seen: str = "own"  # the network's std: the agent's belief's, or "peers": after
     # measuring the peers' planned waypoints (virtual values, as the scoring conditions)
+    beyond_budget: str = "kept"  # the plan's waypoints past the remaining budget: "kept" (the
+    # paper's), or "cut" from the plan handed back, so peers never score them as to come
 
     def __post_init__(self) -> None:
         def positive_int(name: str, v: Any) -> None:
@@ -108,7 +115,7 @@ class PlanningConfig:
         for name, allowed in (("intent", INTENTS), ("peer_intents", PEER_INTENTS),
                               ("peer_plans", PEER_PLANS), ("stride", STRIDES),
                               ("precision", PRECISIONS), ("blind", BLIND),
-                              ("belief_seen", BELIEFS_SEEN)):
+                              ("belief_seen", BELIEFS_SEEN), ("beyond_budget", BEYOND_BUDGET)):
             if getattr(self, name) not in allowed:
                 raise PlanningError(f"planning {name} must be one of {', '.join(allowed)}, "
                                     f"got {getattr(self, name)!r}")
@@ -201,7 +208,7 @@ FIELD_TYPES = {"candidates": int, "virtual": str, "execute_waypoints": int, "sam
                "kernels": str, "intent": str, "peer_intents": str,
                "peer_plans": str, "random_candidates": int, "hold": int,
                "refine": int, "elite": int, "stride": str, "precision": str,
-               "keep_plan": int, "blind": str, "belief_seen": str}
+               "keep_plan": int, "blind": str, "belief_seen": str, "beyond_budget": str}
 
 
 def from_meta(meta: dict[str, Any]) -> PlanningConfig:
