@@ -53,9 +53,13 @@ AID_ONE = "aid_one_waypoint_episodes.csv"  # aid walking one waypoint a decision
 AID_ONE_TIME = "aid_one_waypoint_time_episodes.csv"  # the same seeds 0-19: aid's blocks' time
 AID_ONE_4X = "aid_one_waypoint_4x_episodes.csv"  # shoot with 4x aid's paths; aid's rows copied
 SUITE_ONE = "suite_one_waypoint_episodes.csv"  # aid walking one waypoint on the whole suite
+AID_REACH = "aid_reach_episodes.csv"  # aid handing peers only what it can reach; its targets
+REACH_VALIDATION = "reach_validation_episodes.csv"  # the same, chosen on validation seeds
+SUITE_REACH = "suite_reach_episodes.csv"  # the same on the validation suite
 REWARD_SENSITIVITY = "reward_sensitivity.csv"  # the sensitivity bench, aid and aid-reward
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 CEM_ONE = "shoot@candidates=32,method=cem,iterations=3,precision=single,execute_waypoints=1"
+CEM_REACH = CEM_ONE + ",beyond_budget=cut"  # the same, handing back only what it can reach
 SIZES = (3, 5, 10)
 DOCS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "README.md")
 
@@ -395,13 +399,13 @@ def table_teams(name: str, bases: tuple[str, ...]) -> str:
 def table_readme_aid() -> str:
     """README's second table: `aid` and what it is set beside, mean trace at each team size
     of its targets run and time per episode."""
-    g = episodes(AID_ONE)
+    g = episodes(AID_REACH)
     sizes = sorted({n for _, n in g})
-    order = [p for p in ("greedy", "shoot", "shoot@candidates=256", CEM_ONE, "aid")
+    order = [p for p in ("greedy", "shoot", "shoot@candidates=256", CEM_REACH, "aid")
              if all((p, n) in g for n in sizes)]
     lines = ["| planner | " + " | ".join(f"{n} agents" for n in sizes) + " | time per episode |",
              "|---|" + "---|" * len(sizes) + "---|"]
-    label = {CEM_ONE: "`cem` 32x3, one waypoint a decision"}
+    label = {CEM_REACH: "`cem` 32x3, one waypoint a decision, cut to its budget"}
     for p in order:
         lines.append(f"| {label.get(p, f'`{p}`')} | "
                      + " | ".join(num(mean(traces(g[(p, n)]))) for n in sizes)
@@ -437,7 +441,10 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "aid-one": lambda: table_teams(AID_ONE, ("greedy", "aid")),
           "aid-one-time": lambda: table_teams(AID_ONE_TIME, ("aid-onestep", "aid")),
           "aid-one-shoot": lambda: table_teams(AID_ONE_4X, ("aid",)),
-          "suite-one": lambda: table_suite(SUITE_ONE)}
+          "suite-one": lambda: table_suite(SUITE_ONE),
+          "aid-reach": lambda: table_teams(AID_REACH, ("greedy", "aid")),
+          "reach-validation": lambda: table_teams(REACH_VALIDATION, ("aid@beyond_budget=kept",)),
+          "suite-reach": lambda: table_suite(SUITE_REACH, (("aid", "aid@beyond_budget=kept"),))}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
