@@ -132,6 +132,9 @@ def cut_to_budget(start: np.ndarray, way: np.ndarray, budget: float) -> np.ndarr
     return mask
 
 
+BEYOND_BUDGET = ("kept", "cut")  # a planner's beyond_budget option: what within_budget is for
+
+
 def within_budget(start: np.ndarray, path: np.ndarray, budget: float) -> np.ndarray:
     """The waypoints of path (P, 2) reachable within budget from start, a prefix (the first
     always: the walk is cut on the way to it). Peers count on a plan's unwalked waypoints as

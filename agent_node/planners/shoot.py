@@ -28,6 +28,7 @@ import numpy as np
 
 from agent_node.core.intent import fit_intent
 from agent_node.core.planner import (
+    BEYOND_BUDGET,
     BasePlanner,
     Observation,
     Plan,
@@ -41,7 +42,6 @@ from belief_service.core.scenario import Scenario
 
 METHODS = ("random", "cem")
 INTENTS = ("samples", "path")
-BEYOND_BUDGET = ("kept", "cut")  # agent_node.policy.planning.BEYOND_BUDGET
 MIN_SPREAD = 0.05  # cem: the headings never collapse to one path
 
 

@@ -47,6 +47,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from agent_node.core.planner import BEYOND_BUDGET
+
 VIRTUAL_MODES = ("zero", "mean")
 SAMPLERS = ("ddpm", "ddim", "direct")
 KERNELS = ("conv", "gemm")
@@ -57,7 +59,6 @@ STRIDES = ("free", "spacing")
 PRECISIONS = ("double", "single")  # belief_service.core.metric.PRECISIONS
 BLIND = ("none", "mean", "std", "budget", "position", "previous")
 BELIEFS_SEEN = ("own", "peers")
-BEYOND_BUDGET = ("kept", "cut")
 
 
 class PlanningError(ValueError):
