@@ -140,3 +140,10 @@ def within_budget(start: np.ndarray, path: np.ndarray, budget: float) -> np.ndar
     always: the walk is cut on the way to it). Peers count on a plan's unwalked waypoints as
     measurements to come; those past the budget never come."""
     return path[cut_to_budget(start, path[None], budget)[0]]
+
+
+def handed_back(start: np.ndarray, path: np.ndarray, budget: float,
+                beyond_budget: str) -> np.ndarray:
+    """The plan a planner hands back for its chosen path: all of it ("kept"), or only
+    within_budget's prefix ("cut")."""
+    return path if beyond_budget == "kept" else within_budget(start, path, budget)

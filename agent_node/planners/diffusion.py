@@ -27,8 +27,8 @@ from agent_node.core.planner import (
     Observation,
     Plan,
     cut_to_budget,
+    handed_back,
     peer_virtual_points,
-    within_budget,
 )
 from agent_node.planners.shoot import (
     best_by_source,
@@ -333,8 +333,7 @@ class DiffusionPlanner:  # a LearnedPlanner (agent_node/core/planner.py)
         self._keep_for_warm(obs.position, path)
         self.kept = plan_rest(path, self.execute_waypoints)
         timings["score"] = time.perf_counter() - t0
-        handed = (path if self.planning.beyond_budget == "kept"
-                  else within_budget(obs.position, path, obs.remaining))
+        handed = handed_back(obs.position, path, obs.remaining, self.planning.beyond_budget)
         out = Plan(path=handed, execute=execute, chosen=best,
                    intent=fit_intent(way.reshape(-1, 2) if self.planning.intent == "samples"
                                      else path, path, obs.distance),

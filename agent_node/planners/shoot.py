@@ -33,8 +33,8 @@ from agent_node.core.planner import (
     Observation,
     Plan,
     cut_to_budget,
+    handed_back,
     peer_virtual_points,
-    within_budget,
 )
 from belief_service.core.field import planner_rng
 from belief_service.core.metric import PRECISIONS, predicted_traces, with_virtual
@@ -296,8 +296,7 @@ class ShootPlanner(BasePlanner):
         self.carry = plan_rest(path, ta)
         sampled = way.reshape(-1, 2) if cfg.intent == "samples" else path
         t2 = time.perf_counter()
-        handed = (path if cfg.beyond_budget == "kept"
-                  else within_budget(obs.position, path, obs.remaining))
+        handed = handed_back(obs.position, path, obs.remaining, cfg.beyond_budget)
         return Plan(path=handed, execute=execute, chosen=best,
                     intent=fit_intent(sampled, path, obs.distance),
                     info={"candidates": len(way), "best_trace": float(traces[best]),
