@@ -56,6 +56,7 @@ SUITE_ONE = "suite_one_waypoint_episodes.csv"  # aid walking one waypoint on the
 AID_REACH = "aid_reach_episodes.csv"  # aid handing peers only what it can reach; its targets
 REACH_VALIDATION = "reach_validation_episodes.csv"  # the same, chosen on validation seeds
 SUITE_REACH = "suite_reach_episodes.csv"  # the same on the validation suite
+CHEAPER_SEARCH = "cheaper_search_validation_episodes.csv"  # aid's block with fewer paths
 REWARD_SENSITIVITY = "reward_sensitivity.csv"  # the sensitivity bench, aid and aid-reward
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 CEM_ONE = "shoot@candidates=32,method=cem,iterations=3,precision=single,execute_waypoints=1"
@@ -444,7 +445,8 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "suite-one": lambda: table_suite(SUITE_ONE),
           "aid-reach": lambda: table_teams(AID_REACH, ("greedy", "aid")),
           "reach-validation": lambda: table_teams(REACH_VALIDATION, ("aid@beyond_budget=kept",)),
-          "suite-reach": lambda: table_suite(SUITE_REACH, (("aid", "aid@beyond_budget=kept"),))}
+          "suite-reach": lambda: table_suite(SUITE_REACH, (("aid", "aid@beyond_budget=kept"),)),
+          "cheaper-search": lambda: table_teams(CHEAPER_SEARCH, ("aid",))}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
