@@ -57,6 +57,7 @@ AID_REACH = "aid_reach_episodes.csv"  # aid handing peers only what it can reach
 REACH_VALIDATION = "reach_validation_episodes.csv"  # the same, chosen on validation seeds
 SUITE_REACH = "suite_reach_episodes.csv"  # the same on the validation suite
 CHEAPER_SEARCH = "cheaper_search_validation_episodes.csv"  # aid's block with fewer paths
+SUITE_TEST = "suite_test_episodes.csv"  # the validation suite's settings on test seeds
 REWARD_SENSITIVITY = "reward_sensitivity.csv"  # the sensitivity bench, aid and aid-reward
 CEM = "shoot@candidates=64,method=cem,iterations=3"
 CEM_ONE = "shoot@candidates=32,method=cem,iterations=3,precision=single,execute_waypoints=1"
@@ -446,7 +447,9 @@ TABLES = {"all-planners": table_all_planners, "all-planners-paired": table_all_p
           "aid-reach": lambda: table_teams(AID_REACH, ("greedy", "aid")),
           "reach-validation": lambda: table_teams(REACH_VALIDATION, ("aid@beyond_budget=kept",)),
           "suite-reach": lambda: table_suite(SUITE_REACH, (("aid", "aid@beyond_budget=kept"),)),
-          "cheaper-search": lambda: table_teams(CHEAPER_SEARCH, ("aid",))}
+          "cheaper-search": lambda: table_teams(CHEAPER_SEARCH, ("aid",)),
+          "suite-test": lambda: table_suite(SUITE_TEST, (("aid", "shoot@candidates=256"),
+                                                         ("aid", CEM_REACH)))}
 BLOCK = re.compile(r"(<!-- table:([a-z-]+) -->\n)(?:(.*?)\n)??(<!-- /table -->)", re.S)
 
 
