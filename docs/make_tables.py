@@ -407,7 +407,7 @@ def table_readme_aid() -> str:
              if all((p, n) in g for n in sizes)]
     lines = ["| planner | " + " | ".join(f"{n} agents" for n in sizes) + " | time per episode |",
              "|---|" + "---|" * len(sizes) + "---|"]
-    label = {CEM_REACH: "`cem` 32x3, one waypoint a decision, cut to its budget"}
+    label = {CEM_REACH: "`cem`"}  # the same settings, named since (shoot.CEM)
     for p in order:
         lines.append(f"| {label.get(p, f'`{p}`')} | "
                      + " | ".join(num(mean(traces(g[(p, n)]))) for n in sizes)

@@ -34,7 +34,8 @@ recorded in the epyc-haswell-avx2 set only, the machine class they were trained 
 teacher, `aid-ddim`, is in every set); `aid-reward`, trained on an AMD EPYC with AVX-512,
 and `aid` since its block walks one waypoint a decision (2026-12-25, recorded where it was
 chosen) are in the epyc-avx512 set only, which holds the planners without a network, the
-paper's `diffusion` rows, `aid` and `aid-reward`.
+paper's `diffusion` rows, `aid` and `aid-reward`; so is `cem`, named after those sets were
+recorded (`shoot`'s cross-entropy settings that run beside `aid`).
 
 The default run checks a few cheap episodes of every planner; the rest are slow tests.
 """
@@ -61,7 +62,7 @@ NO_NETWORK = ("greedy", "random", "rigtree", "rigtree-pm", "rigtree-naive")
 FAST = {"greedy": (0, 1, 2), "random": (0, 1, 2), "rigtree": (0,), "rigtree-pm": (0,),
         "diffusion-ft": (1,), "diffusion-im": (0,), "diffusion-im-ft": (0,),
         "intentmaipp": (0,), "aid-fast": (0,), "aid-onestep": (0,), "aid": (0,),
-        "aid-reward": (0,), "aid-search": (0,), "aid-search-fast": (0,)}
+        "aid-reward": (0,), "aid-search": (0,), "aid-search-fast": (0,), "cem": (0,)}
 
 
 def golden_entry(rec: dict) -> dict:

@@ -149,3 +149,22 @@ def test_beyond_budget_cut_hands_back_only_the_reachable_waypoints(remaining, ke
     whole, cut = plans["kept"].path, plans["cut"].path
     assert len(whole) == 8 and len(cut) == kept  # steps of the spacing, 0.1
     assert np.array_equal(cut, whole[:kept]) and plans["cut"].execute == plans["kept"].execute
+
+
+def test_cem_is_shoot_with_the_cross_entropy_settings_and_takes_options():
+    from agent_node.planners.shoot import CEM
+
+    assert make_planner("cem").config == CEM
+    assert (CEM.method, CEM.candidates, CEM.execute_waypoints, CEM.beyond_budget) == (
+        "cem", 32, 1, "cut")
+    wider = make_planner("cem@candidates=64,iterations=2").config
+    assert (wider.candidates, wider.iterations, wider.method, wider.precision) == (
+        64, 2, "cem", "single")
+    long = ("shoot@candidates=32,method=cem,iterations=3,precision=single,"
+            "execute_waypoints=1,beyond_budget=cut")
+    a, b = episode("cem"), episode(long)
+    assert a["paths"] == b["paths"] and a["final_trace"] == b["final_trace"]
+    with pytest.raises(ValueError, match="unknown shoot option 'bogus'"):
+        parse_spec("cem@bogus=1")
+    with pytest.raises(ValueError, match="takes no checkpoint"):
+        parse_spec("cem:checkpoints/aid")

@@ -8,7 +8,8 @@ import re
 
 from agent_node.core.planner import Observation, Plan, Planner
 
-BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random", "shoot")
+BUILTIN = ("rigtree", "rigtree-pm", "rigtree-naive", "greedy", "random", "shoot", "cem")
+SEARCH = ("shoot", "cem")  # ShootPlanner's names; cem starts from shoot.CEM's settings
 LEARNED = ("diffusion", "diffusion-ft", "diffusion-im", "diffusion-im-ft", "aid", "aid-reward",
            "aid-onestep", "aid-ddim", "aid-fast", "aid-search", "aid-search-fast", "intentmaipp")
 NAMES = BUILTIN + LEARNED
@@ -52,11 +53,11 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
         raise ValueError(f"planner spec {spec!r} has an empty checkpoint path")
     if ckpt and name not in LEARNED:
         raise ValueError(f"planner {name!r} takes no checkpoint (got {spec!r})")
-    if options and name == "shoot":
-        from agent_node.planners.shoot import ShootConfig, ShootError
+    if options and name in SEARCH:
+        from agent_node.planners.shoot import ShootError
 
         try:
-            ShootConfig.from_options(options)
+            search_config(name, options)
         except ShootError as e:
             raise ValueError(f"planner spec {spec!r}: {e}") from None
     elif options:
@@ -69,6 +70,13 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
         except PlanningError as e:
             raise ValueError(f"planner spec {spec!r}: {e}") from None
     return name, (ckpt or None)
+
+
+def search_config(name: str, options: dict[str, str]):
+    """The ShootConfig of `shoot` or `cem` with a spec's options applied."""
+    from agent_node.planners.shoot import CEM, ShootConfig
+
+    return ShootConfig.from_options(options, CEM if name == "cem" else None)
 
 
 def split_specs(text: str) -> list[str]:
@@ -106,10 +114,10 @@ def make_planner(spec: str) -> Planner:
         from agent_node.planners.random import RandomPlanner
 
         return RandomPlanner()
-    if name == "shoot":
-        from agent_node.planners.shoot import ShootConfig, ShootPlanner
+    if name in SEARCH:
+        from agent_node.planners.shoot import ShootPlanner
 
-        return ShootPlanner(config=ShootConfig.from_options(split_options(spec)[1]))
+        return ShootPlanner(name, search_config(name, split_options(spec)[1]))
     if name == "intentmaipp":
         from agent_node.planners.intentmaipp import IntentMAIPPPlanner
 

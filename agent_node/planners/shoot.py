@@ -91,8 +91,10 @@ class ShootConfig:
         return self.candidates // 2 if self.warm_candidates == -1 else self.warm_candidates
 
     @classmethod
-    def from_options(cls, options: dict[str, str]) -> ShootConfig:
-        """The settings with a spec's options (strings, as typed) applied."""
+    def from_options(cls, options: dict[str, str], base: ShootConfig | None = None
+                     ) -> ShootConfig:
+        """The settings (`base`'s, or the defaults) with a spec's options (strings, as
+        typed) applied."""
         kinds = {f.name: type(f.default) for f in fields(cls)}
         changes: dict[str, Any] = {}
         for key, text in options.items():
@@ -104,10 +106,17 @@ class ShootConfig:
             except ValueError:
                 raise ShootError(f"shoot option {key}={text!r} is not "
                                  f"{'an integer' if kinds[key] is int else 'a number'}") from None
-        return replace(cls(), **changes)
+        return replace(base or cls(), **changes)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+# `cem`: the strongest search without a network measured beside `aid` (docs/BENCHMARKS.md
+# section 5): three cross-entropy draws of 32 walks, planning as often as `aid` (one
+# waypoint a decision) and handing back what its budget reaches, as `aid` does.
+CEM = ShootConfig(candidates=32, method="cem", iterations=3, precision="single",
+                  execute_waypoints=1, beyond_budget="cut")
 
 
 def reflect(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
