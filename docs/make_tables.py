@@ -403,7 +403,8 @@ def table_readme_aid() -> str:
     of its targets run and time per episode."""
     g = episodes(AID_REACH)
     sizes = sorted({n for _, n in g})
-    order = [p for p in ("rigtree", "greedy", "shoot", "shoot@candidates=256", CEM_REACH, "aid")
+    order = [p for p in ("rigtree", "greedy", "shoot", "shoot@candidates=256", CEM_REACH,
+                         "cem@candidates=64", "aid")
              if all((p, n) in g for n in sizes)]
     lines = ["| planner | " + " | ".join(f"{n} agents" for n in sizes) + " | time per episode |",
              "|---|" + "---|" * len(sizes) + "---|"]
